@@ -1,0 +1,243 @@
+"""The validated scenario: one YAML file carries the whole case study.
+
+Everything a flight depends on lives here, so that a run is a function of its config and seed.
+Loading refuses, with a message naming the key and the problem: unknown or missing keys, wrong
+types, a leader cycle, a missing leader, a duplicate id, and starting positions that violate the
+collision radius of (21)-(22).
+
+Units: the file gives limits in physical units (m/s, m/s^2, rad/s, rad/s^2) and the sample time
+in seconds. The solver works in normalised units (SPEC section 1); the properties
+:attr:`Scenario.u_max` and :attr:`Scenario.du_max` do the conversion in one place.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+VIRTUAL_LEADER_ID = 0
+
+
+class ConfigError(ValueError):
+    """A scenario file that cannot be flown; the message names the key and the problem."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class Limits(_Strict):
+    """Physical limits, the same for every vehicle (10)-(13)."""
+
+    v_max: Vec4 = Field(description="|vx|, |vy|, |vz| [m/s], |wr| [rad/s]")
+    a_max: Vec4 = Field(description="rate limits [m/s^2, m/s^2, m/s^2, rad/s^2]")
+
+    @model_validator(mode="after")
+    def _positive(self) -> Limits:
+        for name in ("v_max", "a_max"):
+            if any(v <= 0 for v in getattr(self, name)):
+                raise ValueError(f"{name}: every component must be > 0")
+        return self
+
+
+class Weights(_Strict):
+    """Cost weights of (24)."""
+
+    rho: Vec4 = Field(description="rho_x, rho_y, rho_z, rho_psi")
+    nu: float = Field(ge=0)
+    mu: float = Field(ge=0)
+    sigma: float = Field(ge=0)
+    lambda_: float = Field(alias="lambda", ge=0)
+
+
+class Safety(_Strict):
+    d_safe_m: float = Field(gt=0, description="collision distance of (21)")
+    d_contraction_m: float = Field(ge=0, description="slack of the contraction constraint (25d)")
+    s_max: float = Field(0.99, ge=0, lt=1, description="upper bound of the eigenvalues of S (25c)")
+
+
+class Network(_Strict):
+    tau: int = Field(1, ge=1, description="delivery delay of every inter-vehicle message [samples]")
+
+
+class Options(_Strict):
+    """Options beyond the paper; the defaults are the paper's formulation."""
+
+    effort_reference: Literal["own", "leader"] = "own"
+    collision: Literal["one_step", "horizon"] = "one_step"
+    horizon_margin_m: float = Field(
+        1.0, ge=0, description="extra radius over d_safe for the horizon-long collision option"
+    )
+
+
+class Solver(_Strict):
+    method: Literal["sqp", "ipopt"] = "sqp"
+    max_iter: int = Field(50, ge=1, description="iteration budget per solve (deterministic)")
+    jit: bool = Field(True, description="compile the problem's functions to C (cached on disk)")
+    deadline_ms: float = Field(
+        200.0, gt=0, description="distributed flight: an agent later than this misses its sample"
+    )
+
+
+class ReferenceSegment(_Strict):
+    until_step: int = Field(ge=1, description="the segment applies to samples k < until_step")
+    speed_mps: float = Field(description="forward speed of V0 [m/s]")
+    yaw_rate_rps: float = Field(0.0, description="yaw rate of V0 [rad/s]")
+
+
+class Leader(_Strict):
+    """The virtual leader V0: it moves by the vehicles' own model (Assumptions Set 1)."""
+
+    start: Vec4 = Field(description="[x, y, z, psi] at k = 0 [m, m, m, rad; earth frame]")
+    reference: list[ReferenceSegment] = Field(min_length=1)
+    accel_fraction: float = Field(
+        0.5, gt=0, le=1, description="V0 ramps its velocity at this fraction of a_max"
+    )
+
+    @model_validator(mode="after")
+    def _increasing(self) -> Leader:
+        ends = [s.until_step for s in self.reference]
+        if ends != sorted(set(ends)):
+            raise ValueError("reference: until_step must increase strictly from segment to segment")
+        return self
+
+
+class Vehicle(_Strict):
+    id: int = Field(ge=1, description="vehicle id; 0 is the virtual leader V0")
+    leader: int = Field(ge=0, description="id of the vehicle this one follows (0 = V0)")
+    offset: Vec4 = Field(description="desired displacement d~ of the leader, follower's frame")
+    start: Vec4 = Field(description="[x, y, z, psi] at k = 0 [earth frame]")
+
+
+class Scenario(_Strict):
+    """A whole flight: timing, limits, weights, network, solver, V0 and the vehicles."""
+
+    name: str = "scenario"
+    sample_time_s: float = Field(gt=0)
+    steps: int = Field(ge=1)
+    horizon: int = Field(ge=1)
+    seed: int = 0
+    limits: Limits
+    weights: Weights
+    safety: Safety
+    network: Network = Network()
+    options: Options = Options()
+    solver: Solver = Solver()
+    leader: Leader
+    vehicles: list[Vehicle] = Field(min_length=1)
+
+    @model_validator(mode="after")
+    def _graph_and_starts(self) -> Scenario:
+        ids = [v.id for v in self.vehicles]
+        seen: set[int] = set()
+        for i in ids:
+            if i in seen:
+                raise ValueError(f"vehicles: duplicate id {i}")
+            seen.add(i)
+        leader_of = {v.id: v.leader for v in self.vehicles}
+        for v in self.vehicles:
+            if v.leader == v.id:
+                raise ValueError(f"vehicles: vehicle {v.id} follows itself")
+            if v.leader != VIRTUAL_LEADER_ID and v.leader not in leader_of:
+                raise ValueError(f"vehicles: vehicle {v.id} follows {v.leader}, which does not exist")
+        for v in self.vehicles:
+            path = [v.id]
+            node = v.leader
+            while node != VIRTUAL_LEADER_ID:
+                if node in path:
+                    cycle = " -> ".join(str(n) for n in path[path.index(node):] + [node])
+                    raise ValueError(f"vehicles: leader cycle {cycle} (the graph must be a tree rooted at V0)")
+                path.append(node)
+                node = leader_of[node]
+        radius = self.collision_radius_m
+        for a in range(len(self.vehicles)):
+            for b in range(a + 1, len(self.vehicles)):
+                va, vb = self.vehicles[a], self.vehicles[b]
+                dist = math.hypot(va.start[0] - vb.start[0], va.start[1] - vb.start[1])
+                if dist <= radius:
+                    raise ValueError(
+                        f"vehicles: start of {va.id} and {vb.id} are {dist:.3f} m apart horizontally, "
+                        f"inside the collision radius {radius:.3f} m (d_safe + sqrt(2) * v_bar)"
+                    )
+        if self.leader.reference[-1].until_step < self.steps:
+            raise ValueError(
+                f"leader.reference: the last segment ends at {self.leader.reference[-1].until_step}, "
+                f"before steps = {self.steps}"
+            )
+        for n, seg in enumerate(self.leader.reference):
+            if abs(seg.speed_mps) > self.limits.v_max[0] or abs(seg.yaw_rate_rps) > self.limits.v_max[3]:
+                raise ValueError(f"leader.reference.{n}: speed or yaw rate beyond limits.v_max")
+        return self
+
+    # ---- derived quantities, normalised units (SPEC section 1) ----
+    @property
+    def ids(self) -> list[int]:
+        """Vehicle ids in the order of the config (V0 excluded)."""
+        return [v.id for v in self.vehicles]
+
+    @property
+    def u_max(self) -> np.ndarray:
+        """(4,) box limit on normalised inputs, ``Ts * v_max``."""
+        return self.sample_time_s * np.asarray(self.limits.v_max)
+
+    @property
+    def du_max(self) -> np.ndarray:
+        """(4,) rate limit on normalised inputs per sample, ``Ts^2 * a_max``."""
+        return self.sample_time_s**2 * np.asarray(self.limits.a_max)
+
+    @property
+    def v_bar(self) -> float:
+        """(22) in normalised units [m per sample]."""
+        return float(self.sample_time_s * (self.limits.v_max[0] + self.limits.v_max[1]))
+
+    @property
+    def collision_radius_m(self) -> float:
+        """Right-hand side of (21): ``d_safe + sqrt(2) * v_bar`` [m]."""
+        return self.safety.d_safe_m + math.sqrt(2.0) * self.v_bar
+
+    def vehicle(self, vid: int) -> Vehicle:
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(f"no vehicle with id {vid}")
+
+
+def _format_errors(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (typo?)"
+        lines.append(f"  {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_scenario(data: object, *, source: str = "config") -> Scenario:
+    """Validate a mapping (parsed YAML) into a :class:`Scenario`; raise :class:`ConfigError`."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the top level must be a mapping of keys, got {type(data).__name__}")
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(f"{source} is not a valid scenario:\n{_format_errors(err)}") from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a YAML scenario file; raise :class:`ConfigError` naming the problem."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read ({err.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+    return parse_scenario(data, source=str(path))

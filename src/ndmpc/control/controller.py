@@ -1,0 +1,245 @@
+"""One agent's controller: from what it knows at sample k to the input it applies.
+
+:class:`AgentController` is the whole per-agent decision logic, shared by the single-process
+simulation and the agent process, so both compute bit-identical inputs from identical data.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ndmpc.config import Scenario
+from ndmpc.control.information import Broadcast, predict
+from ndmpc.control.problem import LocalProblem, build_problem
+from ndmpc.control.solver import NlpSolver
+from ndmpc.model import displacement, formation_update
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The outcome of sample k for one agent.
+
+    Attributes
+    ----------
+    u : (4,) input to apply over sample k [normalised; body frame].
+    plan : (p, 4) the plan it publishes, ``plan[0] == u``.
+    solve_ms : wall time of the NLP solve [ms].
+    success : the solver reported success.
+    rescued : the fast SQP solve failed and the Ipopt retry succeeded.
+    fallback : the input is the previous plan's next element (the solve failed).
+    iterations : solver iterations.
+    cost : objective value of the returned iterate.
+    """
+
+    u: np.ndarray
+    plan: np.ndarray
+    solve_ms: float
+    success: bool
+    fallback: bool
+    iterations: int
+    cost: float
+    status: str
+    rescued: bool
+
+
+@dataclass
+class ControllerStats:
+    solves: int = 0
+    failures: int = 0
+    fallbacks: int = 0
+    solve_ms: list[float] = field(default_factory=list)
+    rescues: int = 0
+    statuses: dict[str, int] = field(default_factory=dict)
+
+
+def clip_to_limits(u: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> np.ndarray:
+    """Clip ``u`` (4,) to the box ``|u| <= u_max`` and the rate ``|u - u_applied| <= du_max``.
+
+    The box is applied last; the two sets always intersect, since ``u_applied`` is in the box.
+    """
+    return np.clip(np.clip(u, u_applied - du_max, u_applied + du_max), -u_max, u_max)
+
+
+def fallback_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> np.ndarray:
+    """SPEC 3's safe input: the previous plan shifted by one, each element clipped to the limits.
+
+    Parameters
+    ----------
+    previous_plan : (p, 4) the plan of k-1 (``u[k-1..k+p-2|k-1]``).
+    u_applied : (4,) the input applied at k-1.
+
+    Returns
+    -------
+    (p, 4) the new plan; its first element is the input to apply at k.
+    """
+    shifted = np.vstack([previous_plan[1:], previous_plan[-1:]])
+    out = np.empty_like(shifted)
+    prev = u_applied
+    for h in range(shifted.shape[0]):
+        prev = out[h] = clip_to_limits(shifted[h], prev, u_max, du_max)
+    return out
+
+
+def auxiliary_warm_start(
+    d0: np.ndarray,
+    d_des: np.ndarray,
+    plan: np.ndarray,
+    u_leader: np.ndarray,
+    d_contraction: float,
+    s_max: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A feasible, near-optimal start for the auxiliary vector ``a`` and the diagonal ``s``.
+
+    For a fixed plan, (25b)-(25d) with a uniform ``s`` reduce to: minimise
+    ``|a|^2 sum_h s^(2h)`` subject to ``s^h |a| >= r_h = |e_xyz[h+1]| - d_contraction``.
+    Solving that on a grid of ``s`` gives a start that meets the contraction constraint.
+    Without it, the solver meets two traps: the constraint's gradient in ``a`` vanishes at
+    ``a = 0``, and a previous optimum with ``s -> 0`` would need an enormous ``a``.
+
+    Parameters
+    ----------
+    d0, d_des : (4,) displacement at k and its desired value [follower frame].
+    plan, u_leader : (p, 4) the warm-start plan and the leader's inputs.
+
+    Returns
+    -------
+    a : (4,), s : (4,)
+    """
+    d = np.asarray(d0, dtype=float)
+    need = np.empty(plan.shape[0])
+    for h in range(plan.shape[0]):
+        d = formation_update(d, plan[h], u_leader[h])
+        need[h] = np.linalg.norm((d - d_des)[:3]) - d_contraction
+    floor = 1e-3  # keep |a| off zero, where the constraint's gradient in a vanishes
+    if np.all(need <= 0):
+        return np.full(4, floor / 2), np.full(4, 0.5 * s_max)
+    grid = np.linspace(0.05, 1.0, 20) * s_max
+    powers = grid[:, None] ** np.arange(plan.shape[0])[None, :]  # (grid, p)
+    norm_a = np.max(np.maximum(need, 0)[None, :] / powers, axis=1) * 1.01 + floor
+    best = int(np.argmin(norm_a**2 * np.sum(powers**2, axis=1)))
+    return np.full(4, norm_a[best] / 2), np.full(4, grid[best])
+
+
+class AgentController:
+    """The ND-MPC agent of vehicle ``vehicle_id``.
+
+    Parameters
+    ----------
+    scenario : the validated scenario.
+    vehicle_id : this vehicle.
+    problem : a prebuilt :class:`LocalProblem` (agents of one shape may share it).
+    """
+
+    def __init__(self, scenario: Scenario, vehicle_id: int, *, problem: LocalProblem | None = None) -> None:
+        self.scenario = scenario
+        self.id = vehicle_id
+        spec = scenario.vehicle(vehicle_id)
+        self.leader_id = spec.leader
+        self.d_des = np.asarray(spec.offset, dtype=float)
+        self.others = [v for v in scenario.ids if v != vehicle_id]
+        self.horizon = scenario.horizon
+        self.problem = problem or build_problem(scenario, len(self.others))
+        cfg = scenario.solver
+        self.solver = NlpSolver(self.problem, cfg.method, cfg.max_iter, jit=cfg.jit)
+        # The fast SQP path is not globally robust on this problem (it fails on some samples
+        # of the paper flight); a failed SQP solve is retried once with Ipopt from the same
+        # warm start before falling back. Both are counted.
+        self.rescue = NlpSolver(self.problem, "ipopt", 200, jit=cfg.jit) if cfg.method == "sqp" else None
+        self.u_max = scenario.u_max
+        self.du_max = scenario.du_max
+        self.plan = np.zeros((self.horizon, 4))  # u[k-1..k+p-2|k-1]; at rest before k = 0
+        self._x = np.zeros(self.problem.shape.n_x)
+        self._x[4 * self.horizon + 4 :] = scenario.safety.s_max  # s: slowest contraction
+        self._lam_x: np.ndarray | None = None
+        self._lam_g: np.ndarray | None = None
+        self.stats = ControllerStats()
+
+    def parameters(
+        self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast]
+    ) -> np.ndarray:
+        """The NLP parameters of sample k from this agent's information.
+
+        Parameters
+        ----------
+        q_own : (4,) own configuration at k, measured without delay [earth frame].
+        u_applied : (4,) the input actually applied at k-1.
+        news : the freshest broadcast of each vehicle this agent listens to (its leader
+            must be there; a missing other vehicle drops its collision constraint).
+        """
+        p = self.horizon
+        q_lead, u_lead = predict(news[self.leader_id], k, p)
+        others_d = np.zeros((len(self.others), 4))
+        others_u = np.zeros((len(self.others), p, 4))
+        active = np.zeros(len(self.others))
+        for n, vid in enumerate(self.others):
+            msg = news.get(vid)
+            if msg is None:
+                continue
+            q_l, u_l = predict(msg, k, p)
+            others_d[n] = displacement(q_l, q_own)
+            others_u[n] = u_l
+            active[n] = 1.0
+        return self.problem.pack(
+            d0=displacement(q_lead, q_own),
+            d_des=self.d_des,
+            u_leader=u_lead,
+            u_applied=u_applied,
+            u_prev_plan=self.plan[1:],
+            others_d=others_d,
+            others_active=active,
+            others_u=others_u,
+        )
+
+    def decide(self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast]) -> Decision:
+        """Solve the local problem of sample k and return the input to apply (never raises on
+        a failed solve: it falls back to the previous plan, and counts it)."""
+        u_applied = np.asarray(u_applied, dtype=float)
+        params = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news)
+        p = self.horizon
+        # warm start: the previous solution shifted by one sample
+        x0 = self._x.copy()
+        plan0 = x0[: 4 * p].reshape(p, 4)
+        plan0 = np.vstack([plan0[1:], plan0[-1:]])
+        x0[: 4 * p] = plan0.ravel()
+        sl = self.problem.slices
+        x0[4 * p : 4 * p + 4], x0[4 * p + 4 :] = auxiliary_warm_start(
+            params[sl["d0"]],
+            self.d_des,
+            plan0,
+            params[sl["u_leader"]].reshape(p, 4),
+            self.scenario.safety.d_contraction_m,
+            self.scenario.safety.s_max,
+        )
+        t0 = time.perf_counter()
+        res = self.solver.solve(params, x0, self._lam_x, self._lam_g)
+        self.stats.statuses[res.status] = self.stats.statuses.get(res.status, 0) + 1
+        rescued = False
+        if not res.success and self.rescue is not None:
+            res = self.rescue.solve(params, x0)
+            rescued = res.success
+            self.stats.rescues += int(rescued)
+            key = f"rescue:{res.status}"
+            self.stats.statuses[key] = self.stats.statuses.get(key, 0) + 1
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        self.stats.solves += 1
+        self.stats.solve_ms.append(solve_ms)
+        if res.success:
+            plan = res.x[: 4 * p].reshape(p, 4).copy()
+            # numerical clean-up: the QP meets linear constraints to ~1e-12; make it exact
+            prev = u_applied
+            for h in range(p):
+                prev = plan[h] = clip_to_limits(plan[h], prev, self.u_max, self.du_max)
+            self._x, self._lam_x, self._lam_g = res.x, res.lam_x, res.lam_g
+            fallback = False
+        else:
+            self.stats.failures += 1
+            self.stats.fallbacks += 1
+            plan = fallback_plan(self.plan, u_applied, self.u_max, self.du_max)
+            self._x = np.concatenate([plan.ravel(), self._x[4 * p :]])
+            self._lam_x = self._lam_g = None  # the multipliers of a failed solve mislead
+            fallback = True
+        self.plan = plan
+        return Decision(plan[0].copy(), plan, solve_ms, res.success, fallback, res.iterations, res.f, res.status, rescued)

@@ -1,0 +1,186 @@
+"""Numerical solvers for the local problem: built once, solved warm, status checked.
+
+Two methods share one interface (:class:`NlpSolver`):
+
+- ``sqp``: CasADi ``sqpmethod`` with the DAQP active-set QP solver and the exact Hessian,
+  regularised where indefinite (a Gauss-Newton Hessian stalls while collision binds).
+- ``ipopt``: the reference interior-point solver with tight tolerances.
+
+With ``jit`` the NLP's derivative functions are generated as C and compiled once into a shared
+library, cached on disk by a hash of the problem and the options, so that a flight compiles
+at most once per problem shape (agents of one shape share the artefact).
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import os
+import subprocess
+import sysconfig
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ndmpc.control.problem import LocalProblem, cache_dir
+
+
+@dataclass
+class SolveResult:
+    """One solve: primal ``x`` (n_x,), multipliers, success flag, iterations and status text."""
+
+    x: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    f: float
+    success: bool
+    iterations: int
+    status: str
+
+
+def solver_options(method: str, max_iter: int, *, ipopt_defaults: bool = False) -> tuple[str, dict[str, Any]]:
+    """CasADi plugin name and options for ``method`` (``sqp`` or ``ipopt``)."""
+    if method == "sqp":
+        return "sqpmethod", {
+            "qpsol": "daqp",
+            "qpsol_options": {"error_on_fail": False},
+            "hessian_approximation": "exact",
+            "convexify_strategy": "eigen-reflect",
+            "max_iter": max_iter,
+            "tol_pr": 1e-9,
+            "tol_du": 1e-6,
+            "min_step_size": 1e-10,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "print_time": False,
+            "error_on_fail": False,
+        }
+    if method == "ipopt":
+        ipopt: dict[str, Any] = {"print_level": 0, "sb": "yes"}
+        if not ipopt_defaults:
+            ipopt |= {"tol": 1e-8, "acceptable_tol": 1e-8, "max_iter": max(max_iter, 200)}
+        return "ipopt", {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
+    raise ValueError(f"unknown solver method {method!r}")
+
+
+class NlpSolver:
+    """A CasADi ``nlpsol`` for one :class:`LocalProblem`, with warm starts.
+
+    Parameters
+    ----------
+    problem : the parametric NLP.
+    method : ``sqp`` or ``ipopt``.
+    max_iter : iteration budget per solve.
+    jit : compile the NLP functions to C (cached by problem hash).
+    options : extra CasADi options merged over the defaults (benchmarks use it).
+    """
+
+    def __init__(
+        self,
+        problem: LocalProblem,
+        method: str = "sqp",
+        max_iter: int = 50,
+        *,
+        jit: bool = False,
+        options: dict[str, Any] | None = None,
+        plugin: str | None = None,
+    ) -> None:
+        self.problem = problem
+        name, opts = solver_options(method, max_iter)
+        if plugin is not None:
+            name = plugin
+        if options:
+            opts = _merge(opts, options)
+        nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
+        if jit:
+            library = compiled_nlp(problem, name, opts)
+            self._solver = ca.nlpsol("local", name, str(library), opts)
+        else:
+            self._solver = ca.nlpsol("local", name, nlp, opts)
+        self._args = {"lbx": problem.lbx, "ubx": problem.ubx, "lbg": problem.lbg, "ubg": problem.ubg}
+
+    def solve(
+        self,
+        params: np.ndarray,
+        x0: np.ndarray,
+        lam_x0: np.ndarray | None = None,
+        lam_g0: np.ndarray | None = None,
+    ) -> SolveResult:
+        """Solve from the warm start ``x0`` (and multipliers); never raises on solver failure."""
+        args = dict(self._args, p=params, x0=x0)
+        if lam_x0 is not None:
+            args["lam_x0"] = lam_x0
+        if lam_g0 is not None:
+            args["lam_g0"] = lam_g0
+        sol = self._solver(**args)
+        try:
+            stats = self._solver.stats()
+        except RuntimeError:
+            # CasADi 3.8's sqpmethod cannot report some exits (a null status string when
+            # the convexification's eigen-decomposition gives up): count it as a failure.
+            stats = {"success": False, "return_status": "status_unavailable"}
+        x = np.asarray(sol["x"]).ravel()
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(x)))
+        status = str(stats.get("return_status", ""))
+        if not success and status == "Solve_Succeeded":
+            # sqpmethod can exit through a failed QP with a stale return_status
+            status = str(stats.get("unified_return_status", "failed"))
+        return SolveResult(
+            x=x,
+            lam_x=np.asarray(sol["lam_x"]).ravel(),
+            lam_g=np.asarray(sol["lam_g"]).ravel(),
+            f=float(sol["f"]),
+            success=success,
+            iterations=int(stats.get("iter_count", -1)),
+            status=status,
+        )
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Path:
+    """Generate the NLP's functions as C, compile them once, and return the shared library.
+
+    The file name carries a hash of the problem's expressions and the solver options, so an
+    artefact is reused only for the very same problem. A file lock makes concurrent agents
+    (separate processes of one flight) compile it once between them.
+    """
+    key = f"{problem.hash()}_{hashlib.sha256((plugin + repr(sorted(opts.items()))).encode()).hexdigest()[:12]}"
+    root = cache_dir()
+    library = root / f"nlp_{key}.so"
+    if library.exists():
+        return library
+    with open(root / f"nlp_{key}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if library.exists():
+            return library
+        nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
+        solver = ca.nlpsol("local", plugin, nlp, opts)
+        source = root / f"nlp_{key}_{os.getpid()}.c"
+        cwd = os.getcwd()
+        try:
+            os.chdir(root)
+            solver.generate_dependencies(source.name)
+        finally:
+            os.chdir(cwd)
+        tmp = root / f"nlp_{key}_{os.getpid()}.so"
+        cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
+        cmd = [cc.split()[0], "-O2", "-fPIC", "-shared", str(source), "-o", str(tmp), "-lm"]
+        try:
+            subprocess.run(cmd, check=True, capture_output=True, text=True)
+        except (OSError, subprocess.CalledProcessError) as err:
+            detail = getattr(err, "stderr", "") or str(err)
+            raise RuntimeError(f"compiling the local problem failed ({' '.join(cmd)}): {detail}") from None
+        finally:
+            source.unlink(missing_ok=True)
+        os.replace(tmp, library)  # atomic: a reader never sees a half-written library
+    return library
