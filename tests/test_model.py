@@ -1,0 +1,61 @@
+"""The model against analytic truth: (14), (16) and the exact update (17)-(18)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ndmpc.model import (
+    displacement,
+    formation_update,
+    rollout,
+    rotate_body_to_earth,
+    rotate_earth_to_body,
+    step,
+    wrap_angle,
+)
+
+
+def test_rotation_is_orthogonal_and_inverse() -> None:
+    rng = np.random.default_rng(0)
+    psi = rng.uniform(-10, 10, 50)
+    v = rng.normal(size=(50, 4))
+    back = rotate_earth_to_body(psi, rotate_body_to_earth(psi, v))
+    np.testing.assert_allclose(back, v, atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(rotate_body_to_earth(psi, v)[:, :2], axis=1),
+                               np.linalg.norm(v[:, :2], axis=1), atol=1e-12)
+    # z and psi pass through
+    np.testing.assert_array_equal(rotate_body_to_earth(psi, v)[:, 2:], v[:, 2:])
+
+
+def test_step_moves_forward_along_heading() -> None:
+    q = np.array([1.0, 2.0, 3.0, np.pi / 2])
+    # forward 1 m in the body frame at heading 90 deg is +y in the earth frame
+    np.testing.assert_allclose(step(q, [1.0, 0.0, 0.5, 0.1]), [1.0, 3.0, 3.5, np.pi / 2 + 0.1], atol=1e-15)
+
+
+def test_exact_update_equals_recomputed_displacement() -> None:
+    """(17)-(18) is exact: iterating it equals (16) recomputed from integrated configurations."""
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        qi = rng.normal(scale=20, size=4)
+        qj = rng.normal(scale=20, size=4)
+        ui = rng.normal(scale=[2, 2, 2, 0.3], size=(100, 4))
+        uj = rng.normal(scale=[2, 2, 2, 0.3], size=(100, 4))
+        traj_i, traj_j = rollout(qi, ui), rollout(qj, uj)
+        d = displacement(qj, qi)
+        for k in range(100):
+            d = formation_update(d, ui[k], uj[k])
+            truth = displacement(traj_j[k + 1], traj_i[k + 1])
+            np.testing.assert_allclose(d, truth, rtol=0, atol=1e-9)
+
+
+def test_displacement_in_follower_frame() -> None:
+    # follower at origin heading +y; leader 5 m north (+y) is 5 m ahead in the follower frame
+    d = displacement([0.0, 5.0, 1.0, 1.0], [0.0, 0.0, 0.0, np.pi / 2])
+    np.testing.assert_allclose(d, [5.0, 0.0, 1.0, 1.0 - np.pi / 2], atol=1e-12)
+
+
+@pytest.mark.parametrize("angle, wrapped", [(np.pi, np.pi), (-np.pi, np.pi), (3 * np.pi, np.pi), (0.5, 0.5), (-7.0, -7.0 + 2 * np.pi)])
+def test_wrap_angle(angle: float, wrapped: float) -> None:
+    assert wrap_angle(angle) == pytest.approx(wrapped)
