@@ -2,7 +2,7 @@
 
 ``ndmpc simulate CONFIG --out DIR`` flies the whole formation in one process (the reference);
 the distributed processes (``agent``, ``leader``, ``supervisor``, ``router``, ``fly``) and
-``replay`` are added by their subpackages' ``cli`` functions.
+``replay`` are registered by :mod:`ndmpc.distributed_cli`.
 """
 
 from __future__ import annotations
@@ -68,12 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.set_defaults(func=cmd_check)
 
-    try:
-        from ndmpc.distributed_cli import register
-    except ImportError:  # pragma: no cover - the distributed commands are optional at import
-        register = None
-    if register is not None:
-        register(sub)
+    from ndmpc.distributed_cli import register
+
+    register(sub)
     return parser
 
 

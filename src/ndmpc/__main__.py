@@ -1,0 +1,5 @@
+import sys
+
+from ndmpc.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""The agent process: one vehicle's local ND-MPC over the bus."""

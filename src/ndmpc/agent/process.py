@@ -1,0 +1,47 @@
+"""The agent process of one vehicle: bus in, solve, bus out (``ndmpc agent``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from ndmpc.bus.endpoint import serve
+from ndmpc.bus.messages import StateMessage
+from ndmpc.bus.session import open_session
+from ndmpc.config import Scenario
+from ndmpc.control.controller import AgentController
+from ndmpc.control.information import Broadcast, Inbox
+from ndmpc.simulate import listens_to, priors
+
+
+class AgentNode:
+    """The decision side of the agent process; exactly the single-process flight's agent."""
+
+    def __init__(self, scenario: Scenario, vid: int) -> None:
+        self.controller = AgentController(scenario, vid)  # builds / loads the compiled solver
+        self.sources = set(listens_to(scenario, vid))
+        self.inbox = Inbox(priors(scenario, sorted(self.sources)))
+        self.vid = vid
+
+    def step(self, k: int, q: np.ndarray, u_applied: np.ndarray, delivered: list[Broadcast]) -> StateMessage:
+        for b in delivered:
+            if b.vehicle in self.sources:
+                self.inbox.receive(b)
+        dec = self.controller.decide(k, q, u_applied, self.inbox.news)
+        return StateMessage(Broadcast(self.vid, k, q, dec.plan), solve_ms=dec.solve_ms, success=dec.success,
+                            rescued=dec.rescued, fallback=dec.fallback, iterations=dec.iterations)
+
+
+def run(scenario: Scenario, vid: int, args: argparse.Namespace) -> int:
+    scenario.vehicle(vid)  # a clear KeyError before any network work
+    node = AgentNode(scenario, vid)
+    with open_session(args) as session:
+        stats = serve(session, run=args.run_id, vid=vid, role="agent", horizon=scenario.horizon, step=node.step)
+    c = node.controller.stats
+    print(json.dumps({"agent": vid, "samples": stats.samples, "solves": c.solves, "failures": c.failures,
+                      "fallbacks": c.fallbacks, "rescues": c.rescues, "bad_messages": stats.bad_messages,
+                      "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in}), file=sys.stderr)
+    return 0

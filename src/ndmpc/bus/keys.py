@@ -1,0 +1,59 @@
+"""Key expressions of a flight. Everything lives under ``ndmpc/<run_id>/`` so that two flights
+on one network never mix; the schema version travels in the payload, not in the key.
+
+==============================================  =========================================
+key                                             content (msgpack, see :mod:`.messages`)
+==============================================  =========================================
+``ndmpc/<run>/vehicle/<id>/state``              a vehicle's broadcast of sample k (agent or
+                                                V0 -> supervisor): configuration and plan
+``ndmpc/<run>/supervisor/net``                  the broadcasts the network delivers at k
+                                                (stamped ``k - tau``), one bundle a sample
+``ndmpc/<run>/supervisor/tick/<id>``            sample k begins: vehicle id's measured
+                                                configuration and the input applied at k-1
+``ndmpc/<run>/supervisor/stop``                 the flight is over (or aborted)
+``ndmpc/<run>/alive/<role>/<id>``               liveliness tokens (role: agent, leader,
+                                                supervisor)
+==============================================  =========================================
+"""
+
+from __future__ import annotations
+
+import re
+
+PREFIX = "ndmpc"
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def check_run_id(run_id: str) -> str:
+    """A run id is a single key chunk: letters, digits, ``_ . -``; refuse anything else."""
+    if not _RUN_ID.match(run_id):
+        raise ValueError(f"run id {run_id!r}: use 1-64 letters, digits, '_', '.' or '-'")
+    return run_id
+
+
+def state(run: str, vid: int | str) -> str:
+    return f"{PREFIX}/{run}/vehicle/{vid}/state"
+
+
+def net(run: str) -> str:
+    return f"{PREFIX}/{run}/supervisor/net"
+
+
+def tick(run: str, vid: int | str) -> str:
+    return f"{PREFIX}/{run}/supervisor/tick/{vid}"
+
+
+def stop(run: str) -> str:
+    return f"{PREFIX}/{run}/supervisor/stop"
+
+
+def alive(run: str, role: str, vid: int | str = 0) -> str:
+    return f"{PREFIX}/{run}/alive/{role}/{vid}"
+
+
+def parse_state_key(key: str) -> int | None:
+    """The vehicle id of a ``.../vehicle/<id>/state`` key, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) == 5 and parts[2] == "vehicle" and parts[4] == "state" and parts[3].isdigit():
+        return int(parts[3])
+    return None

@@ -1,0 +1,142 @@
+"""Wire messages: msgpack maps with a schema version, run id, vehicle id and sample k.
+
+Arrays travel as raw little-endian float64 bytes (exact, compact): a configuration is
+32 bytes, a p x 4 plan 32 p bytes. Decoding validates everything and raises
+:class:`BadMessage` naming the problem; a receiver counts and drops such messages.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from ndmpc.control.information import Broadcast
+
+SCHEMA = 1
+MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
+
+
+class BadMessage(ValueError):
+    """A message that must not be used; the text says why."""
+
+
+def _f64(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype="<f8").tobytes()
+
+
+def _array(raw: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
+    if not isinstance(raw, bytes | bytearray):
+        raise BadMessage(f"{name}: expected float64 bytes")
+    n = int(np.prod(shape))
+    if len(raw) != 8 * n:
+        raise BadMessage(f"{name}: {len(raw)} bytes, expected {8 * n} for shape {shape}")
+    a = np.frombuffer(raw, dtype="<f8").reshape(shape).astype(float)
+    if not np.all(np.isfinite(a)):
+        raise BadMessage(f"{name}: NaN or infinite values")
+    if np.any(np.abs(a) > MAX_ABS):
+        raise BadMessage(f"{name}: absurd magnitude (> {MAX_ABS:g})")
+    return a
+
+
+def _header(data: Any, run: str, kind: str) -> dict:
+    if not isinstance(data, dict):
+        raise BadMessage("not a msgpack map")
+    if data.get("v") != SCHEMA:
+        raise BadMessage(f"schema version {data.get('v')!r}, expected {SCHEMA}")
+    if data.get("t") != kind:
+        raise BadMessage(f"message type {data.get('t')!r}, expected {kind!r}")
+    if data.get("run") != run:
+        raise BadMessage(f"run id {data.get('run')!r}, expected {run!r}")
+    for name in ("id", "k"):
+        if not isinstance(data.get(name), int) or isinstance(data.get(name), bool):
+            raise BadMessage(f"{name}: expected an integer")
+    return data
+
+
+def _unpack(payload: bytes) -> Any:
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception as err:  # msgpack raises several types for garbage
+        raise BadMessage(f"not msgpack ({type(err).__name__})") from None
+
+
+@dataclass(frozen=True)
+class StateMessage:
+    """A vehicle's broadcast of sample k with its solver outcome (for the supervisor's record).
+
+    ``solve_ms`` etc. are diagnostics; only ``broadcast`` is delivered to other vehicles.
+    """
+
+    broadcast: Broadcast
+    solve_ms: float = float("nan")
+    success: bool = True
+    rescued: bool = False
+    fallback: bool = False
+    iterations: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def encode_state(run: str, msg: StateMessage) -> bytes:
+    b = msg.broadcast
+    return msgpack.packb({
+        "v": SCHEMA, "t": "state", "run": run, "id": int(b.vehicle), "k": int(b.k),
+        "q": _f64(b.q), "plan": _f64(b.plan),
+        "solve_ms": float(msg.solve_ms), "ok": bool(msg.success), "rescued": bool(msg.rescued),
+        "fallback": bool(msg.fallback), "iter": int(msg.iterations),
+    })
+
+
+def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None = None) -> StateMessage:
+    """Decode and validate; ``sender`` (from the key) must match the id inside."""
+    d = _header(_unpack(payload), run, "state")
+    if sender is not None and d["id"] != sender:
+        raise BadMessage(f"sender id {d['id']} does not match the key's vehicle {sender}")
+    q = _array(d.get("q"), (4,), "q")
+    plan = _array(d.get("plan"), (horizon, 4), "plan")
+    return StateMessage(
+        Broadcast(d["id"], d["k"], q, plan),
+        solve_ms=float(d.get("solve_ms", float("nan"))),
+        success=bool(d.get("ok", True)),
+        rescued=bool(d.get("rescued", False)),
+        fallback=bool(d.get("fallback", False)),
+        iterations=int(d.get("iter", 0)),
+    )
+
+
+def encode_net(run: str, k: int, broadcasts: list[Broadcast]) -> bytes:
+    return msgpack.packb({
+        "v": SCHEMA, "t": "net", "run": run, "id": 0, "k": int(k),
+        "msgs": [[int(b.vehicle), int(b.k), _f64(b.q), _f64(b.plan)] for b in broadcasts],
+    })
+
+
+def decode_net(payload: bytes, *, run: str, horizon: int) -> tuple[int, list[Broadcast]]:
+    d = _header(_unpack(payload), run, "net")
+    msgs = d.get("msgs")
+    if not isinstance(msgs, list):
+        raise BadMessage("msgs: expected a list")
+    out = []
+    for m in msgs:
+        if not (isinstance(m, list) and len(m) == 4 and isinstance(m[0], int) and isinstance(m[1], int)):
+            raise BadMessage("msgs: each entry is [id, k, q, plan]")
+        out.append(Broadcast(m[0], m[1], _array(m[2], (4,), "q"), _array(m[3], (horizon, 4), "plan")))
+    return d["k"], out
+
+
+def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray) -> bytes:
+    return msgpack.packb({"v": SCHEMA, "t": "tick", "run": run, "id": int(vid), "k": int(k),
+                          "q": _f64(q), "u": _f64(u_applied)})
+
+
+def decode_tick(payload: bytes, *, run: str, vid: int) -> tuple[int, np.ndarray, np.ndarray]:
+    d = _header(_unpack(payload), run, "tick")
+    if d["id"] != vid:
+        raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
+    return d["k"], _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
+
+
+def encode_stop(run: str, reason: str) -> bytes:
+    return msgpack.packb({"v": SCHEMA, "t": "stop", "run": run, "id": 0, "k": 0, "reason": reason})

@@ -1,0 +1,33 @@
+"""``ndmpc router``: a Zenoh router in Python, so nothing else needs installing."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from ndmpc.bus.session import free_tcp_port, open_session
+
+READY = "ndmpc router listening on"
+
+
+def run(args: argparse.Namespace) -> int:
+    args.mode = "router"
+    endpoints = list(args.listen) or ["tcp/0.0.0.0:7447"]
+    resolved = []
+    for ep in endpoints:
+        # zenoh 1.10 does not report the port it picked for :0, so pick one here
+        if ep.startswith("tcp/") and ep.endswith(":0"):
+            host = ep[4:].rsplit(":", 1)[0]
+            ep = f"tcp/{host}:{free_tcp_port(host if host != '0.0.0.0' else '127.0.0.1')}"
+        resolved.append(ep)
+    args.listen = resolved
+    done = threading.Event()
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, lambda *_: done.set())
+    with open_session(args) as session:
+        print(f"{READY} {' '.join(resolved)} (zid {session.zid()})", flush=True)
+        done.wait()
+    print("ndmpc router: stopped", file=sys.stderr)
+    return 0

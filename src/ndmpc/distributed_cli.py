@@ -1,0 +1,112 @@
+"""Sub-commands of the distributed flight: agent, leader, supervisor, router, fly, replay."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+from ndmpc.bus.session import add_zenoh_args
+from ndmpc.config import load_scenario
+
+
+def _config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, help="scenario YAML file (env NDMPC_CONFIG)")
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    from ndmpc.agent.process import run
+
+    return run(load_scenario(args.config), args.id, args)
+
+
+def cmd_leader(args: argparse.Namespace) -> int:
+    from ndmpc.leader.process import run
+
+    return run(load_scenario(args.config), args)
+
+
+def cmd_supervisor(args: argparse.Namespace) -> int:
+    from ndmpc.supervisor.process import run
+
+    return run(load_scenario(args.config), args)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from ndmpc.bus.router import run
+
+    return run(args)
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from ndmpc.launcher import fly
+
+    scenario = load_scenario(args.config)
+    return fly(scenario, args.config, args.out, run_id=args.run_id, rerun_connect=args.rerun_connect,
+               spawn_viewer=args.spawn, no_rerun=args.no_rerun)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Open a recording in the viewer (``rerun`` CLI from the rerun-sdk wheel)."""
+    if not args.recording.exists():
+        print(f"ndmpc replay: {args.recording} does not exist", file=sys.stderr)
+        return 2
+    cmd = [sys.executable, "-m", "rerun", str(args.recording)]
+    if args.web:
+        cmd += ["--web-viewer", "--web-viewer-port", str(args.port)]
+    return subprocess.call(cmd)
+
+
+def _rerun_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rerun-connect", metavar="URL", help="also stream to a running viewer, e.g. "
+                   "rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer and stream to it")
+    p.add_argument("--no-rerun", action="store_true", help="write no flight.rrd (benchmarks)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    import os
+
+    def config_default(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", type=Path, default=os.environ.get("NDMPC_CONFIG"),
+                       required=os.environ.get("NDMPC_CONFIG") is None, help="scenario YAML (env NDMPC_CONFIG)")
+
+    p = sub.add_parser("agent", help="one vehicle's agent process")
+    config_default(p)
+    p.add_argument("--id", type=int, default=int(os.environ["NDMPC_ID"]) if os.environ.get("NDMPC_ID") else None,
+                   required=os.environ.get("NDMPC_ID") is None, help="vehicle id (env NDMPC_ID)")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("leader", help="the virtual leader V0's process")
+    config_default(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_leader)
+
+    p = sub.add_parser("supervisor", help="ground truth, clock, network emulation and recording")
+    config_default(p)
+    p.add_argument("--out", type=Path, default=os.environ.get("NDMPC_OUT"), required=os.environ.get("NDMPC_OUT") is None,
+                   help="output folder (env NDMPC_OUT)")
+    p.add_argument("--startup-timeout", type=float, default=float(os.environ.get("NDMPC_STARTUP_TIMEOUT", "60")),
+                   help="seconds to wait for every agent and the leader to appear")
+    _rerun_args(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_supervisor)
+
+    p = sub.add_parser("router", help="a Zenoh router (pure Python)")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("fly", help="the distributed flight: every role its own OS process")
+    p.add_argument("config", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--run-id", help="default: <scenario name>-<random>")
+    _rerun_args(p)
+    p.set_defaults(func=cmd_fly)
+
+    p = sub.add_parser("replay", help="open a flight.rrd in the Rerun viewer")
+    p.add_argument("recording", type=Path)
+    p.add_argument("--web", action="store_true", help="serve the web viewer instead of the native one")
+    p.add_argument("--port", type=int, default=9090, help="web viewer port")
+    p.set_defaults(func=cmd_replay)

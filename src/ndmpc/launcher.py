@@ -1,0 +1,118 @@
+"""``ndmpc fly``: the distributed flight on this machine, one OS process per role.
+
+Starts a router, V0's leader process, one agent per vehicle and the supervisor, each a
+separate ``ndmpc`` process connected to the router over TCP on loopback; waits for the
+supervisor to finish and for everyone to exit. SIGINT/SIGTERM stops the supervisor first
+(it finalises the recording and metrics), then the rest. No process outlives ``fly``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ndmpc.bus.router import READY
+from ndmpc.config import Scenario
+
+GRACE_S = 20.0
+
+
+def _spawn(argv: list[str], log: Path, **kw) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "ndmpc", *argv],
+        stdout=kw.pop("stdout", open(log, "wb")),
+        stderr=subprocess.STDOUT,
+        start_new_session=True,  # its own process group: stopped as a whole
+        **kw,
+    )
+
+
+def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = GRACE_S) -> None:
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, sig)
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=5)
+    except ProcessLookupError:
+        pass
+
+
+def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = None, rerun_connect: str | None = None,
+        spawn_viewer: bool = False, no_rerun: bool = False, startup_timeout: float = 60.0) -> int:
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    run = run_id or f"{scenario.name}-{secrets.token_hex(4)}"
+    t_launch = time.time()
+    procs: list[subprocess.Popen] = []
+    stopping = {"sig": None}
+
+    def on_signal(signum, _frame) -> None:
+        stopping["sig"] = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    router = _spawn(["router", "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"], logs / "router.log",
+                    stdout=subprocess.PIPE)
+    procs.append(router)
+    try:
+        line = router.stdout.readline().decode()
+        if READY not in line:
+            raise RuntimeError(f"the router did not start: {line!r}")
+        endpoint = line.split(READY, 1)[1].split()[0]
+        common = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run]
+        cfg = str(config)
+        procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log"))
+        for vid in scenario.ids:
+            procs.append(_spawn(["agent", "--config", cfg, "--id", str(vid), *common], logs / f"agent_{vid}.log"))
+        sup_args = ["supervisor", "--config", cfg, "--out", str(out), *common, "--startup-timeout", str(startup_timeout)]
+        if rerun_connect:
+            sup_args += ["--rerun-connect", rerun_connect]
+        if spawn_viewer:
+            sup_args.append("--spawn")
+        if no_rerun:
+            sup_args.append("--no-rerun")
+        supervisor = _spawn(sup_args, logs / "supervisor.log")
+        procs.append(supervisor)
+        forwarded = False
+        while supervisor.poll() is None:
+            if stopping["sig"] is not None and not forwarded:
+                os.killpg(supervisor.pid, signal.SIGTERM)
+                forwarded = True
+            dead = [p for p in procs[1:-1] if p.poll() not in (None, 0)]
+            if dead and not forwarded:  # a crashed agent cannot hold the flight: the supervisor
+                pass  # handles it as deadline misses
+            time.sleep(0.05)
+        rc = supervisor.returncode
+        for p in procs[1:-1]:  # leader and agents leave on the supervisor's stop message
+            try:
+                p.wait(timeout=GRACE_S)
+            except subprocess.TimeoutExpired:
+                _stop(p)
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+        router.stdout.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    print((logs / "supervisor.log").read_text(errors="replace").strip())
+    metrics_path = out / "metrics.json"
+    if metrics_path.exists():
+        m = json.loads(metrics_path.read_text())
+        dist = m.get("distributed", {})
+        dist["launch_to_first_sample_s"] = dist.get("first_tick_unix", float("nan")) - t_launch
+        dist["processes"] = len(procs)
+        m["distributed"] = dist
+        metrics_path.write_text(json.dumps(m, indent=2) + "\n")
+    if stopping["sig"] is not None and rc == 0:
+        rc = 130
+    return rc
