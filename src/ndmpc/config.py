@@ -81,7 +81,9 @@ class Solver(_Strict):
     max_iter: int = Field(50, ge=1, description="iteration budget per solve (deterministic)")
     jit: bool = Field(True, description="compile the problem's functions to C (cached on disk)")
     deadline_ms: float = Field(
-        200.0, gt=0, description="distributed flight: an agent later than this misses its sample"
+        1000.0, gt=0,
+        description="distributed flight: an agent whose state arrives later than this after the "
+        "tick misses its sample (wall time; the paper's Ts = 1 s by default)",
     )
 
 

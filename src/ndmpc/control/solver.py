@@ -49,6 +49,9 @@ def solver_options(method: str, max_iter: int, *, ipopt_defaults: bool = False) 
             "qpsol_options": {"error_on_fail": False},
             "hessian_approximation": "exact",
             "convexify_strategy": "eigen-reflect",
+            # the default 50 gives up on this Hessian and aborts the solve; the cost of a solve grows
+            # with this bound, and 1e4 is where the paper flight stops needing the Ipopt rescue
+            "max_iter_eig": 10000,
             "max_iter": max_iter,
             "tol_pr": 1e-9,
             "tol_du": 1e-6,

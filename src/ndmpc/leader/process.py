@@ -18,14 +18,21 @@ from ndmpc.leader.reference import reference_inputs
 from ndmpc.simulate import leader_plan
 
 
-def run(scenario: Scenario, args: argparse.Namespace) -> int:
+def leader_step(scenario: Scenario):
+    """V0's per-sample function for :func:`ndmpc.bus.endpoint.serve`: its configuration at k
+    (measured by the supervisor) and its exact inputs ``u0[k..k+p-1]`` as its plan."""
     p = scenario.horizon
     u0 = reference_inputs(scenario, scenario.steps + p)
 
     def step(k: int, q: np.ndarray, _u_applied: np.ndarray, _delivered: list[Broadcast]) -> StateMessage:
         return StateMessage(Broadcast(VIRTUAL_LEADER_ID, k, q, leader_plan(u0, min(k, scenario.steps - 1), p)))
 
+    return step
+
+
+def run(scenario: Scenario, args: argparse.Namespace) -> int:
     with open_session(args) as session:
-        stats = serve(session, run=args.run_id, vid=VIRTUAL_LEADER_ID, role="leader", horizon=p, step=step)
+        stats = serve(session, run=args.run_id, vid=VIRTUAL_LEADER_ID, role="leader", horizon=scenario.horizon,
+                      step=leader_step(scenario))
     print(json.dumps({"leader": 0, "samples": stats.samples, "bad_messages": stats.bad_messages}), file=sys.stderr)
     return 0

@@ -55,7 +55,8 @@ class Supervisor:
         self.bad_reasons: dict[str, int] = {}
         self.late_messages = 0
         self.bytes_in = 0
-        self.bytes_out = 0
+        self.bytes_ticks = 0
+        self.bytes_net = 0
         self.stop_requested = threading.Event()
         self.stop_reason = ""
         self.k = 0
@@ -128,11 +129,11 @@ class Supervisor:
                 stamp[b.vehicle] = max(stamp[b.vehicle], b.k)
             payload = encode_net(self.run, k, bundle)
             self._net.put(payload)
-            self.bytes_out += len(payload)
+            self.bytes_net += len(payload)
             for n, vid in enumerate(world.ids):
                 payload = encode_tick(self.run, vid, k, world.q[n], u_applied[n])
                 self._ticks[vid].put(payload)
-                self.bytes_out += len(payload)
+                self.bytes_ticks += len(payload)
             t_tick = time.monotonic()
             if k == 0:
                 self.first_tick_unix = time.time()
@@ -232,8 +233,12 @@ def run(scenario: Scenario, args: argparse.Namespace) -> int:
                 "bad_messages": sup.bad_messages,
                 "bad_reasons": sup.bad_reasons,
                 "late_messages": sup.late_messages,
-                "bytes_to_supervisor_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
-                "bytes_from_supervisor_per_vehicle_sample": sup.bytes_out / max(1, flown * n_veh),
+                # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
+                "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
+                # what one vehicle receives a sample: its tick plus the network bundle, which
+                # carries every vehicle's delayed broadcast (each agent listens to all of them)
+                "bytes_received_per_vehicle_sample": (sup.bytes_ticks + sup.bytes_net * n_veh) / max(1, flown * n_veh),
+                "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
             }
         }
         metrics = write_artefacts(rec, scenario, out, wall_s=time.monotonic() - t0, extra=extra)

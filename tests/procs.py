@@ -1,0 +1,101 @@
+"""Helpers for tests that run real processes: spawn ``ndmpc`` commands in their own process
+groups, a real in-test Zenoh router, bounded waits, and no orphans."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import zenoh
+
+from ndmpc.bus.session import free_tcp_port
+
+
+def zenoh_args(endpoint: str, run_id: str, mode: str = "client") -> argparse.Namespace:
+    return argparse.Namespace(mode=mode, connect=[endpoint], listen=[], zenoh_config=None,
+                              no_multicast_scouting=True, run_id=run_id, connect_timeout=20.0)
+
+
+def common_flags(endpoint: str, run_id: str) -> list[str]:
+    return ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run_id]
+
+
+@contextmanager
+def router() -> Iterator[str]:
+    """A real zenoh router in this process, on a free loopback port; yields its endpoint."""
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"router"')
+    cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(cfg)
+    try:
+        yield endpoint
+    finally:
+        session.close()
+
+
+class Procs:
+    """Spawned ``ndmpc`` processes, each in its own session; all stopped at exit."""
+
+    def __init__(self, logdir: Path) -> None:
+        self.logdir = logdir
+        self.procs: list[tuple[str, subprocess.Popen]] = []
+
+    def spawn(self, name: str, *argv: str, prefix: list[str] | None = None) -> subprocess.Popen:
+        log = open(self.logdir / f"{name}.log", "wb")
+        cmd = [*(prefix or []), sys.executable, "-m", "ndmpc", *argv]
+        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.procs.append((name, p))
+        return p
+
+    def log(self, name: str) -> str:
+        return (self.logdir / f"{name}.log").read_text(errors="replace")
+
+    def wait(self, name: str, timeout: float) -> int:
+        proc = dict(self.procs)[name]
+        try:
+            return proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{name} still running after {timeout} s:\n{self.log(name)[-3000:]}") from None
+
+    def stop_all(self) -> None:
+        for _, p in self.procs:
+            if p.poll() is None:
+                try:
+                    os.killpg(p.pid, signal.SIGTERM)
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(timeout=5)
+                except ProcessLookupError:
+                    pass
+
+
+@contextmanager
+def processes(logdir: Path) -> Iterator[Procs]:
+    procs = Procs(logdir)
+    try:
+        yield procs
+    finally:
+        procs.stop_all()
+
+
+def leftover(marker: str) -> list[str]:
+    """Command lines of live processes that mention ``marker`` (a run id)."""
+    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
+    return [line for line in out.splitlines() if marker in line and "ps -eo" not in line]
+
+
+def rrd_verify(path: Path) -> subprocess.CompletedProcess:
+    rerun = Path(sys.executable).with_name("rerun")
+    return subprocess.run([str(rerun), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)

@@ -1,0 +1,142 @@
+"""The distributed flight with real OS processes, a real Zenoh router and real recordings:
+every distributed run must equal the single-process reference."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ndmpc.bus.endpoint import serve
+from ndmpc.bus.session import open_session
+from ndmpc.leader.process import leader_step
+from ndmpc.record import FlightRecord
+from ndmpc.simulate import simulate
+from ndmpc.supervisor.process import Supervisor
+
+from .conftest import CONFIGS, make_scenario
+from .procs import common_flags, leftover, processes, router, rrd_verify, zenoh_args
+
+SOLO = CONFIGS / "solo.yaml"
+
+
+def assert_same_flight(rec: FlightRecord, ref: FlightRecord) -> None:
+    np.testing.assert_allclose(rec.q, ref.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec.u, ref.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec.plans, ref.plans, rtol=0, atol=1e-9)
+    assert not rec.deadline_miss.any()
+
+
+def test_agent_against_leader(tmp_path: Path) -> None:
+    """Two processes, ``ndmpc leader`` and ``ndmpc agent``, clocked by a supervisor in the test."""
+    sc = make_scenario("solo")
+    run = f"t-al-{os.getpid()}"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("leader", "leader", "--config", str(SOLO), *common_flags(ep, run))
+        procs.spawn("agent", "agent", "--config", str(SOLO), "--id", "1", *common_flags(ep, run))
+        with open_session(zenoh_args(ep, run)) as session:
+            sup = Supervisor(sc, session, run)
+            sup.open(startup_timeout_s=60)
+            assert sup.fly() == sc.steps
+            sup.close("done")
+        assert procs.wait("agent", 30) == 0 and procs.wait("leader", 30) == 0
+        assert '"samples": 60' in procs.log("agent")
+    assert sup.bad_messages == 0 and sup.late_messages == 0
+    assert_same_flight(sup.record, simulate(sc))
+
+
+def test_supervisor_and_agent(tmp_path: Path) -> None:
+    """Two processes, ``ndmpc supervisor`` and ``ndmpc agent``; V0 is served from the test."""
+    sc = make_scenario("solo")
+    run = f"t-sa-{os.getpid()}"
+    out = tmp_path / "out"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("supervisor", "supervisor", "--config", str(SOLO), "--out", str(out), *common_flags(ep, run))
+        procs.spawn("agent", "agent", "--config", str(SOLO), "--id", "1", *common_flags(ep, run))
+        with open_session(zenoh_args(ep, run)) as session:
+            leader = threading.Thread(target=serve, kwargs=dict(
+                session=session, run=run, vid=0, role="leader", horizon=sc.horizon, step=leader_step(sc),
+                idle_timeout_s=60))
+            leader.start()
+            assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
+            leader.join(timeout=30)
+            assert not leader.is_alive()
+        assert procs.wait("agent", 30) == 0
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 60 and m["distributed"]["stop_reason"] == "done"
+    assert m["distributed"]["bad_messages"] == 0
+    check = rrd_verify(out / "flight.rrd")
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_startup_names_who_never_appeared(tmp_path: Path) -> None:
+    run = f"t-miss-{os.getpid()}"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("leader", "leader", "--config", str(SOLO), *common_flags(ep, run))
+        procs.spawn("supervisor", "supervisor", "--config", str(SOLO), "--out", str(tmp_path / "o"),
+                    "--startup-timeout", "3", *common_flags(ep, run))
+        assert procs.wait("supervisor", 60) == 3
+        log = procs.log("supervisor")
+        assert "never appeared" in log and "agent 1" in log and "leader" not in log.split("never appeared")[1]
+
+
+@pytest.mark.slow
+def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
+    """``ndmpc fly`` (8 OS processes) gives the single-process trajectories, to 1e-9."""
+    run = f"t-fly-{os.getpid()}"
+    out = tmp_path / "fly"
+    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out),
+                          "--run-id", run], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert leftover(run) == []
+    ref = simulate(make_scenario("paper"))
+    rec = FlightRecord.load(out / "trajectories.npz")
+    assert_same_flight(rec, ref)
+    m = json.loads((out / "metrics.json").read_text())
+    d = m["distributed"]
+    assert d["samples_flown"] == 350 and d["processes"] == 8
+    assert d["bad_messages"] == 0 and d["late_messages"] == 0 and m["solver"]["deadline_misses"] == 0
+    assert d["bytes_sent_per_vehicle_sample"] < 2 * d["payload_bytes_per_broadcast"]
+    check = rrd_verify(out / "flight.rrd")
+    assert check.returncode == 0, check.stdout + check.stderr
+    for name in ("fig3.png", "fig4.png"):
+        assert (out / name).stat().st_size > 1000
+
+
+def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:
+    """SIGTERM on ``fly`` mid-flight: no orphans, a verified recording, metrics of what ran."""
+    run = f"t-term-{os.getpid()}"
+    out = tmp_path / "fly"
+    proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out),
+                             "--run-id", run], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    rrd = out / "flight.rrd"
+    deadline = time.monotonic() + 120
+    while not (rrd.exists() and rrd.stat().st_size > 200_000):  # the flight is under way
+        assert proc.poll() is None, proc.stdout.read().decode()
+        assert time.monotonic() < deadline, "the flight never started"
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGTERM)
+    try:
+        rc = proc.wait(timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert rc == 130, proc.stdout.read().decode()
+    assert leftover(run) == []
+    m = json.loads((out / "metrics.json").read_text())
+    flown = m["distributed"]["samples_flown"]
+    assert 0 < flown < 350 and m["steps"] == flown
+    assert m["distributed"]["stop_reason"] == "SIGTERM"
+    rec = FlightRecord.load(out / "trajectories.npz")
+    assert rec.q.shape[0] == flown + 1 and np.all(np.isfinite(rec.q))
+    check = rrd_verify(rrd)
+    assert check.returncode == 0, check.stdout + check.stderr
