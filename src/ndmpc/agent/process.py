@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 import numpy as np
 
@@ -38,10 +39,13 @@ class AgentNode:
 def run(scenario: Scenario, vid: int, args: argparse.Namespace) -> int:
     scenario.vehicle(vid)  # a clear KeyError before any network work
     node = AgentNode(scenario, vid)
+    cpu0 = time.process_time()
     with open_session(args) as session:
         stats = serve(session, run=args.run_id, vid=vid, role="agent", horizon=scenario.horizon, step=node.step)
     c = node.controller.stats
     print(json.dumps({"agent": vid, "samples": stats.samples, "solves": c.solves, "failures": c.failures,
                       "fallbacks": c.fallbacks, "rescues": c.rescues, "bad_messages": stats.bad_messages,
-                      "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in}), file=sys.stderr)
+                      "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
+                      "solve_ms_total": float(sum(c.solve_ms)),
+                      "cpu_s_flight": time.process_time() - cpu0}), file=sys.stderr)
     return 0

@@ -14,6 +14,7 @@ import zenoh
 
 from ndmpc.bus import keys
 from ndmpc.bus.messages import BadMessage, StateMessage, decode_net, decode_tick, encode_state
+from ndmpc.bus.session import publisher
 from ndmpc.control.information import Broadcast
 
 
@@ -85,7 +86,7 @@ def serve(
         session.declare_subscriber(keys.stop(run), lambda s: events.put(("stop", "supervisor stop"))),
         session.liveliness().declare_subscriber(keys.alive(run, "supervisor", 0), on_supervisor),
     ]
-    pub = session.declare_publisher(keys.state(run, vid))
+    pub = publisher(session, keys.state(run, vid))
     token = session.liveliness().declare_token(keys.alive(run, role, vid))  # last: we are ready
     ticks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     bundles: dict[int, list[Broadcast]] = {}

@@ -68,6 +68,13 @@ def open_session(args: argparse.Namespace) -> zenoh.Session:
             time.sleep(0.2)
 
 
+def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for lock-step traffic: sent at once (``express``, no batching delay) and
+    never dropped under congestion (``BLOCK``): a lost tick or state would stall a sample."""
+    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK,
+                                     reliability=zenoh.Reliability.RELIABLE)
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
     """A currently free TCP port on ``host`` (zenoh 1.10 does not report a port-0 listener)."""
     with socket.socket() as s:

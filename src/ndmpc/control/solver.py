@@ -80,6 +80,8 @@ class NlpSolver:
     max_iter : iteration budget per solve.
     jit : compile the NLP functions to C (cached by problem hash).
     options : extra CasADi options merged over the defaults (benchmarks use it).
+    plugin : another CasADi nlpsol plugin with ``options`` (benchmarks).
+    ipopt_defaults : with ``ipopt``, Ipopt's own default tolerances (the benchmark baseline).
     """
 
     def __init__(
@@ -91,9 +93,10 @@ class NlpSolver:
         jit: bool = False,
         options: dict[str, Any] | None = None,
         plugin: str | None = None,
+        ipopt_defaults: bool = False,
     ) -> None:
         self.problem = problem
-        name, opts = solver_options(method, max_iter)
+        name, opts = solver_options(method, max_iter, ipopt_defaults=ipopt_defaults)
         if plugin is not None:
             name = plugin
         if options:

@@ -26,7 +26,7 @@ import zenoh
 
 from ndmpc.bus import keys
 from ndmpc.bus.messages import BadMessage, StateMessage, decode_state, encode_net, encode_stop, encode_tick
-from ndmpc.bus.session import alive_ids, open_session, wait_for
+from ndmpc.bus.session import alive_ids, open_session, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.control.controller import fallback_plan
 from ndmpc.outputs import write_artefacts
@@ -82,9 +82,9 @@ class Supervisor:
         t0 = time.monotonic()
         s = self.session
         self._sub = s.declare_subscriber(f"{keys.PREFIX}/{self.run}/vehicle/*/state", self._on_state)
-        self._ticks = {vid: s.declare_publisher(keys.tick(self.run, vid)) for vid in self.world.ids}
-        self._net = s.declare_publisher(keys.net(self.run))
-        self._stop = s.declare_publisher(keys.stop(self.run))
+        self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids}
+        self._net = publisher(s, keys.net(self.run))
+        self._stop = publisher(s, keys.stop(self.run))
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0))
         expected = {"agent": {str(v) for v in self.sc.ids}, "leader": {"0"}}
         deadline = time.monotonic() + startup_timeout_s

@@ -1,0 +1,98 @@
+"""Shared helpers for the benchmarks: recorded problems of a real flight, timing, tables."""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ndmpc.config import Scenario, load_scenario
+from ndmpc.control.solver import NlpSolver
+from ndmpc.simulate import make_controllers, simulate
+import ndmpc.simulate as simulate_module
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class RecordedSolve:
+    """One local problem as an agent met it in a flight: its parameters and warm start."""
+
+    vehicle: int
+    params: np.ndarray
+    x0: np.ndarray
+    lam_x0: np.ndarray | None
+    lam_g0: np.ndarray | None
+    cost: float
+
+
+def record_problems(scenario: Scenario) -> tuple[list[RecordedSolve], dict]:
+    """Fly ``scenario`` in one process and keep every local problem each agent solved."""
+    recorded: list[RecordedSolve] = []
+    controllers: dict = {}
+
+    def make(sc: Scenario):
+        ctrls = make_controllers(sc)
+        for vid, c in ctrls.items():
+            solve = c.solver.solve
+
+            def wrapped(params, x0, lam_x0=None, lam_g0=None, _solve=solve, _vid=vid):
+                res = _solve(params, x0, lam_x0, lam_g0)
+                recorded.append(RecordedSolve(_vid, params.copy(), x0.copy(),
+                                              None if lam_x0 is None else lam_x0.copy(),
+                                              None if lam_g0 is None else lam_g0.copy(), res.f))
+                return res
+
+            c.solver.solve = wrapped
+        controllers.update(ctrls)
+        return ctrls
+
+    original = simulate_module.make_controllers
+    simulate_module.make_controllers = make
+    try:
+        simulate(scenario)
+    finally:
+        simulate_module.make_controllers = original
+    return recorded, controllers
+
+
+def time_solves(solver: NlpSolver, problems: list[RecordedSolve], *, warm_duals: bool = True) -> dict:
+    """Solve every recorded problem once; per-solve wall time [ms] and outcome."""
+    ms, ok, costs = [], 0, []
+    for pr in problems:
+        t0 = time.perf_counter()
+        res = solver.solve(pr.params, pr.x0, pr.lam_x0 if warm_duals else None, pr.lam_g0 if warm_duals else None)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        ok += int(res.success)
+        costs.append(res.f)
+    a = np.asarray(ms)
+    return {"p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
+            "success": ok, "solves": len(problems), "costs": costs}
+
+
+def machine() -> dict:
+    import os
+
+    return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
+            "processor": platform.processor() or platform.machine()}
+
+
+def write_json(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+
+
+def table(rows: list[list], header: list[str]) -> str:
+    cols = [header, *[[f"{c:.3f}" if isinstance(c, float) else str(c) for c in r] for r in rows]]
+    widths = [max(len(r[i]) for r in cols) for i in range(len(header))]
+    lines = [" | ".join(c.ljust(w) for c, w in zip(r, widths)) for r in cols]
+    lines.insert(1, "-+-".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+def paper() -> Scenario:
+    return load_scenario(ROOT / "configs" / "paper.yaml")

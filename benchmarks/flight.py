@@ -1,0 +1,69 @@
+"""The distributed flight against the single-process reference, in the same run.
+
+    python -m benchmarks.flight [--config configs/paper.yaml] [--repeats 3]
+
+For each repeat: ``ndmpc simulate`` (in this process) and ``ndmpc fly`` (8 OS processes over
+a Zenoh router on loopback). Prints the wall time of the flight proper (first sample to
+last; fly's start-up reported separately), messaging and synchronisation per sample, launch
+to first sample, and bytes per vehicle per sample. Medians over the repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import ROOT, machine, table, write_json
+from ndmpc.config import load_scenario
+from ndmpc.simulate import simulate
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", type=Path, default=ROOT / "configs" / "paper.yaml")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "flight.json")
+    args = ap.parse_args()
+    sc = load_scenario(args.config)
+    simulate(sc.model_copy(update={"steps": 2}))  # warm the compile cache for both
+    sim_s, fly_s, launch_s, msg_ms, sample_ms, sent_b, recv_b = [], [], [], [], [], [], []
+    for r in range(args.repeats):
+        t0 = time.perf_counter()
+        simulate(sc)
+        sim_s.append(time.perf_counter() - t0)
+        with tempfile.TemporaryDirectory() as tmp:
+            res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(args.config), "--out", tmp,
+                                  "--run-id", f"bench-{r}", "--no-rerun"], capture_output=True, text=True)
+            if res.returncode != 0:
+                print(res.stdout + res.stderr, file=sys.stderr)
+                return 1
+            d = json.loads((Path(tmp) / "metrics.json").read_text())["distributed"]
+        fly_s.append(d["fly_s"])
+        launch_s.append(d["launch_to_first_sample_s"])
+        msg_ms.append(d["messaging_ms_per_sample_p50"])
+        sample_ms.append(d["sample_ms_p50"])
+        sent_b.append(d["bytes_sent_per_vehicle_sample"])
+        recv_b.append(d["bytes_received_per_vehicle_sample"])
+    med = {k: float(np.median(v)) for k, v in dict(simulate_s=sim_s, fly_s=fly_s, launch_to_first_sample_s=launch_s,
+                                                    messaging_ms_per_sample=msg_ms, sample_ms=sample_ms,
+                                                    bytes_sent_per_vehicle_sample=sent_b,
+                                                    bytes_received_per_vehicle_sample=recv_b).items()}
+    med["fly_over_simulate"] = med["fly_s"] / med["simulate_s"]
+    print(f"{sc.name}: {sc.steps} samples, {len(sc.vehicles)} agents; medians of {args.repeats} repeats "
+          "(fly without the Rerun recording)")
+    print(table([[k, v] for k, v in med.items()], ["figure", "value"]))
+    write_json(args.out, {"machine": machine(), "config": str(args.config.name), "repeats": args.repeats,
+                          "median": med, "raw": dict(simulate_s=sim_s, fly_s=fly_s, launch_s=launch_s,
+                                                     messaging_ms=msg_ms)})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
