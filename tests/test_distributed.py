@@ -10,13 +10,17 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.error
+import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from rerun.chunk import RrdReader
+
 from ndmpc.bus.endpoint import serve
-from ndmpc.bus.session import open_session
+from ndmpc.bus.session import free_tcp_port, open_session
 from ndmpc.leader.process import leader_step
 from ndmpc.record import FlightRecord
 from ndmpc.simulate import simulate
@@ -76,6 +80,29 @@ def test_supervisor_and_agent(tmp_path: Path) -> None:
     assert m["distributed"]["bad_messages"] == 0
     check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr
+    schema = str(RrdReader(str(out / "flight.rrd")).store().schema())
+    for entity in ("/world/vehicles", "/world/headings", "/world/trails/V1", "/world/links", "/world/plans/V1",
+                   "/world/reference", "/displacement/x/V1", "/displacement/psi/V1_desired",
+                   "/solver/solve_ms/V1", "/network/message_age/V1", "/summary"):
+        assert f"Entity path: {entity}\n" in schema, entity
+    assert "timeline:step" in schema and "timeline:time" in schema
+    replay_serves_web_viewer(out / "flight.rrd", tmp_path)
+
+
+def replay_serves_web_viewer(rrd: Path, tmp_path: Path) -> None:
+    """``ndmpc replay --web`` serves the recording to a browser."""
+    port = free_tcp_port()
+    with processes(tmp_path) as procs:
+        procs.spawn("replay", "replay", str(rrd), "--web", "--port", str(port))
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as page:
+                    assert page.status == 200 and b"<html" in page.read().lower()
+                    break
+            except (urllib.error.URLError, ConnectionError):
+                assert time.monotonic() < deadline, procs.log("replay")
+                time.sleep(0.2)
 
 
 def test_startup_names_who_never_appeared(tmp_path: Path) -> None:

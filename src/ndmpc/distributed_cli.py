@@ -7,7 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from ndmpc.bus.session import add_zenoh_args
+from ndmpc.bus.session import add_zenoh_args, run_id_arg
 from ndmpc.config import load_scenario
 
 
@@ -101,7 +101,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fly", help="the distributed flight: every role its own OS process")
     p.add_argument("config", type=Path)
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--run-id", help="default: <scenario name>-<random>")
+    p.add_argument("--run-id", type=run_id_arg, help="default: <scenario name>-<random>")
     _rerun_args(p)
     p.set_defaults(func=cmd_fly)
 

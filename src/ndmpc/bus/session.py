@@ -15,6 +15,8 @@ from collections.abc import Callable
 
 import zenoh
 
+from ndmpc.bus.keys import check_run_id
+
 
 def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     """``--mode``, ``--connect``, ``--listen``, ``--zenoh-config``, ``--no-multicast-scouting``,
@@ -32,10 +34,18 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--no-multicast-scouting", action="store_true",
                    default=env("NDMPC_NO_MULTICAST", "") not in ("", "0"),
                    help="disable multicast discovery (env NDMPC_NO_MULTICAST=1)")
-    g.add_argument("--run-id", default=env("NDMPC_RUN_ID", "default"),
+    g.add_argument("--run-id", type=run_id_arg, default=env("NDMPC_RUN_ID", "default"),
                    help="flights with different run ids never mix (env NDMPC_RUN_ID)")
     g.add_argument("--connect-timeout", type=float, default=float(env("NDMPC_CONNECT_TIMEOUT", "30")),
                    help="seconds to keep retrying to reach a router")
+
+
+def run_id_arg(text: str) -> str:
+    """argparse type for a run id."""
+    try:
+        return check_run_id(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _env_list(name: str) -> list[str]:
