@@ -54,6 +54,21 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_warm(args: argparse.Namespace) -> int:
+    """Compile (or find in the cache) the solvers every agent of each config will load."""
+    import time
+
+    from ndmpc.control.controller import AgentController
+    from ndmpc.control.problem import cache_dir
+
+    for path in args.config:
+        scenario = load_scenario(path)
+        t0 = time.perf_counter()
+        AgentController(scenario, scenario.ids[0])  # every agent of a config has this shape
+        print(f"{path}: solvers ready in {time.perf_counter() - t0:.1f} s (cache {cache_dir()})")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ndmpc", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -63,6 +78,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("warm", help="compile the solvers of scenario files into the cache")
+    p.add_argument("config", type=Path, nargs="+")
+    p.set_defaults(func=cmd_warm)
 
     p = sub.add_parser("check", help="validate a scenario file")
     _add_config(p)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -59,15 +60,14 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _rerun_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rerun-connect", metavar="URL", help="also stream to a running viewer, e.g. "
-                   "rerun+http://127.0.0.1:9876/proxy")
+    p.add_argument("--rerun-connect", metavar="URL", default=os.environ.get("NDMPC_RERUN_CONNECT") or None,
+                   help="also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
+                   "(env NDMPC_RERUN_CONNECT)")
     p.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer and stream to it")
     p.add_argument("--no-rerun", action="store_true", help="write no flight.rrd (benchmarks)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    import os
-
     def config_default(p: argparse.ArgumentParser) -> None:
         p.add_argument("--config", type=Path, default=os.environ.get("NDMPC_CONFIG"),
                        required=os.environ.get("NDMPC_CONFIG") is None, help="scenario YAML (env NDMPC_CONFIG)")
@@ -95,6 +95,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_supervisor)
 
     p = sub.add_parser("router", help="a Zenoh router (pure Python)")
+    p.add_argument("--exit-with-supervisor", action="store_true",
+                   default=os.environ.get("NDMPC_ROUTER_EXIT_WITH_SUPERVISOR", "") not in ("", "0"),
+                   help="exit when the run's supervisor leaves (one flight per router, as in compose)")
     add_zenoh_args(p)
     p.set_defaults(func=cmd_router)
 

@@ -7,6 +7,9 @@ import signal
 import sys
 import threading
 
+import zenoh
+
+from ndmpc.bus import keys
 from ndmpc.bus.session import free_tcp_port, open_session
 
 READY = "ndmpc router listening on"
@@ -27,7 +30,17 @@ def run(args: argparse.Namespace) -> int:
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: done.set())
     with open_session(args) as session:
+        watch = None
+        if args.exit_with_supervisor:
+            # one flight per router (compose): leave once the run's supervisor came and went
+            def on_supervisor(sample: zenoh.Sample) -> None:
+                if sample.kind == zenoh.SampleKind.DELETE:
+                    done.set()
+
+            watch = session.liveliness().declare_subscriber(keys.alive(args.run_id, "supervisor", 0), on_supervisor)
         print(f"{READY} {' '.join(resolved)} (zid {session.zid()})", flush=True)
         done.wait()
+        if watch is not None:
+            watch.undeclare()
     print("ndmpc router: stopped", file=sys.stderr)
     return 0

@@ -183,7 +183,9 @@ class Supervisor:
 
 
 def run(scenario: Scenario, args: argparse.Namespace) -> int:
-    """``ndmpc supervisor``: fly, then write the artefacts and finalise the recording."""
+    """``ndmpc supervisor``: fly, write the artefacts and finalise the recording, and only then
+    tell the other processes that the flight is over (so nothing that stops with them, a
+    ``docker compose`` abort say, can cut the record short)."""
     from ndmpc.supervisor.recording import Recorder
 
     out = Path(args.out)
@@ -194,56 +196,69 @@ def run(scenario: Scenario, args: argparse.Namespace) -> int:
         sup = Supervisor(scenario, session, args.run_id, recorder=recorder)
 
         def on_signal(signum, _frame) -> None:
-            sup.stop_reason = signal.Signals(signum).name
+            sup.stop_reason = sup.stop_reason or signal.Signals(signum).name
             sup.stop_requested.set()
 
         for s in (signal.SIGTERM, signal.SIGINT):
             signal.signal(s, on_signal)
         t0 = time.monotonic()
-        flown = 0
+        reason, rc = "aborted", 1
         try:
-            sup.open(args.startup_timeout)
+            try:
+                sup.open(args.startup_timeout)
+            except StartupError as err:
+                print(f"ndmpc supervisor: {err}", file=sys.stderr)
+                reason, rc = "startup failed", 3
+                return rc
             t_fly = time.monotonic()
-            flown = sup.fly()
+            try:
+                flown = sup.fly()
+            except Exception as err:  # a bug must not lose the samples already flown
+                flown, reason = sup.k, f"error: {err!r}"
+                print(f"ndmpc supervisor: flight aborted at sample {sup.k}: {err!r}", file=sys.stderr)
             fly_s = time.monotonic() - t_fly
-        except StartupError as err:
-            print(f"ndmpc supervisor: {err}", file=sys.stderr)
-            recorder.finish()
-            return 3
+            if not reason.startswith("error"):
+                reason = sup.stop_reason or ("done" if flown == scenario.steps else "aborted")
+            rec = sup.record if flown == scenario.steps else sup.record.truncated(flown)
+            extra = {"distributed": distributed_metrics(sup, scenario, rec, flown, fly_s, reason, args.run_id)}
+            metrics = write_artefacts(rec, scenario, out, wall_s=time.monotonic() - t0, extra=extra)
+            recorder.finish(metrics)
+            rc = 0 if reason == "done" else (1 if reason.startswith("error") else 130)
         finally:
-            reason = sup.stop_reason or ("done" if flown == scenario.steps else "aborted")
+            recorder.finish()  # no-op when already finished
             try:
                 sup.close(reason)
-            except Exception:  # closing must not lose the record below
-                pass
-        rec = sup.record if flown == scenario.steps else sup.record.truncated(flown)
-        wait = np.asarray(sup.wait_s[:flown])
-        solve_wall = np.nanmax(rec.solve_ms, axis=1) / 1e3 if flown else np.zeros(0)
-        n_veh = len(scenario.vehicles) + 1
-        extra = {
-            "distributed": {
-                "run_id": args.run_id,
-                "stop_reason": reason,
-                "samples_flown": flown,
-                "startup_s": sup.startup_s,
-                "first_tick_unix": sup.first_tick_unix,
-                "fly_s": fly_s,
-                "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
-                "messaging_ms_per_sample_p50": float(np.median(wait - solve_wall) * 1e3) if flown else float("nan"),
-                "bad_messages": sup.bad_messages,
-                "bad_reasons": sup.bad_reasons,
-                "late_messages": sup.late_messages,
-                # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
-                "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
-                # what one vehicle receives a sample: its tick plus the network bundle, which
-                # carries every vehicle's delayed broadcast (each agent listens to all of them)
-                "bytes_received_per_vehicle_sample": (sup.bytes_ticks + sup.bytes_net * n_veh) / max(1, flown * n_veh),
-                "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
-            }
-        }
-        metrics = write_artefacts(rec, scenario, out, wall_s=time.monotonic() - t0, extra=extra)
-        recorder.finish(metrics)
+            except Exception as err:  # the record is safe already; say why the goodbye failed
+                print(f"ndmpc supervisor: could not announce the end: {err!r}", file=sys.stderr)
     from ndmpc.cli import summary
 
     print(summary(metrics, out))
-    return 0 if flown == scenario.steps else 130
+    return rc
+
+
+def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, flown: int, fly_s: float,
+                        reason: str, run_id: str) -> dict:
+    """The ``distributed`` block of ``metrics.json``."""
+    wait = np.asarray(sup.wait_s[:flown])
+    solve_wall = np.nanmax(rec.solve_ms, axis=1) / 1e3 if flown else np.zeros(0)
+    n_veh = len(scenario.vehicles) + 1
+    return {
+        "run_id": run_id,
+        "stop_reason": reason,
+        "samples_flown": flown,
+        "startup_s": sup.startup_s,
+        "first_tick_unix": sup.first_tick_unix,
+        "fly_s": fly_s,
+        "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
+        # the wait for the slowest agent, less that agent's solve: messaging and synchronisation
+        "messaging_ms_per_sample_p50": float(np.median(wait - solve_wall) * 1e3) if flown else float("nan"),
+        "bad_messages": sup.bad_messages,
+        "bad_reasons": sup.bad_reasons,
+        "late_messages": sup.late_messages,
+        # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
+        "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
+        # what one vehicle receives a sample: its tick plus the network bundle, which carries
+        # every vehicle's delayed broadcast (each agent listens to all of them)
+        "bytes_received_per_vehicle_sample": (sup.bytes_ticks + sup.bytes_net * n_veh) / max(1, flown * n_veh),
+        "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
+    }

@@ -1,0 +1,3 @@
+networks:
+  flight:
+    internal: true
