@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from rerun.chunk import RrdReader
 
@@ -30,6 +31,15 @@ from .conftest import CONFIGS, make_scenario
 from .procs import common_flags, leftover, processes, router, rrd_verify, zenoh_args
 
 SOLO = CONFIGS / "solo.yaml"
+
+
+def wait_for_line(log: Path, text: str, *, timeout: float = 120, proc: subprocess.Popen | None = None) -> None:
+    """Wait (bounded) until ``text`` appears in the log file ``log``."""
+    deadline = time.monotonic() + timeout
+    while not (log.exists() and text in log.read_text(errors="replace")):
+        assert proc is None or proc.poll() is None, f"exited early: {proc.stdout.read().decode()[-3000:]}"
+        assert time.monotonic() < deadline, f"{text!r} never appeared in {log}"
+        time.sleep(0.02)
 
 
 def assert_same_flight(rec: FlightRecord, ref: FlightRecord) -> None:
@@ -146,11 +156,7 @@ def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out),
                              "--run-id", run], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     rrd = out / "flight.rrd"
-    deadline = time.monotonic() + 120
-    while not (rrd.exists() and rrd.stat().st_size > 200_000):  # the flight is under way
-        assert proc.poll() is None, proc.stdout.read().decode()
-        assert time.monotonic() < deadline, "the flight never started"
-        time.sleep(0.1)
+    wait_for_line(out / "logs" / "supervisor.log", "sample 50/", proc=proc)
     proc.send_signal(signal.SIGTERM)
     try:
         rc = proc.wait(timeout=90)
@@ -166,4 +172,30 @@ def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:
     rec = FlightRecord.load(out / "trajectories.npz")
     assert rec.q.shape[0] == flown + 1 and np.all(np.isfinite(rec.q))
     check = rrd_verify(rrd)
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
+    """SIGTERM on one agent mid-flight: the supervisor notices (liveliness), ends the flight,
+    finalises metrics and recording; everyone else exits."""
+    data = yaml.safe_load((CONFIGS / "pair.yaml").read_text())
+    data["steps"] = 5000  # long enough to be cut mid-flight
+    data["leader"]["reference"][-1]["until_step"] = 5000
+    cfg = str(tmp_path / "pair_long.yaml")
+    Path(cfg).write_text(yaml.safe_dump(data))
+    run = f"t-left-{os.getpid()}"
+    out = tmp_path / "out"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("leader", "leader", "--config", cfg, *common_flags(ep, run))
+        procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
+        agent2 = procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(ep, run))
+        procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(ep, run))
+        wait_for_line(tmp_path / "supervisor.log", "sample 100/")
+        os.killpg(agent2.pid, signal.SIGTERM)
+        assert procs.wait("supervisor", 60) == 4, procs.log("supervisor")
+        assert procs.wait("agent1", 30) == 0 and procs.wait("leader", 30) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["distributed"]["stop_reason"] == "agent 2 left"
+    assert 100 <= m["distributed"]["samples_flown"] < 5000 and m["steps"] == m["distributed"]["samples_flown"]
+    check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr

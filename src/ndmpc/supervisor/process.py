@@ -34,6 +34,9 @@ from ndmpc.record import FlightRecord
 from ndmpc.supervisor.world import DelayLine, World
 
 
+PROGRESS_EVERY = 50  # samples between progress lines on stdout
+
+
 class StartupError(RuntimeError):
     """A peer never appeared; the message names it."""
 
@@ -101,13 +104,24 @@ class Supervisor:
         pubs = [*self._ticks.values(), self._net]
         if not wait_for(lambda: all(p.matching_status.matching for p in pubs), max(1.0, deadline - time.monotonic())):
             raise StartupError(f"run {self.run!r}: peers are alive but not subscribed to their ticks")
+        # from now on a peer that leaves (its process ended, its token gone) ends the flight
+        self._peers = s.liveliness().declare_subscriber(f"{keys.PREFIX}/{self.run}/alive/*/*", self._on_peer)
         self.startup_s = time.monotonic() - t0
+
+    def _on_peer(self, sample: zenoh.Sample) -> None:
+        if sample.kind != zenoh.SampleKind.DELETE:
+            return
+        role, vid = str(sample.key_expr).split("/")[-2:]
+        if role in ("agent", "leader") and not self.stop_requested.is_set():
+            self.stop_reason = f"{role} {vid} left" if role == "agent" else "leader left"
+            self.stop_requested.set()
 
     def close(self, reason: str) -> None:
         try:
             self._stop.put(encode_stop(self.run, reason))
         finally:
-            for h in (self._token, self._sub, self._net, self._stop, *self._ticks.values()):
+            peers = [self._peers] if hasattr(self, "_peers") else []
+            for h in (*peers, self._token, self._sub, self._net, self._stop, *self._ticks.values()):
                 h.undeclare()
 
     # -- the clock --------------------------------------------------------------------------
@@ -179,6 +193,8 @@ class Supervisor:
             u_applied = u
             if self.recorder is not None:
                 self.recorder.sample(k, rec, {vid: k - stamp[lead] for vid, lead in leader_of.items()})
+            if (k + 1) % PROGRESS_EVERY == 0:
+                print(f"ndmpc supervisor: sample {k + 1}/{sc.steps}", flush=True)
         return sc.steps
 
 
@@ -210,6 +226,8 @@ def run(scenario: Scenario, args: argparse.Namespace) -> int:
                 print(f"ndmpc supervisor: {err}", file=sys.stderr)
                 reason, rc = "startup failed", 3
                 return rc
+            print(f"ndmpc supervisor: run {args.run_id!r}: {len(scenario.vehicles)} agents and the leader are up "
+                  f"after {sup.startup_s:.2f} s; flying {scenario.steps} samples", flush=True)
             t_fly = time.monotonic()
             try:
                 flown = sup.fly()
@@ -223,7 +241,7 @@ def run(scenario: Scenario, args: argparse.Namespace) -> int:
             extra = {"distributed": distributed_metrics(sup, scenario, rec, flown, fly_s, reason, args.run_id)}
             metrics = write_artefacts(rec, scenario, out, wall_s=time.monotonic() - t0, extra=extra)
             recorder.finish(metrics)
-            rc = 0 if reason == "done" else (1 if reason.startswith("error") else 130)
+            rc = exit_code(reason)
         finally:
             recorder.finish()  # no-op when already finished
             try:
@@ -234,6 +252,17 @@ def run(scenario: Scenario, args: argparse.Namespace) -> int:
 
     print(summary(metrics, out))
     return rc
+
+
+def exit_code(reason: str) -> int:
+    """0 for a finished flight, 130 when stopped by a signal, 4 when a peer left, 1 on error."""
+    if reason == "done":
+        return 0
+    if reason in ("SIGTERM", "SIGINT"):
+        return 130
+    if reason.endswith(" left"):
+        return 4
+    return 1
 
 
 def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, flown: int, fly_s: float,
