@@ -199,3 +199,36 @@ def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
     assert 100 <= m["distributed"]["samples_flown"] < 5000 and m["steps"] == m["distributed"]["samples_flown"]
     check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
+    """An agent frozen (SIGSTOP) for half a second misses its deadlines: the supervisor applies
+    the next element of its last plan, counts every miss and late message, and the flight
+    goes on within the limits once the agent is back (SIGCONT)."""
+    data = yaml.safe_load((CONFIGS / "pair.yaml").read_text())
+    data["steps"] = 300
+    data["leader"]["reference"][-1]["until_step"] = 300
+    data["solver"] = {"deadline_ms": 100}
+    cfg = str(tmp_path / "pair_deadline.yaml")
+    Path(cfg).write_text(yaml.safe_dump(data))
+    run = f"t-miss-{os.getpid()}"
+    out = tmp_path / "out"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("leader", "leader", "--config", cfg, *common_flags(ep, run))
+        procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
+        agent2 = procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(ep, run))
+        procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(ep, run))
+        wait_for_line(tmp_path / "supervisor.log", "sample 100/")
+        os.killpg(agent2.pid, signal.SIGSTOP)
+        time.sleep(0.5)  # the fault being injected: half a second without agent 2
+        os.killpg(agent2.pid, signal.SIGCONT)
+        assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
+    m = json.loads((out / "metrics.json").read_text())
+    rec = FlightRecord.load(out / "trajectories.npz")
+    misses = rec.deadline_miss[:, 1]
+    assert misses.sum() >= 3 and not rec.deadline_miss[:, 0].any()
+    assert m["solver"]["deadline_misses"] == int(misses.sum())
+    assert np.all(rec.fallback[misses, 1])
+    assert m["distributed"]["late_messages"] >= 1
+    assert m["violations"] == {"box": 0, "rate": 0} and m["min_separation_m"] >= 0.75
+    assert m["distributed"]["samples_flown"] == 300
