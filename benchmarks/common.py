@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
+import ndmpc.simulate as simulate_module
 from ndmpc.config import Scenario, load_scenario
 from ndmpc.control.solver import NlpSolver
 from ndmpc.simulate import make_controllers, simulate
-import ndmpc.simulate as simulate_module
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -89,7 +89,7 @@ def write_json(path: Path, data: dict) -> None:
 def table(rows: list[list], header: list[str]) -> str:
     cols = [header, *[[f"{c:.3f}" if isinstance(c, float) else str(c) for c in r] for r in rows]]
     widths = [max(len(r[i]) for r in cols) for i in range(len(header))]
-    lines = [" | ".join(c.ljust(w) for c, w in zip(r, widths)) for r in cols]
+    lines = [" | ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in cols]
     lines.insert(1, "-+-".join("-" * w for w in widths))
     return "\n".join(lines)
 

@@ -15,7 +15,15 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import ROOT, machine, paper, record_problems, table, time_solves, write_json
+from benchmarks.common import (
+    ROOT,
+    machine,
+    paper,
+    record_problems,
+    table,
+    time_solves,
+    write_json,
+)
 from ndmpc.control.solver import NlpSolver
 
 

@@ -8,7 +8,6 @@ supervisor to finish and for everyone to exit. SIGINT/SIGTERM stops the supervis
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import secrets

@@ -36,7 +36,7 @@ def figure3(record: FlightRecord, path: str | Path) -> None:
         ax_yx.plot(q[:, n, 1], q[:, n, 0], style, color=colours[n], lw=1.2, label=label)
         ax_xz.plot(q[:, n, 0], q[:, n, 2], style, color=colours[n], lw=1.2, label=label)
     for k in frozen_samples(record.steps):
-        for n, vid in enumerate(ids):
+        for n in range(len(ids)):
             ax_yx.plot(q[k, n, 1], q[k, n, 0], "o", color=colours[n], ms=5)
             ax_xz.plot(q[k, n, 0], q[k, n, 2], "o", color=colours[n], ms=5)
             lead = int(record.leaders[n])

@@ -79,7 +79,7 @@ def simulate(
             ran = k
             break
         for msg in net.due(k):
-            for vid, inbox in inboxes.items():
+            for inbox in inboxes.values():
                 if msg.vehicle in inbox.news:
                     inbox.receive(msg)
         u = np.zeros_like(world.q)

@@ -13,7 +13,13 @@ import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import BadMessage, StateMessage, decode_net, decode_tick, encode_state
+from ndmpc.bus.messages import (
+    BadMessage,
+    StateMessage,
+    decode_net,
+    decode_tick,
+    encode_state,
+)
 from ndmpc.bus.session import publisher
 from ndmpc.control.information import Broadcast
 

@@ -25,7 +25,6 @@ Constraints ``g`` in order: rate (p x 4, linear), contraction (p), collision (n 
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +38,7 @@ from ndmpc.model import symbolic as sym
 # |e| is evaluated as sqrt(|e|^2 + eps) so that its derivative exists at e = 0; there the
 # constraint is slack by d_contraction, so the smoothing (1e-6 m at most) never binds.
 _NORM_EPS = 1e-12
-S_REGULARISATION = float(os.environ.get("NDMPC_SREG", "1e-3"))
+S_REGULARISATION = 1e-3
 
 
 @dataclass(frozen=True)
@@ -54,10 +53,6 @@ class ProblemShape:
     @property
     def n_x(self) -> int:
         return 4 * self.horizon + 8
-
-    @property
-    def n_collision(self) -> int:
-        return self.n_others * (self.horizon if self.collision == "horizon" else 1)
 
 
 @dataclass
@@ -75,10 +70,6 @@ class LocalProblem:
     lbg: np.ndarray
     ubg: np.ndarray
     slices: dict[str, slice] = field(default_factory=dict)
-
-    @property
-    def n_rate(self) -> int:
-        return 4 * self.shape.horizon
 
     def pack(
         self,
@@ -235,10 +226,3 @@ def cache_dir() -> Path:
     path = Path(root)
     path.mkdir(parents=True, exist_ok=True)
     return path
-
-
-def collision_radius(scenario: Scenario) -> float:
-    """The radius the active collision formulation enforces [m]."""
-    if scenario.options.collision == "horizon":
-        return scenario.safety.d_safe_m + scenario.options.horizon_margin_m
-    return scenario.safety.d_safe_m + math.sqrt(2.0) * scenario.v_bar

@@ -13,7 +13,6 @@ applied together.
 from __future__ import annotations
 
 import argparse
-import json
 import queue
 import signal
 import sys
@@ -25,14 +24,20 @@ import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import BadMessage, StateMessage, decode_state, encode_net, encode_stop, encode_tick
+from ndmpc.bus.messages import (
+    BadMessage,
+    StateMessage,
+    decode_state,
+    encode_net,
+    encode_stop,
+    encode_tick,
+)
 from ndmpc.bus.session import alive_ids, open_session, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.control.controller import fallback_plan
 from ndmpc.outputs import write_artefacts
 from ndmpc.record import FlightRecord
 from ndmpc.supervisor.world import DelayLine, World
-
 
 PROGRESS_EVERY = 50  # samples between progress lines on stdout
 

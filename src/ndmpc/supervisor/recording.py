@@ -127,7 +127,7 @@ class Recorder:
             if vid != 0:
                 path = rollout(q_k[n], plans[n])
                 s.log(f"world/plans/V{vid}", rr.LineStrips3D([path[:, :3]], class_ids=[n], radii=0.08))
-        links = [np.stack([q_k[row[l], :3], q_k[row[v], :3]]) for v, l in zip(sc.ids, leaders)]
+        links = [np.stack([q_k[row[l], :3], q_k[row[v], :3]]) for v, l in zip(sc.ids, leaders, strict=True)]
         s.log("world/links", rr.LineStrips3D(links, colors=[[120, 120, 120]], radii=0.03))
         lead_rows = [row[l] for l in leaders]
         d = displacement(q_k[lead_rows], q_k[1:])
