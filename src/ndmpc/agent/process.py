@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import time
 
@@ -47,5 +48,6 @@ def run(scenario: Scenario, vid: int, args: argparse.Namespace) -> int:
                       "fallbacks": c.fallbacks, "rescues": c.rescues, "bad_messages": stats.bad_messages,
                       "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
                       "solve_ms_total": float(sum(c.solve_ms)),
-                      "cpu_s_flight": time.process_time() - cpu0}), file=sys.stderr)
+                      "cpu_s_flight": time.process_time() - cpu0,
+                      "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}), file=sys.stderr)
     return 0

@@ -1,0 +1,116 @@
+"""How the distributed flight grows with the number of agents.
+
+    python -m benchmarks.scaling [--sizes 5 10 20 50] [--steps 150]
+
+For each N, a generated grid formation (``ndmpc make-scenario N``) is flown by
+``ndmpc simulate`` and by ``ndmpc fly`` (N agents + V0 + supervisor + router, all separate
+processes, no Rerun recording) in the same run. Prints per-sample wall time of both, the part
+of fly's sample that is messaging and synchronisation, launch to first sample, peak memory
+per agent process and bytes per vehicle per sample; writes JSON and a plot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from benchmarks.common import ROOT, machine, table, write_json
+from ndmpc.config import parse_scenario
+from ndmpc.scenarios import grid_scenario
+from ndmpc.simulate import simulate
+
+
+def fly_once(cfg: Path, out: Path, n: int) -> dict:
+    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
+                         capture_output=True, text=True, timeout=3600)
+    if res.returncode != 0:
+        raise RuntimeError(f"fly N={n} failed:\n{res.stdout[-3000:]}{res.stderr[-3000:]}")
+    m = json.loads((out / "metrics.json").read_text())
+    rss = []
+    for log in sorted((out / "logs").glob("agent_*.log")):
+        last = log.read_text().strip().splitlines()[-1]
+        rss.append(json.loads(last)["peak_rss_mib"])
+    return {"metrics": m, "peak_rss_mib": rss}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20, 50])
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
+    args = ap.parse_args()
+    rows, results = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.sizes:
+            data = grid_scenario(n, steps=args.steps)
+            cfg = Path(tmp) / f"grid{n}.yaml"
+            cfg.write_text(yaml.safe_dump(data))
+            sc = parse_scenario(data)
+            simulate(sc.model_copy(update={"steps": 1}))  # compile this shape once, outside the timing
+            t0 = time.perf_counter()
+            simulate(sc)
+            sim_ms = (time.perf_counter() - t0) / sc.steps * 1e3
+            r = fly_once(cfg, Path(tmp) / f"fly{n}", n)
+            d, m = r["metrics"]["distributed"], r["metrics"]
+            row = {
+                "n": n,
+                "simulate_ms_per_sample": sim_ms,
+                "fly_ms_per_sample": d["fly_s"] / sc.steps * 1e3,
+                "messaging_ms_per_sample": d["messaging_ms_per_sample_p50"],
+                "launch_to_first_sample_s": d["launch_to_first_sample_s"],
+                "peak_rss_mib_per_agent": float(np.median(r["peak_rss_mib"])),
+                "bytes_sent_per_vehicle_sample": d["bytes_sent_per_vehicle_sample"],
+                "bytes_received_per_vehicle_sample": d["bytes_received_per_vehicle_sample"],
+                "solver_failures": m["solver"]["failures"],
+                "deadline_misses": m["solver"]["deadline_misses"],
+                "min_separation_m": m["min_separation_m"],
+            }
+            results.append(row)
+            rows.append([n, row["simulate_ms_per_sample"], row["fly_ms_per_sample"], row["messaging_ms_per_sample"],
+                         row["launch_to_first_sample_s"], row["peak_rss_mib_per_agent"],
+                         row["bytes_sent_per_vehicle_sample"], row["bytes_received_per_vehicle_sample"],
+                         f"{row['solver_failures']}/{row['deadline_misses']}"])
+            print(f"N={n} done", file=sys.stderr)
+    print(f"generated grid formations, {args.steps} samples each; fly without recording")
+    print(table(rows, ["N", "simulate ms/sample", "fly ms/sample", "messaging ms", "launch s", "RSS MiB/agent",
+                       "B sent/veh", "B recv/veh", "failures/misses"]))
+    ns = np.array([r["n"] for r in results], float)
+    fly = np.array([r["fly_ms_per_sample"] for r in results])
+    if len(ns) >= 2:
+        slope = np.polyfit(np.log(ns), np.log(fly), 1)[0]
+        print(f"fly per-sample time grows as N^{slope:.2f} over N = {int(ns[0])}..{int(ns[-1])}")
+    write_json(args.out, {"machine": machine(), "steps": args.steps, "results": results})
+    plot(results, args.out.with_suffix(".png"))
+    return 0
+
+
+def plot(results: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [r["n"] for r in results]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(n, [r["fly_ms_per_sample"] for r in results], "o-", label="fly (distributed)")
+    ax.plot(n, [r["simulate_ms_per_sample"] for r in results], "s-", label="simulate (one process)")
+    ax.plot(n, [r["messaging_ms_per_sample"] for r in results], "^--", label="fly: messaging + sync")
+    ax.set_xlabel("agents N")
+    ax.set_ylabel("wall time per sample [ms]")
+    ax.grid(True, alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
