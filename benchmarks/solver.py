@@ -3,16 +3,21 @@
     python -m benchmarks.solver [--out benchmarks/results/solver.json]
 
 Every solver solves the same recorded problems (parameters and warm start as the agent met
-them) in the same run: the fast path (SQP + DAQP, exact Hessian, compiled), and CasADi Ipopt
-with its default options. Prints p50 / p99 / max per solve and the ratio to the fast path.
+them) in the same run: the fast path (SQP + DAQP, exact Hessian, compiled), CasADi Ipopt with
+its default options, Ipopt tuned (compiled functions, warm start, small initial barrier) and
+scipy's SLSQP (an SQP active-set method like the paper's MATLAB solver; needs the ``bench``
+extra) on every ``--slsqp-every``-th problem. Prints p50 / p99 / max per solve, the ratio to
+the fast path, and how far each solver's cost is from Ipopt's.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 
 from benchmarks.common import (
@@ -27,22 +32,82 @@ from benchmarks.common import (
 from ndmpc.control.solver import NlpSolver
 
 
+class Slsqp:
+    """scipy SLSQP on the same NLP, with CasADi-generated exact gradients and Jacobians."""
+
+    def __init__(self, problem) -> None:
+        from scipy.optimize import minimize
+
+        self.minimize = minimize
+        x, p = problem.x, problem.p
+        self.fg = ca.Function("fg", [x, p], [problem.f, ca.gradient(problem.f, x)])
+        self.gj = ca.Function("gj", [x, p], [problem.g, ca.jacobian(problem.g, x)])
+        self.problem = problem
+
+    def solve(self, params: np.ndarray, x0: np.ndarray) -> tuple[bool, float]:
+        """Solve from ``x0``; returns (success, cost)."""
+        pr = self.problem
+        lo, hi = pr.lbg, pr.ubg
+        fin_lo, fin_hi = np.isfinite(lo), np.isfinite(hi)
+
+        def f(x):
+            v, g = self.fg(x, params)
+            return float(v), np.asarray(g).ravel()
+
+        def cons(x):
+            g = np.asarray(self.gj(x, params)[0]).ravel()
+            return np.concatenate([g[fin_lo] - lo[fin_lo], hi[fin_hi] - g[fin_hi]])
+
+        def cons_jac(x):
+            J = np.asarray(ca.densify(self.gj(x, params)[1]))
+            return np.vstack([J[fin_lo], -J[fin_hi]])
+
+        bounds = [(a if np.isfinite(a) else None, b if np.isfinite(b) else None)
+                  for a, b in zip(pr.lbx, pr.ubx, strict=True)]
+        res = self.minimize(f, np.clip(x0, pr.lbx, pr.ubx), jac=True, method="SLSQP", bounds=bounds,
+                            constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+                            options={"maxiter": 200, "ftol": 1e-10})
+        return bool(res.success), float(res.fun)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "solver.json")
+    ap.add_argument("--slsqp-every", type=int, default=5, help="SLSQP solves every n-th problem (it is slow)")
     args = ap.parse_args()
     sc = paper()
     problems, ctrls = record_problems(sc)
     problem = next(iter(ctrls.values())).problem
+    tuned = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-3, "warm_start_bound_push": 1e-6,
+                       "warm_start_mult_bound_push": 1e-6, "tol": 1e-8}}
     solvers = {
         "fast path (sqp+daqp, jit)": (NlpSolver(problem, "sqp", sc.solver.max_iter, jit=True), True),
         "ipopt (CasADi defaults)": (NlpSolver(problem, "ipopt", 3000, jit=False, ipopt_defaults=True), False),
+        "ipopt tuned (jit, warm)": (NlpSolver(problem, "ipopt", 200, jit=True, options=tuned), True),
     }
     results = {name: time_solves(s, problems, warm_duals=duals) for name, (s, duals) in solvers.items()}
+    try:
+        slsqp = Slsqp(problem)
+    except ImportError:
+        print("scipy is not installed (pip install '.[bench]'): SLSQP skipped", file=sys.stderr)
+    else:
+        subset = problems[:: args.slsqp_every]
+        ms, ok, costs = [], 0, []
+        for pr in subset:
+            t0 = time.perf_counter()
+            success, cost = slsqp.solve(pr.params, pr.x0)
+            ms.append((time.perf_counter() - t0) * 1e3)
+            ok += int(success)
+            costs.append(cost)
+        a = np.asarray(ms)
+        results[f"scipy SLSQP (every {args.slsqp_every}th)"] = {
+            "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
+            "success": ok, "solves": len(subset), "costs": costs, "subset_every": args.slsqp_every}
     base = results["fast path (sqp+daqp, jit)"]
-    ref_cost = np.asarray(results["ipopt (CasADi defaults)"]["costs"])
+    ref_all = np.asarray(results["ipopt (CasADi defaults)"]["costs"])
     rows = []
     for name, r in results.items():
+        ref_cost = ref_all[:: r.get("subset_every", 1)]
         rel = np.abs(np.asarray(r["costs"]) - ref_cost) / np.maximum(1.0, np.abs(ref_cost))
         r["cost_rel_diff_to_ipopt_p99"] = float(np.percentile(rel, 99))
         rows.append([name, r["p50_ms"], r["p99_ms"], r["max_ms"], f"{r['success']}/{r['solves']}",

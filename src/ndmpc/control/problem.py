@@ -97,6 +97,66 @@ class LocalProblem:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def agent_terms(
+    scenario: Scenario,
+    U: ca.SX,
+    a: ca.SX,
+    s: ca.SX,
+    d0: ca.SX,
+    d_des: ca.SX,
+    u_lead: ca.SX,
+    u_applied: ca.SX,
+    u_prev_plan: ca.SX | None,
+) -> tuple[ca.SX, list[ca.SX], list[ca.SX]]:
+    """Cost (24) and constraints (25d), (25g) of one agent over the horizon.
+
+    ``U`` (4, p) own plan (column h is ``u[k+h|k]``), ``a`` and ``s`` (4,), ``d0`` and ``d_des``
+    (4,), ``u_lead`` (4, p) the leader's inputs (parameters for an agent, decision variables
+    in a centralised problem), ``u_applied`` (4,), ``u_prev_plan`` (4, p-1) or None for p = 1.
+
+    Returns the cost, the rate-constraint rows (each (4,), bounded by ``+-Ts^2 a_max``) and
+    the contraction rows (each scalar, ``<= 0``).
+    """
+    w = scenario.weights
+    rho = np.asarray(w.rho, dtype=float)
+    p_h = U.shape[1]
+    f = 0
+    g_rate, g_contr = [], []
+    d = d0
+    a_h = a  # a[h-1] = S^(h-1) a
+    for h in range(p_h):
+        u_h = U[:, h]
+        d_psi = d[3]
+        # effort term: the paper's mu |u|^2, or (option) relative to the leader's input
+        if scenario.options.effort_reference == "leader":
+            effort = u_h - sym.rotate_body_to_earth(d_psi, u_lead[:, h])
+        else:
+            effort = u_h
+        d = sym.formation_update(d, u_h, u_lead[:, h])  # d[k+h+1|k]
+        e = d - d_des
+        f += rho[0] * e[0] ** 2 + rho[1] * e[1] ** 2 + rho[2] * e[2] ** 2
+        f += rho[3] * ca.sin(e[3] / 2) ** 2
+        f += w.nu * ca.sumsqr(a_h) + w.mu * ca.sumsqr(effort)
+        du = u_h - (u_applied if h == 0 else U[:, h - 1])
+        f += w.sigma * ca.sumsqr(du)
+        if h < p_h - 1:
+            f += w.lambda_ * ca.sumsqr(u_h - u_prev_plan[:, h])
+        g_rate.append(du)
+        # contraction (25d), in the equivalent smooth form
+        #   |e| <= |a_h| + dc  <=>  max(0, |e| - dc)^2 <= |a_h|^2
+        # (both sides are >= 0): C1 everywhere, polynomial in (a, s), no norm of a.
+        norm_e = ca.sqrt(ca.sumsqr(e[:3]) + _NORM_EPS)
+        excess = ca.fmax(0, norm_e - scenario.safety.d_contraction_m)
+        g_contr.append(excess**2 - ca.sumsqr(a_h))
+        a_h = s * a_h
+    # The cost reaches (a, s) only through a_h = S^h a; at a = 0 it is flat in s, a degenerate
+    # optimum on which Newton-type solvers converge only linearly. A tiny pull of s towards the
+    # middle of its range makes the optimum regular; it changes the cost by at most
+    # S_REGULARISATION * s_max^2 / 4 and leaves U's optimum unchanged to solver tolerance.
+    f += S_REGULARISATION * ca.sumsqr(s - scenario.safety.s_max / 2)
+    return f, g_rate, g_contr
+
+
 def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
     """Build the NLP (25) for one agent that knows ``n_others`` other vehicles.
 
@@ -106,8 +166,6 @@ def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
     p_h = scenario.horizon
     opts = scenario.options
     shape = ProblemShape(p_h, n_others, opts.effort_reference, opts.collision)
-    w = scenario.weights
-    rho = np.asarray(w.rho, dtype=float)
 
     U = ca.SX.sym("U", 4, p_h)  # column h is u[k+h|k]
     a = ca.SX.sym("a", 4)
@@ -143,35 +201,8 @@ def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
     others_d = ca.reshape(par("others_d"), 4, n_others) if n_others else None
     active = par("others_active")
 
-    f = 0
-    g_rate, g_contr, g_coll = [], [], []
-    d = d0
-    a_h = a  # a[h-1] = S^(h-1) a
-    for h in range(p_h):
-        u_h = U[:, h]
-        d_psi = d[3]
-        # effort term: the paper's mu |u|^2, or (option) relative to the leader's input
-        if opts.effort_reference == "leader":
-            effort = u_h - sym.rotate_body_to_earth(d_psi, u_lead[:, h])
-        else:
-            effort = u_h
-        d = sym.formation_update(d, u_h, u_lead[:, h])  # d[k+h+1|k]
-        e = d - d_des
-        f += rho[0] * e[0] ** 2 + rho[1] * e[1] ** 2 + rho[2] * e[2] ** 2
-        f += rho[3] * ca.sin(e[3] / 2) ** 2
-        f += w.nu * ca.sumsqr(a_h) + w.mu * ca.sumsqr(effort)
-        du = u_h - (u_applied if h == 0 else U[:, h - 1])
-        f += w.sigma * ca.sumsqr(du)
-        if h < p_h - 1:
-            f += w.lambda_ * ca.sumsqr(u_h - u_prev_plan[:, h])
-        g_rate.append(du)
-        # contraction (25d), in the equivalent smooth form
-        #   |e| <= |a_h| + dc  <=>  max(0, |e| - dc)^2 <= |a_h|^2
-        # (both sides are >= 0): C1 everywhere, polynomial in (a, s), no norm of a.
-        norm_e = ca.sqrt(ca.sumsqr(e[:3]) + _NORM_EPS)
-        excess = ca.fmax(0, norm_e - scenario.safety.d_contraction_m)
-        g_contr.append(excess**2 - ca.sumsqr(a_h))
-        a_h = s * a_h
+    f, g_rate, g_contr = agent_terms(scenario, U, a, s, d0, d_des, u_lead, u_applied, u_prev_plan)
+    g_coll = []
 
     if n_others:
         if opts.collision == "one_step":
@@ -200,11 +231,6 @@ def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
                     psi = psi + u_l[3]
                     g_coll.append(active[l] * (ca.sumsqr(pos - own_track[h]) - r**2))
 
-    # The cost reaches (a, s) only through a_h = S^h a; at a = 0 it is flat in s, a degenerate
-    # optimum on which Newton-type solvers converge only linearly. A tiny pull of s towards the
-    # middle of its range makes the optimum regular; it changes the cost by at most
-    # S_REGULARISATION * s_max^2 / 4 and leaves U's optimum unchanged to solver tolerance.
-    f += S_REGULARISATION * ca.sumsqr(s - scenario.safety.s_max / 2)
     g = ca.vertcat(*g_rate, *g_contr, *g_coll)
     u_max = scenario.u_max
     du_max = scenario.du_max
