@@ -174,21 +174,35 @@ def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:
     assert check.returncode == 0, check.stdout + check.stderr
 
 
+def pair_config(tmp_path: Path, steps: int, **solver) -> str:
+    """``configs/pair.yaml`` lengthened to ``steps`` samples, with solver overrides."""
+    data = yaml.safe_load((CONFIGS / "pair.yaml").read_text())
+    data["steps"] = steps
+    data["leader"]["reference"][-1]["until_step"] = steps
+    if solver:
+        data["solver"] = solver
+    cfg = tmp_path / f"pair_{steps}.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    return str(cfg)
+
+
+def spawn_pair_flight(procs, endpoint: str, run: str, cfg: str, out: Path) -> subprocess.Popen:
+    """Leader, agents 1 and 2 and the supervisor as processes; returns agent 2's process."""
+    procs.spawn("leader", "leader", "--config", cfg, *common_flags(endpoint, run))
+    procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(endpoint, run))
+    agent2 = procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(endpoint, run))
+    procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(endpoint, run))
+    return agent2
+
+
 def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
     """SIGTERM on one agent mid-flight: the supervisor notices (liveliness), ends the flight,
     finalises metrics and recording; everyone else exits."""
-    data = yaml.safe_load((CONFIGS / "pair.yaml").read_text())
-    data["steps"] = 5000  # long enough to be cut mid-flight
-    data["leader"]["reference"][-1]["until_step"] = 5000
-    cfg = str(tmp_path / "pair_long.yaml")
-    Path(cfg).write_text(yaml.safe_dump(data))
+    cfg = pair_config(tmp_path, 5000)  # long enough to be cut mid-flight
     run = f"t-left-{os.getpid()}"
     out = tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
-        procs.spawn("leader", "leader", "--config", cfg, *common_flags(ep, run))
-        procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
-        agent2 = procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(ep, run))
-        procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(ep, run))
+        agent2 = spawn_pair_flight(procs, ep, run, cfg, out)
         wait_for_line(tmp_path / "supervisor.log", "sample 100/")
         os.killpg(agent2.pid, signal.SIGTERM)
         assert procs.wait("supervisor", 60) == 4, procs.log("supervisor")
@@ -204,19 +218,11 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
     """An agent frozen (SIGSTOP) for half a second misses its deadlines: the supervisor applies
     the next element of its last plan, counts every miss and late message, and the flight
     goes on within the limits once the agent is back (SIGCONT)."""
-    data = yaml.safe_load((CONFIGS / "pair.yaml").read_text())
-    data["steps"] = 300
-    data["leader"]["reference"][-1]["until_step"] = 300
-    data["solver"] = {"deadline_ms": 100}
-    cfg = str(tmp_path / "pair_deadline.yaml")
-    Path(cfg).write_text(yaml.safe_dump(data))
+    cfg = pair_config(tmp_path, 300, deadline_ms=100)
     run = f"t-miss-{os.getpid()}"
     out = tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
-        procs.spawn("leader", "leader", "--config", cfg, *common_flags(ep, run))
-        procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
-        agent2 = procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(ep, run))
-        procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(ep, run))
+        agent2 = spawn_pair_flight(procs, ep, run, cfg, out)
         wait_for_line(tmp_path / "supervisor.log", "sample 100/")
         os.killpg(agent2.pid, signal.SIGSTOP)
         time.sleep(0.5)  # the fault being injected: half a second without agent 2
