@@ -3,7 +3,8 @@
     python -m benchmarks.solver [--out benchmarks/results/solver.json]
 
 Every solver solves the same recorded problems (parameters and warm start as the agent met
-them) in the same run: the fast path (SQP + DAQP, exact Hessian, compiled), CasADi Ipopt with
+them) in the same run: the fast path (SQP + DAQP, exact Hessian, the whole solver generated as C
+and called through ctypes), the same SQP inside CasADi (compiled functions), CasADi Ipopt with
 its default options, Ipopt tuned (compiled functions, warm start, small initial barrier) and
 scipy's SLSQP (an SQP active-set method like the paper's MATLAB solver; needs the ``bench``
 extra) on every ``--slsqp-every``-th problem. Prints p50 / p99 / max per solve, the ratio to
@@ -29,7 +30,7 @@ from benchmarks.common import (
     time_solves,
     write_json,
 )
-from ndmpc.control.solver import NlpSolver
+from ndmpc.control.solver import CompiledSqp, NlpSolver
 
 
 class Slsqp:
@@ -81,7 +82,8 @@ def main() -> int:
     tuned = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-3, "warm_start_bound_push": 1e-6,
                        "warm_start_mult_bound_push": 1e-6, "tol": 1e-8}}
     solvers = {
-        "fast path (sqp+daqp, jit)": (NlpSolver(problem, "sqp", sc.solver.max_iter, jit=True), True),
+        "fast path (sqp+daqp as C, ctypes)": (CompiledSqp(problem, sc.solver.max_iter), True),
+        "sqp+daqp in CasADi (compiled fns)": (NlpSolver(problem, "sqp", sc.solver.max_iter, jit=True), True),
         "ipopt (CasADi defaults)": (NlpSolver(problem, "ipopt", 3000, jit=False, ipopt_defaults=True), False),
         "ipopt tuned (jit, warm)": (NlpSolver(problem, "ipopt", 200, jit=True, options=tuned), True),
     }
@@ -103,7 +105,7 @@ def main() -> int:
         results[f"scipy SLSQP (every {args.slsqp_every}th)"] = {
             "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
             "success": ok, "solves": len(subset), "costs": costs, "subset_every": args.slsqp_every}
-    base = results["fast path (sqp+daqp, jit)"]
+    base = results["fast path (sqp+daqp as C, ctypes)"]
     ref_all = np.asarray(results["ipopt (CasADi defaults)"]["costs"])
     rows = []
     for name, r in results.items():

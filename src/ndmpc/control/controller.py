@@ -14,7 +14,7 @@ import numpy as np
 from ndmpc.config import Scenario
 from ndmpc.control.information import Broadcast, predict
 from ndmpc.control.problem import LocalProblem, build_problem
-from ndmpc.control.solver import NlpSolver
+from ndmpc.control.solver import CompiledSqp, NlpSolver
 from ndmpc.model import displacement, formation_update
 
 
@@ -143,7 +143,10 @@ class AgentController:
         self.horizon = scenario.horizon
         self.problem = problem or build_problem(scenario, len(self.others))
         cfg = scenario.solver
-        self.solver = NlpSolver(self.problem, cfg.method, cfg.max_iter, jit=cfg.jit)
+        if cfg.method == "sqp" and cfg.jit:  # the fast path: the whole solver compiled
+            self.solver: NlpSolver | CompiledSqp = CompiledSqp(self.problem, cfg.max_iter)
+        else:
+            self.solver = NlpSolver(self.problem, cfg.method, cfg.max_iter, jit=cfg.jit)
         # The fast SQP path is not globally robust on this problem (it fails on some samples
         # of the paper flight); a failed SQP solve is retried once with Ipopt from the same
         # warm start before falling back. Both are counted.

@@ -8,16 +8,19 @@ Two methods share one interface (:class:`NlpSolver`):
 
 With ``jit`` the NLP's derivative functions are generated as C and compiled once into a shared
 library, cached on disk by a hash of the problem and the options, so that a flight compiles
-at most once per problem shape (agents of one shape share the artefact).
+at most once per problem shape (agents of one shape share the artefact). :class:`CompiledSqp`
+goes further: the whole SQP solver as C, called through ctypes (the agents' fast path).
 """
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import hashlib
 import os
 import subprocess
 import sysconfig
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -153,34 +156,36 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Path:
-    """Generate the NLP's functions as C, compile them once, and return the shared library.
+def _options_digest(plugin: str, opts: dict[str, Any]) -> str:
+    return hashlib.sha256((plugin + repr(sorted(opts.items()))).encode()).hexdigest()[:12]
 
-    The file name carries a hash of the problem's expressions and the solver options, so an
-    artefact is reused only for the very same problem. A file lock makes concurrent agents
-    (separate processes of one flight) compile it once between them.
+
+def _compile_cached(stem: str, generate: Callable[[str], None], link: list[str]) -> Path:
+    """Build ``<cache>/<stem>.so`` once: ``generate(c_file_name)`` writes the C source into
+    the cache folder (the working directory while it runs), then the C compiler links it.
+
+    The stem carries a hash of the problem and the options, so an artefact is reused only for
+    the very same problem. A file lock makes concurrent agents (separate processes of one
+    flight) compile it once between them, and the library appears atomically.
     """
-    key = f"{problem.hash()}_{hashlib.sha256((plugin + repr(sorted(opts.items()))).encode()).hexdigest()[:12]}"
     root = cache_dir()
-    library = root / f"nlp_{key}.so"
+    library = root / f"{stem}.so"
     if library.exists():
         return library
-    with open(root / f"nlp_{key}.lock", "w") as lock:
+    with open(root / f"{stem}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if library.exists():
             return library
-        nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
-        solver = ca.nlpsol("local", plugin, nlp, opts)
-        source = root / f"nlp_{key}_{os.getpid()}.c"
+        source = root / f"{stem}_{os.getpid()}.c"
         cwd = os.getcwd()
         try:
             os.chdir(root)
-            solver.generate_dependencies(source.name)
+            generate(source.name)
         finally:
             os.chdir(cwd)
-        tmp = root / f"nlp_{key}_{os.getpid()}.so"
+        tmp = root / f"{stem}_{os.getpid()}.so"
         cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
-        cmd = [cc.split()[0], "-O2", "-fPIC", "-shared", str(source), "-o", str(tmp), "-lm"]
+        cmd = [cc.split()[0], "-O2", "-fPIC", "-shared", str(source), "-o", str(tmp), *link, "-lm"]
         try:
             subprocess.run(cmd, check=True, capture_output=True, text=True)
         except (OSError, subprocess.CalledProcessError) as err:
@@ -188,5 +193,122 @@ def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Pa
             raise RuntimeError(f"compiling the local problem failed ({' '.join(cmd)}): {detail}") from None
         finally:
             source.unlink(missing_ok=True)
+            root.joinpath(source.stem + ".h").unlink(missing_ok=True)
         os.replace(tmp, library)  # atomic: a reader never sees a half-written library
     return library
+
+
+def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Path:
+    """The NLP's functions (cost, constraints and their derivatives) as a compiled library,
+    which ``nlpsol`` loads instead of evaluating the expressions."""
+    nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
+    solver = ca.nlpsol("local", plugin, nlp, opts)
+    return _compile_cached(f"nlp_{problem.hash()}_{_options_digest(plugin, opts)}",
+                           solver.generate_dependencies, [])
+
+
+_LOADED: dict[Path, tuple[ctypes.CDLL, int]] = {}
+
+
+def _load_generated(library: Path) -> tuple[ctypes.CDLL, int]:
+    """Load a generated solver once per process and check out its memory once.
+
+    The generated code keeps a fixed number of memory slots (one); a solve is a pure function
+    of its inputs (warm start included), so the agents of one process share the slot, one
+    solve at a time (the lock-step loop is single-threaded).
+    """
+    if library not in _LOADED:
+        lib = ctypes.CDLL(str(library))
+        lib.local_checkout.restype = ctypes.c_int
+        lib.local.restype = ctypes.c_int
+        mem = lib.local_checkout()
+        if mem < 0:
+            raise RuntimeError(f"{library}: the generated solver has no free memory slot")
+        _LOADED[library] = (lib, mem)
+    return _LOADED[library]
+
+
+class CompiledSqp:
+    """The whole SQP solver (``sqpmethod`` with DAQP, as :func:`solver_options` sets it)
+    generated as C by CasADi, compiled once and called through ctypes with preallocated
+    buffers: no Python-side argument conversion, no stats dictionary. It computes what the
+    in-process solver computes, operation for operation (a test holds them equal).
+
+    Success is sqpmethod's convergence test applied to the returned point (the generated code
+    does not report why it stopped); iteration counts are not reported (``iterations`` is -1).
+    """
+
+    def __init__(self, problem: LocalProblem, max_iter: int = 50) -> None:
+        name, opts = solver_options("sqp", max_iter)
+        opts = dict(opts)
+        nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
+        casadi_dir = Path(ca.__file__).parent
+        stem = f"sqp_{problem.hash()}_{_options_digest(name, opts)}"
+
+        # The generated solver returns 0 also when it stops on its iteration or step-size limit
+        # (the in-process one reports those as failures): a second generated function gives the
+        # convergence test's dual infeasibility at the returned point, and :meth:`solve` applies
+        # sqpmethod's own test, pr_inf < tol_pr and du_inf < tol_du, to the output.
+        lam_x, lam_g = ca.SX.sym("lam_x", problem.x.shape[0]), ca.SX.sym("lam_g", problem.g.shape[0])
+        grad_lag = ca.gradient(problem.f, problem.x) + ca.mtimes(ca.jacobian(problem.g, problem.x).T, lam_g) + lam_x
+        kkt = ca.Function("kkt", [problem.x, problem.p, lam_x, lam_g], [ca.norm_inf(grad_lag)])
+        self.tol_pr, self.tol_du = opts["tol_pr"], opts["tol_du"]
+
+        def generate(c_file: str) -> None:
+            cg = ca.CodeGenerator(c_file, {"with_header": True})
+            cg.add(ca.nlpsol("local", name, nlp, opts))
+            cg.add(kkt)
+            cg.generate()
+
+        library = _compile_cached(stem, generate, [f"-I{casadi_dir / 'include'}", str(casadi_dir / "libdaqpstat.a")])
+        self._lib, self._mem = _load_generated(library)
+        sizes = [ctypes.c_longlong() for _ in range(4)]
+        self._lib.local_work(*[ctypes.byref(v) for v in sizes])
+        n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
+        self._iw = (ctypes.c_longlong * n_iw)()
+        self._w = (ctypes.c_double * n_w)()
+        nx, ng, npar = problem.x.shape[0], problem.g.shape[0], problem.p.shape[0]
+        # inputs x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0; outputs x, f, g, lam_x, lam_g, lam_p
+        self._in = [np.zeros(nx), np.zeros(npar), problem.lbx.astype(float), problem.ubx.astype(float),
+                    problem.lbg.astype(float), problem.ubg.astype(float), np.zeros(nx), np.zeros(ng)]
+        self._out = [np.zeros(nx), np.zeros(1), np.zeros(ng), np.zeros(nx), np.zeros(ng), np.zeros(npar)]
+        ptr = ctypes.POINTER(ctypes.c_double)
+        self._arg = (ptr * n_arg)(*[b.ctypes.data_as(ptr) for b in self._in])
+        self._res = (ptr * n_res)(*[b.ctypes.data_as(ptr) for b in self._out])
+        # kkt(x, p, lam_x, lam_g) -> du_inf, reading the solver's outputs in place
+        self._du = np.zeros(1)
+        for fn in ("kkt", "kkt_work"):
+            getattr(self._lib, fn).restype = ctypes.c_int
+        ksz = [ctypes.c_longlong() for _ in range(4)]
+        self._lib.kkt_work(*[ctypes.byref(v) for v in ksz])
+        self._kkt_iw = (ctypes.c_longlong * max(1, ksz[2].value))()
+        self._kkt_w = (ctypes.c_double * max(1, ksz[3].value))()
+        kin = [self._out[0], self._in[1], self._out[3], self._out[4]]
+        self._kkt_arg = (ptr * max(4, ksz[0].value))(*[b.ctypes.data_as(ptr) for b in kin])
+        self._kkt_res = (ptr * max(1, ksz[1].value))(self._du.ctypes.data_as(ptr))
+        self._lbz = np.concatenate([problem.lbx, problem.lbg]).astype(float)
+        self._ubz = np.concatenate([problem.ubx, problem.ubg]).astype(float)
+
+    def solve(
+        self,
+        params: np.ndarray,
+        x0: np.ndarray,
+        lam_x0: np.ndarray | None = None,
+        lam_g0: np.ndarray | None = None,
+    ) -> SolveResult:
+        """As :meth:`NlpSolver.solve`."""
+        self._in[0][:] = x0
+        self._in[1][:] = params
+        self._in[6][:] = 0.0 if lam_x0 is None else lam_x0
+        self._in[7][:] = 0.0 if lam_g0 is None else lam_g0
+        flag = self._lib.local(self._arg, self._res, self._iw, self._w, self._mem)
+        x = self._out[0].copy()
+        success = flag == 0 and bool(np.all(np.isfinite(x)))
+        if success:
+            z = np.concatenate([x, self._out[2]])
+            pr_inf = float(np.max(np.maximum(self._lbz - z, z - self._ubz), initial=0.0))
+            self._lib.kkt(self._kkt_arg, self._kkt_res, self._kkt_iw, self._kkt_w, 0)
+            success = pr_inf < self.tol_pr and float(self._du[0]) < self.tol_du
+        return SolveResult(x=x, lam_x=self._out[3].copy(), lam_g=self._out[4].copy(), f=float(self._out[1][0]),
+                           success=success, iterations=-1,
+                           status="Solve_Succeeded" if success else f"failed (generated solver returned {flag})")
