@@ -42,10 +42,12 @@ def run(scenario: Scenario, vid: int, args: argparse.Namespace) -> int:
     node = AgentNode(scenario, vid)
     cpu0 = time.process_time()
     with open_session(args) as session:
-        stats = serve(session, run=args.run_id, vid=vid, role="agent", horizon=scenario.horizon, step=node.step)
+        stats = serve(session, run=args.run_id, vid=vid, role="agent", horizon=scenario.horizon, step=node.step,
+                      steps=scenario.steps)
     c = node.controller.stats
-    print(json.dumps({"agent": vid, "samples": stats.samples, "solves": c.solves, "failures": c.failures,
+    print(json.dumps({"agent": vid, "stop_reason": stats.stop_reason, "samples": stats.samples, "solves": c.solves, "failures": c.failures,
                       "fallbacks": c.fallbacks, "rescues": c.rescues, "bad_messages": stats.bad_messages,
+                      "bad_reasons": stats.bad_reasons,
                       "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
                       "solve_ms_total": float(sum(c.solve_ms)),
                       "cpu_s_flight": time.process_time() - cpu0,

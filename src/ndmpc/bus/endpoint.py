@@ -31,10 +31,13 @@ class EndpointStats:
     bad_reasons: dict[str, int] = field(default_factory=dict)
     bytes_out: int = 0
     bytes_in: int = 0
+    stop_reason: str = ""
 
     def bad(self, reason: str) -> None:
+        """Count a dropped message under the first part of its reason (``tick: q``...)."""
         self.bad_messages += 1
-        self.bad_reasons[reason] = self.bad_reasons.get(reason, 0) + 1
+        key = ":".join(reason.split(":")[:2]).strip()
+        self.bad_reasons[key] = self.bad_reasons.get(key, 0) + 1
 
 
 Step = Callable[[int, np.ndarray, np.ndarray, list[Broadcast]], StateMessage]
@@ -48,13 +51,15 @@ def serve(
     role: str,
     horizon: int,
     step: Step,
+    steps: int | None = None,
     idle_timeout_s: float = 600.0,
 ) -> EndpointStats:
     """Run one vehicle's process until the flight ends.
 
     For each sample k it waits for its tick (measured configuration, applied input) and the
     network bundle of k, calls ``step(k, q, u_applied, delivered)`` and publishes the
-    returned state. It ends on the supervisor's stop message, when the supervisor's
+    returned state. Malformed messages (and samples outside ``0..steps-1``) are counted and
+    dropped. It ends on the supervisor's stop message, when the supervisor's
     liveliness token disappears, on SIGTERM/SIGINT, or after ``idle_timeout_s`` of silence.
     """
     stats = EndpointStats()
@@ -64,7 +69,7 @@ def serve(
         raw = sample.payload.to_bytes()
         stats.bytes_in += len(raw)
         try:
-            events.put(("tick", *decode_tick(raw, run=run, vid=vid)))
+            events.put(("tick", *decode_tick(raw, run=run, vid=vid, steps=steps)))
         except BadMessage as err:
             stats.bad(f"tick: {err}")
 
@@ -72,15 +77,13 @@ def serve(
         raw = sample.payload.to_bytes()
         stats.bytes_in += len(raw)
         try:
-            events.put(("net", *decode_net(raw, run=run, horizon=horizon)))
+            events.put(("net", *decode_net(raw, run=run, horizon=horizon, steps=steps)))
         except BadMessage as err:
             stats.bad(f"net: {err}")
 
     def on_supervisor(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
             events.put(("stop", "supervisor gone"))
-
-    stop_evt = threading.Event()
 
     def on_signal(signum, _frame) -> None:
         events.put(("stop", signal.Signals(signum).name))
@@ -96,29 +99,34 @@ def serve(
     token = session.liveliness().declare_token(keys.alive(run, role, vid))  # last: we are ready
     ticks: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     bundles: dict[int, list[Broadcast]] = {}
+    done = -1  # the last sample flown
     try:
-        while not stop_evt.is_set():
+        while True:
             try:
                 ev = events.get(timeout=idle_timeout_s)
             except queue.Empty:
+                stats.stop_reason = f"idle for {idle_timeout_s:.0f} s"
                 break
             if ev[0] == "stop":
+                stats.stop_reason = ev[1]
                 break
             if ev[0] == "tick":
                 ticks[ev[1]] = (ev[2], ev[3])
             else:
                 bundles[ev[1]] = ev[2]
             for k in sorted(set(ticks) & set(bundles)):
+                if k <= done:
+                    continue  # a sample already flown (a duplicate): never twice
                 q, u_applied = ticks.pop(k)
                 out = step(k, q, u_applied, bundles.pop(k))
                 payload = encode_state(run, out)
                 stats.bytes_out += len(payload)
                 pub.put(payload)
                 stats.samples += 1
-            # a bundle or tick more than a few samples behind will never be matched
+                done = k
+            # what is at or behind the last sample flown can never be used
             for store in (ticks, bundles):
-                newest = max(store, default=None)
-                for k in [k for k in store if newest is not None and k < newest - 8]:
+                for k in [k for k in store if k <= done]:
                     del store[k]
     finally:
         token.undeclare()

@@ -41,6 +41,13 @@ def _array(raw: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     return a
 
 
+def _sample(k: int, steps: int | None) -> int:
+    """A sample index of this flight: 0 <= k < steps (a wild k would evict the real ones)."""
+    if k < 0 or (steps is not None and k >= steps):
+        raise BadMessage(f"k: sample {k} outside the flight (0..{'' if steps is None else steps - 1})")
+    return k
+
+
 def _header(data: Any, run: str, kind: str) -> dict:
     if not isinstance(data, dict):
         raise BadMessage("not a msgpack map")
@@ -89,21 +96,22 @@ def encode_state(run: str, msg: StateMessage) -> bytes:
     })
 
 
-def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None = None) -> StateMessage:
+def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None = None,
+                 steps: int | None = None) -> StateMessage:
     """Decode and validate; ``sender`` (from the key) must match the id inside."""
     d = _header(_unpack(payload), run, "state")
     if sender is not None and d["id"] != sender:
         raise BadMessage(f"sender id {d['id']} does not match the key's vehicle {sender}")
+    k = _sample(d["k"], steps)
     q = _array(d.get("q"), (4,), "q")
     plan = _array(d.get("plan"), (horizon, 4), "plan")
-    return StateMessage(
-        Broadcast(d["id"], d["k"], q, plan),
-        solve_ms=float(d.get("solve_ms", float("nan"))),
-        success=bool(d.get("ok", True)),
-        rescued=bool(d.get("rescued", False)),
-        fallback=bool(d.get("fallback", False)),
-        iterations=int(d.get("iter", 0)),
-    )
+    try:
+        diagnostics = dict(solve_ms=float(d.get("solve_ms", float("nan"))), success=bool(d.get("ok", True)),
+                           rescued=bool(d.get("rescued", False)), fallback=bool(d.get("fallback", False)),
+                           iterations=int(d.get("iter", 0)))
+    except (TypeError, ValueError, OverflowError):
+        raise BadMessage("diagnostics: solve_ms, ok, rescued, fallback, iter of the wrong types") from None
+    return StateMessage(Broadcast(d["id"], k, q, plan), **diagnostics)
 
 
 def encode_net(run: str, k: int, broadcasts: list[Broadcast]) -> bytes:
@@ -113,8 +121,11 @@ def encode_net(run: str, k: int, broadcasts: list[Broadcast]) -> bytes:
     })
 
 
-def decode_net(payload: bytes, *, run: str, horizon: int) -> tuple[int, list[Broadcast]]:
+def decode_net(payload: bytes, *, run: str, horizon: int, steps: int | None = None) -> tuple[int, list[Broadcast]]:
     d = _header(_unpack(payload), run, "net")
+    if d["id"] != 0:
+        raise BadMessage(f"net bundle from id {d['id']}: only the supervisor (0) sends them")
+    k = _sample(d["k"], steps)
     msgs = d.get("msgs")
     if not isinstance(msgs, list):
         raise BadMessage("msgs: expected a list")
@@ -122,8 +133,10 @@ def decode_net(payload: bytes, *, run: str, horizon: int) -> tuple[int, list[Bro
     for m in msgs:
         if not (isinstance(m, list) and len(m) == 4 and isinstance(m[0], int) and isinstance(m[1], int)):
             raise BadMessage("msgs: each entry is [id, k, q, plan]")
+        if m[1] > k:
+            raise BadMessage(f"msgs: a broadcast stamped {m[1]} delivered at sample {k}")
         out.append(Broadcast(m[0], m[1], _array(m[2], (4,), "q"), _array(m[3], (horizon, 4), "plan")))
-    return d["k"], out
+    return k, out
 
 
 def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray) -> bytes:
@@ -131,11 +144,11 @@ def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray
                           "q": _f64(q), "u": _f64(u_applied)})
 
 
-def decode_tick(payload: bytes, *, run: str, vid: int) -> tuple[int, np.ndarray, np.ndarray]:
+def decode_tick(payload: bytes, *, run: str, vid: int, steps: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
     d = _header(_unpack(payload), run, "tick")
     if d["id"] != vid:
         raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
-    return d["k"], _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
+    return _sample(d["k"], steps), _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
 
 
 def encode_stop(run: str, reason: str) -> bytes:

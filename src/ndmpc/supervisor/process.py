@@ -80,7 +80,8 @@ class Supervisor:
         try:
             if sender is None or sender not in self.world.row:
                 raise BadMessage(f"key {sample.key_expr} is no vehicle of this run")
-            self.inbox.put(decode_state(raw, run=self.run, horizon=self.sc.horizon, sender=sender))
+            self.inbox.put(decode_state(raw, run=self.run, horizon=self.sc.horizon, sender=sender,
+                                        steps=self.sc.steps))
         except BadMessage as err:
             self.bad_messages += 1
             reason = str(err).split(":")[0]
