@@ -14,6 +14,7 @@ import secrets
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -23,14 +24,20 @@ from ndmpc.config import Scenario
 GRACE_S = 20.0
 
 
-def _spawn(argv: list[str], log: Path, **kw) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "ndmpc", *argv],
-        stdout=kw.pop("stdout", open(log, "wb")),
-        stderr=subprocess.STDOUT,
-        start_new_session=True,  # its own process group: stopped as a whole
-        **kw,
-    )
+def _spawn(argv: list[str], log: Path, *, pipe: bool = False) -> subprocess.Popen:
+    """``ndmpc ARGV`` in its own process group (stopped as a whole), output to ``log`` (or to
+    a pipe, for the router's ready line)."""
+    with open(log, "wb") as sink:
+        return subprocess.Popen([sys.executable, "-m", "ndmpc", *argv],
+                                stdout=subprocess.PIPE if pipe else sink, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+
+
+def _drain(pipe, log: Path) -> None:
+    """Copy what the router still prints into its log, so its pipe never fills up."""
+    with open(log, "ab") as sink:
+        for line in pipe:
+            sink.write(line)
 
 
 def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = GRACE_S) -> None:
@@ -61,12 +68,14 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     router = _spawn(["router", "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"], logs / "router.log",
-                    stdout=subprocess.PIPE)
+                    pipe=True)
     procs.append(router)
     try:
         line = router.stdout.readline().decode()
         if READY not in line:
             raise RuntimeError(f"the router did not start: {line!r}")
+        (logs / "router.log").write_text(line)
+        threading.Thread(target=_drain, args=(router.stdout, logs / "router.log"), daemon=True).start()
         endpoint = line.split(READY, 1)[1].split()[0]
         common = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run]
         cfg = str(config)
@@ -87,9 +96,6 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
             if stopping["sig"] is not None and not forwarded:
                 os.killpg(supervisor.pid, signal.SIGTERM)
                 forwarded = True
-            dead = [p for p in procs[1:-1] if p.poll() not in (None, 0)]
-            if dead and not forwarded:  # a crashed agent cannot hold the flight: the supervisor
-                pass  # handles it as deadline misses
             time.sleep(0.05)
         rc = supervisor.returncode
         for p in procs[1:-1]:  # leader and agents leave on the supervisor's stop message
@@ -100,7 +106,6 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
     finally:
         for p in reversed(procs):
             _stop(p)
-        router.stdout.close()
         for s, h in old.items():
             signal.signal(s, h)
     print((logs / "supervisor.log").read_text(errors="replace").strip())
