@@ -65,21 +65,18 @@ def serve(
     stats = EndpointStats()
     events: queue.Queue = queue.Queue()
 
-    def on_tick(sample: zenoh.Sample) -> None:
-        raw = sample.payload.to_bytes()
-        stats.bytes_in += len(raw)
-        try:
-            events.put(("tick", *decode_tick(raw, run=run, vid=vid, steps=steps)))
-        except BadMessage as err:
-            stats.bad(f"tick: {err}")
+    def receiver(kind: str, decode: Callable[[bytes], tuple]) -> Callable[[zenoh.Sample], None]:
+        """A subscriber callback: decode, queue as ``(kind, *decoded)``, or count and drop."""
 
-    def on_net(sample: zenoh.Sample) -> None:
-        raw = sample.payload.to_bytes()
-        stats.bytes_in += len(raw)
-        try:
-            events.put(("net", *decode_net(raw, run=run, horizon=horizon, steps=steps)))
-        except BadMessage as err:
-            stats.bad(f"net: {err}")
+        def on_sample(sample: zenoh.Sample) -> None:
+            raw = sample.payload.to_bytes()
+            stats.bytes_in += len(raw)
+            try:
+                events.put((kind, *decode(raw)))
+            except BadMessage as err:
+                stats.bad(f"{kind}: {err}")
+
+        return on_sample
 
     def on_supervisor(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.DELETE:
@@ -90,8 +87,10 @@ def serve(
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)} if threading.current_thread() is threading.main_thread() else {}
     subs = [
-        session.declare_subscriber(keys.tick(run, vid), on_tick),
-        session.declare_subscriber(keys.net(run), on_net),
+        session.declare_subscriber(keys.tick(run, vid),
+                                   receiver("tick", lambda raw: decode_tick(raw, run=run, vid=vid, steps=steps))),
+        session.declare_subscriber(keys.net(run),
+                                   receiver("net", lambda raw: decode_net(raw, run=run, horizon=horizon, steps=steps))),
         session.declare_subscriber(keys.stop(run), lambda s: events.put(("stop", "supervisor stop"))),
         session.liveliness().declare_subscriber(keys.alive(run, "supervisor", 0), on_supervisor),
     ]
