@@ -234,3 +234,16 @@ def test_horizon_collision_option_builds_constraints_per_step() -> None:
     for l in range(4):
         dist2 = np.sum(par["others_d"][l, :2] ** 2)
         np.testing.assert_allclose(g[15 + 3 * l : 18 + 3 * l], dist2 - r**2, rtol=1e-12)
+
+
+def test_failed_sqp_is_rescued_by_ipopt_and_counted() -> None:
+    """One SQP iteration cannot converge from rest on this problem: the Ipopt retry solves it,
+    the decision says so, and the counters show it (no failure, no fallback)."""
+    ctrl = solo_controller(solver__max_iter=1)
+    q_own = np.array([0.0, 0.0, 10.0, 0.0])
+    others = {k: v for k, v in FAR.items() if k != 1}
+    dec = ctrl.decide(0, q_own, np.zeros(4), news_for(ctrl, [30.0, -10.0, 10.0, 0.0], others))
+    assert dec.rescued and dec.success and not dec.fallback
+    assert ctrl.stats.rescues == 1 and ctrl.stats.failures == 0 and ctrl.stats.fallbacks == 0
+    assert ctrl.stats.statuses.get("rescue:Solve_Succeeded") == 1
+    assert np.all(np.abs(dec.plan) <= ctrl.u_max + 1e-12)  # clipped to the box, if it had to be

@@ -28,7 +28,7 @@ sample_time_s      ()              Ts [s]
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +60,6 @@ class FlightRecord:
     deadline_miss: np.ndarray
     iterations: np.ndarray
     sample_time_s: float
-    extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def empty(cls, scenario: Scenario, steps: int | None = None) -> FlightRecord:
@@ -97,7 +96,7 @@ class FlightRecord:
             plans=self.plans[:steps], d_des=self.d_des, solve_ms=self.solve_ms[:steps],
             success=self.success[:steps], rescued=self.rescued[:steps], fallback=self.fallback[:steps],
             deadline_miss=self.deadline_miss[:steps], iterations=self.iterations[:steps],
-            sample_time_s=self.sample_time_s, extra=dict(self.extra),
+            sample_time_s=self.sample_time_s,
         )
 
     @property

@@ -46,7 +46,8 @@ def run(scenario: Scenario, vid: int, args: argparse.Namespace) -> int:
                       steps=scenario.steps)
     c = node.controller.stats
     print(json.dumps({"agent": vid, "stop_reason": stats.stop_reason, "samples": stats.samples, "solves": c.solves, "failures": c.failures,
-                      "fallbacks": c.fallbacks, "rescues": c.rescues, "bad_messages": stats.bad_messages,
+                      "fallbacks": c.fallbacks, "rescues": c.rescues,
+                      "clipped": c.clipped, "solver_statuses": c.statuses, "bad_messages": stats.bad_messages,
                       "bad_reasons": stats.bad_reasons,
                       "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
                       "solve_ms_total": float(sum(c.solve_ms)),

@@ -52,6 +52,7 @@ class ControllerStats:
     fallbacks: int = 0
     solve_ms: list[float] = field(default_factory=list)
     rescues: int = 0
+    clipped: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
 
 
@@ -231,10 +232,14 @@ class AgentController:
         self.stats.solve_ms.append(solve_ms)
         if res.success:
             plan = res.x[: 4 * p].reshape(p, 4).copy()
-            # numerical clean-up: the QP meets linear constraints to ~1e-12; make it exact
+            # numerical clean-up: a successful SQP solve meets the limits to 1e-9 (its primal
+            # test), an Ipopt retry to its own tolerance; clipping makes the applied inputs
+            # exact, and a clip larger than 1e-9 is counted (stats.clipped)
             prev = u_applied
+            raw = plan.copy()
             for h in range(p):
                 prev = plan[h] = clip_to_limits(plan[h], prev, self.u_max, self.du_max)
+            self.stats.clipped += int(np.max(np.abs(plan - raw)) > 1e-9)
             self._x, self._lam_x, self._lam_g = res.x, res.lam_x, res.lam_g
             fallback = False
         else:
