@@ -174,13 +174,13 @@ def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:
     assert check.returncode == 0, check.stdout + check.stderr
 
 
-def pair_config(tmp_path: Path, steps: int, **solver) -> str:
-    """``configs/pair.yaml`` lengthened to ``steps`` samples, with solver overrides."""
+def pair_config(tmp_path: Path, steps: int, **sections: dict) -> str:
+    """``configs/pair.yaml`` lengthened to ``steps`` samples, with sections replaced
+    (``solver={"deadline_ms": 100}``)."""
     data = yaml.safe_load((CONFIGS / "pair.yaml").read_text())
     data["steps"] = steps
     data["leader"]["reference"][-1]["until_step"] = steps
-    if solver:
-        data["solver"] = solver
+    data.update(sections)
     cfg = tmp_path / f"pair_{steps}.yaml"
     cfg.write_text(yaml.safe_dump(data))
     return str(cfg)
@@ -196,9 +196,9 @@ def spawn_pair_flight(procs, endpoint: str, run: str, cfg: str, out: Path) -> su
 
 
 def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
-    """SIGTERM on one agent mid-flight: the supervisor notices (liveliness), ends the flight,
-    finalises metrics and recording; everyone else exits."""
-    cfg = pair_config(tmp_path, 5000)  # long enough to be cut mid-flight
+    """With ``faults.on_agent_loss: end``, SIGTERM on one agent mid-flight: the supervisor
+    notices (liveliness), ends the flight, finalises metrics and recording; everyone else exits."""
+    cfg = pair_config(tmp_path, 5000, faults={"on_agent_loss": "end"})  # long enough to be cut mid-flight
     run = f"t-left-{os.getpid()}"
     out = tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
@@ -216,9 +216,9 @@ def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
 
 def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
     """An agent frozen (SIGSTOP) for half a second misses its deadlines: the supervisor applies
-    the next element of its last plan, counts every miss and late message, and the flight
-    goes on within the limits once the agent is back (SIGCONT)."""
-    cfg = pair_config(tmp_path, 300, deadline_ms=100)
+    the next element of its last plan, counts every miss, and the flight goes on within the
+    limits once the agent is back (SIGCONT) and has skipped the ticks it slept through."""
+    cfg = pair_config(tmp_path, 300, solver={"deadline_ms": 100})
     run = f"t-miss-{os.getpid()}"
     out = tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
@@ -228,12 +228,15 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
         time.sleep(0.5)  # the fault being injected: half a second without agent 2
         os.killpg(agent2.pid, signal.SIGCONT)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
+        assert procs.wait("agent2", 30) == 0
+        agent2_log = json.loads(procs.log("agent2").strip().splitlines()[-1])
     m = json.loads((out / "metrics.json").read_text())
     rec = FlightRecord.load(out / "trajectories.npz")
     misses = rec.deadline_miss[:, 1]
     assert misses.sum() >= 3 and not rec.deadline_miss[:, 0].any()
     assert m["solver"]["deadline_misses"] == int(misses.sum())
     assert np.all(rec.fallback[misses, 1])
-    assert m["distributed"]["late_messages"] >= 1
+    # back from the freeze, the agent solves only the newest waiting sample (no late states)
+    assert agent2_log["skipped_ticks"] >= 1, agent2_log
     assert m["violations"] == {"box": 0, "rate": 0} and m["min_separation_m"] >= 0.75
     assert m["distributed"]["samples_flown"] == 300

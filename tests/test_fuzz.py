@@ -33,12 +33,12 @@ from .test_distributed import (
 
 
 def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> bytes:
-    """One message of ``kind`` (state, tick, net) that a receiver must refuse."""
+    """One message of ``kind`` (state, tick) that a receiver must refuse."""
     f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
-    good = {"state": {"q": f64(4), "plan": f64(12)}, "tick": {"q": f64(4), "u": f64(4)},
-            "net": {"msgs": [[1, 0, f64(4), f64(12)]]}}[kind]
+    good = {"state": {"q": f64(4), "plan": f64(12)},
+            "tick": {"q": f64(4), "u": f64(4), "msgs": [[1, 0, f64(4), f64(12)]]}}[kind]
     base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), **good}
-    choice = rng.randrange(12)
+    choice = rng.randrange(15)
     if choice == 0:
         return bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))  # garbage
     if choice == 1:
@@ -53,29 +53,29 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
     elif choice == 5:
         d["id"] = vid + 7  # not the key's vehicle
     elif choice == 6:
-        arr = "plan" if kind == "state" else ("u" if kind == "tick" else None)
-        if arr:
-            d[arr] = f64(12 if arr == "plan" else 4, float("nan"))
-        else:
-            d["msgs"] = [[1, 0, f64(4, float("inf")), f64(12)]]
+        arr = "plan" if kind == "state" else "u"
+        d[arr] = f64(12 if arr == "plan" else 4, float("nan"))
     elif choice == 7:
-        if kind == "net":
-            d["msgs"] = [[1, 0, f64(3), f64(12)]]
-        else:
-            d["q"] = f64(3)  # wrong shape
+        d["q"] = f64(3)  # wrong shape
     elif choice == 8:
-        d["q" if kind != "net" else "msgs"] = f64(4, 1e12) if kind != "net" else [[1, 0, f64(4, 1e12), f64(12)]]
+        d["q"] = f64(4, 1e12)
     elif choice == 9:
         d["k"] = rng.choice([-3, steps + 5, 2**62])
     elif choice == 10:
         d["k"] = "seven"
-    else:
-        if kind == "net":
-            d["msgs"] = [[1, d["k"] + 3, f64(4), f64(12)]]  # stamped in the future
-        elif kind == "state":
+    elif choice == 11:
+        if kind == "state":
             d["solve_ms"] = "slow"
         else:
             d["u"] = [0.0, 0.0, 0.0, 0.0]
+    elif kind == "state":
+        d["mode"] = rng.choice([9, -1, "hold"])
+    elif choice == 12:
+        d["msgs"] = [[1, d["k"] + 3, f64(4), f64(12)]]  # a broadcast stamped in the future
+    elif choice == 13:
+        d["msgs"] = [[1, 0, f64(4, float("inf")), f64(12)]]
+    else:
+        d["msgs"] = [[1, 0, f64(3), f64(12)]]
     return msgpack.packb(d)
 
 
@@ -85,7 +85,7 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
     run = f"t-fuzz-{os.getpid()}"
     out = tmp_path / "out"
     rng = random.Random(7)
-    sent = {"state": 0, "tick1": 0, "tick2": 0, "tick0": 0, "net": 0}
+    sent = {"state": 0, "tick1": 0, "tick2": 0, "tick0": 0}
     with router() as ep, processes(tmp_path) as procs:
         spawn_pair_flight(procs, ep, run, cfg, out)
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
@@ -96,22 +96,19 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
                 "tick0": session.declare_publisher(keys.tick(run, 0), congestion_control=zenoh.CongestionControl.BLOCK),
                 "tick1": session.declare_publisher(keys.tick(run, 1), congestion_control=zenoh.CongestionControl.BLOCK),
                 "tick2": session.declare_publisher(keys.tick(run, 2), congestion_control=zenoh.CongestionControl.BLOCK),
-                "net": session.declare_publisher(keys.net(run), congestion_control=zenoh.CongestionControl.BLOCK),
             }
             for i in range(3000):
                 target = rng.choice(list(sent))
                 if target == "state":
                     v = rng.choice((1, 2))
                     pubs["state"][v - 1].put(malformed(rng, run, "state", v, steps))
-                elif target.startswith("tick"):
-                    pubs[target].put(malformed(rng, run, "tick", int(target[-1]), steps))
                 else:
-                    pubs["net"].put(malformed(rng, run, "net", 0, steps))
+                    pubs[target].put(malformed(rng, run, "tick", int(target[-1]), steps))
                 sent[target] += 1
                 if i % 100 == 0:
                     time.sleep(0.005)  # spread over the flight
             assert "sample 1200/" not in (tmp_path / "supervisor.log").read_text(), "fuzzing outlasted the flight"
-            for p in [*pubs["state"], pubs["tick0"], pubs["tick1"], pubs["tick2"], pubs["net"]]:
+            for p in [*pubs["state"], pubs["tick0"], pubs["tick1"], pubs["tick2"]]:
                 p.undeclare()
         assert procs.wait("supervisor", 300) == 0, procs.log("supervisor")[-3000:]
         for name in ("agent1", "agent2", "leader"):
@@ -119,9 +116,9 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
         logs = {name: json.loads(procs.log(name).strip().splitlines()[-1]) for name in ("agent1", "agent2", "leader")}
     m = json.loads((out / "metrics.json").read_text())
     assert m["distributed"]["bad_messages"] == sent["state"], m["distributed"]["bad_reasons"]
-    assert logs["agent1"]["bad_messages"] == sent["tick1"] + sent["net"]
-    assert logs["agent2"]["bad_messages"] == sent["tick2"] + sent["net"]
-    assert logs["leader"]["bad_messages"] == sent["tick0"] + sent["net"]
+    assert logs["agent1"]["bad_messages"] == sent["tick1"]
+    assert logs["agent2"]["bad_messages"] == sent["tick2"]
+    assert logs["leader"]["bad_messages"] == sent["tick0"]
     assert m["solver"]["deadline_misses"] == 0
     sc = parse_scenario(__import__("yaml").safe_load(Path(cfg).read_text()))
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))

@@ -10,10 +10,9 @@ from ndmpc.bus import keys
 from ndmpc.bus.messages import (
     BadMessage,
     StateMessage,
-    decode_net,
+    broadcast_entry,
     decode_state,
     decode_tick,
-    encode_net,
     encode_state,
     encode_tick,
 )
@@ -38,12 +37,29 @@ def test_state_round_trip_is_exact_and_small() -> None:
     assert len(raw) < 2 * 8 * (4 + 12)  # near the payload: a configuration and a 3 x 4 plan
 
 
-def test_net_and_tick_round_trip() -> None:
-    b = [state(vid=v).broadcast for v in (0, 1, 2)]
-    k, got = decode_net(encode_net(RUN, 9, b), run=RUN, horizon=3)
-    assert k == 9 and [g.vehicle for g in got] == [0, 1, 2]
-    k, q, u = decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4)), run=RUN, vid=2)
-    assert k == 5 and q.tolist() == [1, 1, 1, 1] and u.tolist() == [0, 0, 0, 0]
+def test_tick_round_trip_carries_the_delivered_broadcasts() -> None:
+    b = [state(vid=v, k=4).broadcast for v in (0, 1, 2)]
+    tick = decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [broadcast_entry(x) for x in b]),
+                       run=RUN, vid=2, horizon=3)
+    assert tick.k == 5 and tick.q.tolist() == [1, 1, 1, 1] and tick.u_applied.tolist() == [0, 0, 0, 0]
+    assert [(g.vehicle, g.k) for g in tick.delivered] == [(0, 4), (1, 4), (2, 4)]
+    np.testing.assert_array_equal(tick.delivered[1].plan, b[1].plan)
+
+
+def test_tick_refuses_broadcasts_from_the_future_and_bad_entries() -> None:
+    future = [broadcast_entry(state(vid=1, k=6).broadcast)]
+    with pytest.raises(BadMessage, match="stamped 6 delivered at sample 5"):
+        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), future), run=RUN, vid=2, horizon=3)
+    with pytest.raises(BadMessage, match="each entry"):
+        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [[1, True, b"", b""]]), run=RUN, vid=2, horizon=3)
+
+
+def test_state_carries_the_fault_mode() -> None:
+    msg = StateMessage(state().broadcast, mode=3, followed=1, leader_age=9)
+    back = decode_state(encode_state(RUN, msg), run=RUN, horizon=3)
+    assert (back.mode, back.followed, back.leader_age) == (3, 1, 9)
+    with pytest.raises(BadMessage, match="fault mode"):
+        decode_state(tamper(mode=7), run=RUN, horizon=3)
 
 
 def tamper(**fields) -> bytes:

@@ -106,7 +106,7 @@ def solo_controller(**overrides) -> AgentController:
 
 def news_for(ctrl: AgentController, q_leader, others: dict[int, np.ndarray], k: int = 0) -> dict[int, Broadcast]:
     p = ctrl.horizon
-    news = {ctrl.leader_id: Broadcast(ctrl.leader_id, k - 1, np.asarray(q_leader, float), np.zeros((p, 4)))}
+    news = {ctrl.policy.leader: Broadcast(ctrl.policy.leader, k - 1, np.asarray(q_leader, float), np.zeros((p, 4)))}
     for vid, q in others.items():
         news[vid] = Broadcast(vid, k - 1, np.asarray(q, float), np.zeros((p, 4)))
     return news
@@ -170,7 +170,7 @@ def test_contraction_constraint_binds() -> None:
     slack = []
     for h in range(P):
         d = formation_update(d, dec.plan[h], np.zeros(4))
-        e = np.linalg.norm((d - ctrl.d_des)[:3])
+        e = np.linalg.norm((d - ctrl.policy.d_des)[:3])
         bound = np.linalg.norm(s**h * a) + ctrl.scenario.safety.d_contraction_m
         assert e <= bound + 1e-6
         slack.append(bound - e)

@@ -23,8 +23,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from ndmpc.simulate import run_simulation
 
     scenario = load_scenario(args.config)
-    record, wall = run_simulation(scenario, show_progress=sys.stderr.isatty() and not args.quiet)
-    metrics = write_artefacts(record, scenario, args.out, wall_s=wall)
+    record, wall, network = run_simulation(scenario, show_progress=sys.stderr.isatty() and not args.quiet)
+    metrics = write_artefacts(record, scenario, args.out, wall_s=wall, extra={"network": network})
     print(summary(metrics, args.out))
     return 0
 
@@ -43,8 +43,21 @@ def summary(metrics: dict, out: Path) -> str:
         f"  solves {s['solves']}, failures {s['failures']}, fallbacks {s['fallbacks']}, "
         f"deadline misses {s['deadline_misses']}, rescued {s['sqp_rescued_by_ipopt']}; "
         f"solve ms p50 {s['solve_ms']['p50']:.3f} p99 {s['solve_ms']['p99']:.3f}\n"
-        f"  artefacts in {out}/"
+        + _faults_line(metrics)
+        + f"  artefacts in {out}/"
     )
+
+
+def _faults_line(metrics: dict) -> str:
+    """One line on the network's faults and the agents' fault modes, when there were any."""
+    f, net = metrics.get("faults", {}), metrics.get("network", {})
+    modes = f.get("samples_in_mode", {})
+    if not (f.get("switches") or f.get("lost_samples") or net.get("lost") or net.get("cut")):
+        return ""
+    return (f"  faults: {f['switches']} mode switches (agent-samples in predict {modes['predict']}, hold "
+            f"{modes['hold']}, reparent {modes['reparent']}), {f['lost_samples']} agent-samples lost, "
+            f"{f['rejoins']} rejoins; network lost {net.get('lost', 0)}, cut {net.get('cut', 0)} of "
+            f"{net.get('sent', 0)} messages\n")
 
 
 def cmd_check(args: argparse.Namespace) -> int:

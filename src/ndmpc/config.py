@@ -62,8 +62,90 @@ class Safety(_Strict):
     s_max: float = Field(0.99, ge=0, lt=1, description="upper bound of the eigenvalues of S (25c)")
 
 
-class Network(_Strict):
+Probability = Annotated[float, Field(ge=0, le=1)]
+
+
+class LinkFaults(_Strict):
+    """How one directed link (sender -> receiver) treats each broadcast; defaults are ideal.
+
+    Delays are whole samples (the flight is lock-step). A broadcast stamped k is delivered at
+    ``k + tau + j`` with ``j`` uniform in ``0..jitter``, unless it is lost; a reordered one is
+    held ``jitter + 2`` samples more, so it arrives after its successor; a duplicated one is
+    delivered a second time with its own delay.
+    """
+
+    tau: int | None = Field(None, ge=1, description="delay [samples]; None: network.tau")
+    jitter: int = Field(0, ge=0, le=50, description="extra delay, uniform in 0..jitter [samples]")
+    loss: Probability = Field(0.0, description="Bernoulli loss probability of each message")
+    burst_enter: Probability = Field(
+        0.0, description="burst loss (Gilbert-Elliott): probability per sample that the link enters "
+        "its bad state, where every message is lost")
+    burst_leave: Probability = Field(0.5, description="probability per sample of leaving the bad state")
+    duplicate: Probability = Field(0.0, description="probability that a message is delivered twice")
+    reorder: Probability = Field(0.0, description="probability that a message is overtaken by its successor")
+
+    @model_validator(mode="after")
+    def _leaves(self) -> LinkFaults:
+        if self.burst_enter > 0 and self.burst_leave <= 0:
+            raise ValueError("burst_leave must be > 0 when burst_enter > 0 (the link would never recover)")
+        if self.loss >= 1:
+            raise ValueError("loss must be < 1 (a link that loses everything is a cut: use network.cuts)")
+        return self
+
+
+class LinkOverride(LinkFaults):
+    """Faults of the links from ``sender`` to ``receiver`` (either may be ``"*"``: every vehicle)."""
+
+    sender: int | Literal["*"]
+    receiver: int | Literal["*"]
+
+
+class Cut(_Strict):
+    """Links that deliver nothing over samples ``from_step <= k < to_step`` (by send sample)."""
+
+    from_step: int = Field(ge=0)
+    to_step: int = Field(ge=1)
+    vehicles: list[int] = Field(default_factory=list, description="every link to and from these vehicles")
+    links: list[tuple[int, int]] = Field(default_factory=list, description="(sender, receiver) pairs")
+
+    @model_validator(mode="after")
+    def _span(self) -> Cut:
+        if self.to_step <= self.from_step:
+            raise ValueError("to_step must be after from_step")
+        if not self.vehicles and not self.links:
+            raise ValueError("name the vehicles or the links that are cut")
+        return self
+
+
+class Network(LinkFaults):
+    """The emulated network between vehicles: the defaults of every link, per-link overrides
+    (applied in order) and scheduled cuts. With only ``tau`` set it is the paper's: every
+    broadcast arrives exactly ``tau`` samples after its stamp."""
+
     tau: int = Field(1, ge=1, description="delivery delay of every inter-vehicle message [samples]")
+    links: list[LinkOverride] = Field(default_factory=list)
+    cuts: list[Cut] = Field(default_factory=list)
+
+
+class Faults(_Strict):
+    """The agents' fault-tolerant policy, by the age of their leader's freshest data
+    (``age = k - stamp`` [samples]); ``None`` derives the value as documented.
+
+    - ``age <= fresh_age``: nominal (SPEC 4's prediction);
+    - ``fresh_age < age <= hold_age``: *predict*, the leader keeps its last predicted motion;
+    - ``age > hold_age``: *hold*, the leader is taken to stop where that prediction put it at
+      ``hold_age``;
+    - ``age > reparent_age``: *reparent*, follow the nearest ancestor whose data is fresh, at the
+      composed offset; back to the own leader as soon as its data is fresh again.
+    """
+
+    fresh_age: int | None = Field(None, ge=1, description="None: the largest tau + jitter of the network")
+    hold_age: int | None = Field(None, ge=1, description="None: fresh_age + horizon")
+    reparent_age: int | None = Field(None, ge=1, description="None: hold_age + horizon")
+    reparent: bool = True
+    on_agent_loss: Literal["continue", "end"] = Field(
+        "continue", description="distributed flight: when an agent or V0's process disappears, fly on "
+        "(its vehicle finishes its last plan and hovers) or end the flight")
 
 
 class Options(_Strict):
@@ -129,6 +211,7 @@ class Scenario(_Strict):
     weights: Weights
     safety: Safety
     network: Network = Network()
+    faults: Faults = Faults()
     options: Options = Options()
     solver: Solver = Solver()
     leader: Leader
@@ -167,6 +250,18 @@ class Scenario(_Strict):
                         f"vehicles: start of {va.id} and {vb.id} are {dist:.3f} m apart horizontally, "
                         f"inside the collision radius {radius:.3f} m (d_safe + sqrt(2) * v_bar)"
                     )
+        known = {VIRTUAL_LEADER_ID, *ids}
+        for n, o in enumerate(self.network.links):
+            for end in ("sender", "receiver"):
+                if getattr(o, end) != "*" and getattr(o, end) not in known:
+                    raise ValueError(f"network.links.{n}.{end}: no vehicle {getattr(o, end)}")
+        for n, c in enumerate(self.network.cuts):
+            for v in [*c.vehicles, *(x for link in c.links for x in link)]:
+                if v not in known:
+                    raise ValueError(f"network.cuts.{n}: no vehicle {v}")
+        ages = self.fault_ages
+        if not ages[0] <= ages[1] <= ages[2]:
+            raise ValueError(f"faults: need fresh_age <= hold_age <= reparent_age, got {ages}")
         if self.leader.reference[-1].until_step < self.steps:
             raise ValueError(
                 f"leader.reference: the last segment ends at {self.leader.reference[-1].until_step}, "
@@ -202,6 +297,24 @@ class Scenario(_Strict):
     def collision_radius_m(self) -> float:
         """Right-hand side of (21): ``d_safe + sqrt(2) * v_bar`` [m]."""
         return self.safety.d_safe_m + math.sqrt(2.0) * self.v_bar
+
+    @property
+    def worst_delay(self) -> int:
+        """The largest nominal delay of any link, ``tau + jitter`` [samples]."""
+        net = self.network
+        delays = [net.tau + net.jitter]
+        for o in net.links:
+            delays.append((o.tau or net.tau) + o.jitter)
+        return max(delays)
+
+    @property
+    def fault_ages(self) -> tuple[int, int, int]:
+        """``(fresh_age, hold_age, reparent_age)`` [samples], defaults resolved (see Faults)."""
+        f = self.faults
+        fresh = f.fresh_age if f.fresh_age is not None else self.worst_delay
+        hold = f.hold_age if f.hold_age is not None else fresh + self.horizon
+        reparent = f.reparent_age if f.reparent_age is not None else hold + self.horizon
+        return fresh, hold, reparent
 
     def vehicle(self, vid: int) -> Vehicle:
         for v in self.vehicles:

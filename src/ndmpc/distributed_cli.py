@@ -45,7 +45,20 @@ def cmd_fly(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.config)
     return fly(scenario, args.config, args.out, run_id=args.run_id, rerun_connect=args.rerun_connect,
-               spawn_viewer=args.spawn, no_rerun=args.no_rerun)
+               spawn_viewer=args.spawn, no_rerun=args.no_rerun, pace_ms=args.pace_ms)
+
+
+def cmd_secure_config(args: argparse.Namespace) -> int:
+    from ndmpc.bus.secure import write_secure_configs
+
+    written = write_secure_configs(load_scenario(args.config), args.out, run_id=args.run_id,
+                                   router_host=args.router_host, port=args.port, hosts=args.host or None,
+                                   install_dir=args.install_dir)
+    print(f"ndmpc secure-config: {len(written)} files in {args.out}/ for run {args.run_id!r}\n"
+          f"  router:  ndmpc router --zenoh-config {args.out}/router.json5 --run-id {args.run_id}\n"
+          f"  agent i: ndmpc agent --config CONFIG --id i --zenoh-config {args.out}/agent<i>.json5 --run-id {args.run_id}\n"
+          f"  (and leader.json5, supervisor.json5 likewise; users.txt and ca.key stay secret)")
+    return 0
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -65,6 +78,9 @@ def _rerun_args(p: argparse.ArgumentParser) -> None:
                    "(env NDMPC_RERUN_CONNECT)")
     p.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer and stream to it")
     p.add_argument("--no-rerun", action="store_true", help="write no flight.rrd (benchmarks)")
+    p.add_argument("--pace-ms", type=float, default=float(os.environ.get("NDMPC_PACE_MS", "0")),
+                   help="each sample lasts at least this many milliseconds of wall time, e.g. 1000 for "
+                   "the paper's Ts in real time (env NDMPC_PACE_MS; default 0: as fast as the agents)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -107,6 +123,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run-id", type=run_id_arg, help="default: <scenario name>-<random>")
     _rerun_args(p)
     p.set_defaults(func=cmd_fly)
+
+    p = sub.add_parser("secure-config", help="TLS, passwords and access control for a flight across hosts")
+    p.add_argument("config", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="folder for certificates and zenoh configs")
+    p.add_argument("--run-id", type=run_id_arg, required=True, help="the run the access rules are for")
+    p.add_argument("--router-host", default="localhost", help="name or address the processes connect to")
+    p.add_argument("--host", action="append", help="more names/addresses for the router certificate (repeatable)")
+    p.add_argument("--port", type=int, default=7447)
+    p.add_argument("--install-dir", type=Path, help="where the folder will be on the hosts (default: --out)")
+    p.set_defaults(func=cmd_secure_config)
 
     p = sub.add_parser("replay", help="open a flight.rrd in the Rerun viewer")
     p.add_argument("recording", type=Path)

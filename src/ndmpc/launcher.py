@@ -54,7 +54,7 @@ def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = GR
 
 
 def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = None, rerun_connect: str | None = None,
-        spawn_viewer: bool = False, no_rerun: bool = False, startup_timeout: float = 60.0) -> int:
+        spawn_viewer: bool = False, no_rerun: bool = False, startup_timeout: float = 60.0, pace_ms: float = 0.0) -> int:
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
@@ -89,13 +89,19 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
             sup_args.append("--spawn")
         if no_rerun:
             sup_args.append("--no-rerun")
+        if pace_ms > 0:
+            sup_args += ["--pace-ms", str(pace_ms)]
         supervisor = _spawn(sup_args, logs / "supervisor.log")
         procs.append(supervisor)
-        forwarded = False
+        forwarded = None
         while supervisor.poll() is None:
-            if stopping["sig"] is not None and not forwarded:
+            if stopping["sig"] is not None and forwarded is None:
                 os.killpg(supervisor.pid, signal.SIGTERM)
-                forwarded = True
+                forwarded = time.monotonic()
+            if forwarded is not None and time.monotonic() - forwarded > GRACE_S:
+                print(f"ndmpc fly: the supervisor did not stop within {GRACE_S:.0f} s; killed", file=sys.stderr)
+                os.killpg(supervisor.pid, signal.SIGKILL)
+                forwarded = float("inf")
             time.sleep(0.05)
         rc = supervisor.returncode
         for p in procs[1:-1]:  # leader and agents leave on the supervisor's stop message
@@ -117,6 +123,8 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
         dist["processes"] = len(procs)
         m["distributed"] = dist
         metrics_path.write_text(json.dumps(m, indent=2) + "\n")
-    if stopping["sig"] is not None and rc == 0:
+    if stopping["sig"] is not None and rc <= 0:  # a clean stop, or killed before it could handle the signal
         rc = 130
+    elif rc < 0:
+        rc = 128 - rc  # killed by a signal, shell style
     return rc

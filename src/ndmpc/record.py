@@ -21,6 +21,12 @@ rescued            (K, N)          the fast SQP solve failed and the Ipopt retry
 fallback           (K, N)          the applied input came from the previous plan
 deadline_miss      (K, N)          distributed flight: the agent missed the sample's deadline
 iterations         (K, N)          solver iterations
+mode               (K, N)          fault mode of each agent (0 nominal, 1 predict, 2 hold, 3 reparent;
+                                   :mod:`ndmpc.control.policy`); -1 where the agent was gone
+followed           (K, N)          the vehicle each agent followed (its leader unless re-parented)
+leader_age         (K, N)          age of the agent's freshest data from its own leader [samples]
+lost               (K, N)          distributed flight: the agent's process was gone (its vehicle
+                                   flew the rest of its last plan, then hovered)
 sample_time_s      ()              Ts [s]
 =================  ==============  ===================================================================
 """
@@ -38,7 +44,9 @@ from ndmpc.config import Scenario
 from ndmpc.model import displacement, horizontal_separations, wrap_angle
 
 ARRAYS = ("ids", "leaders", "q", "u", "plans", "d", "d_des", "solve_ms", "success", "rescued", "fallback",
-          "deadline_miss", "iterations", "sample_time_s")
+          "deadline_miss", "iterations", "mode", "followed", "leader_age", "lost", "sample_time_s")
+PER_AGENT = ("solve_ms", "success", "rescued", "fallback", "deadline_miss", "iterations", "mode", "followed",
+             "leader_age", "lost")
 FINAL_WINDOW = 100  # samples over which final errors are taken
 VIOLATION_TOL = 1e-9
 
@@ -59,6 +67,10 @@ class FlightRecord:
     fallback: np.ndarray
     deadline_miss: np.ndarray
     iterations: np.ndarray
+    mode: np.ndarray
+    followed: np.ndarray
+    leader_age: np.ndarray
+    lost: np.ndarray
     sample_time_s: float
 
     @classmethod
@@ -82,6 +94,10 @@ class FlightRecord:
             fallback=np.zeros((K, n), bool),
             deadline_miss=np.zeros((K, n), bool),
             iterations=np.zeros((K, n), np.int32),
+            mode=np.full((K, n), -1, np.int8),
+            followed=np.tile(leaders[1:].astype(np.int32), (K, 1)),
+            leader_age=np.full((K, n), -1, np.int32),
+            lost=np.zeros((K, n), bool),
             sample_time_s=scenario.sample_time_s,
         )
 
@@ -93,10 +109,8 @@ class FlightRecord:
         """The first ``steps`` samples (an interrupted flight keeps what ran)."""
         return FlightRecord(
             ids=self.ids, leaders=self.leaders, q=self.q[: steps + 1], u=self.u[:steps],
-            plans=self.plans[:steps], d_des=self.d_des, solve_ms=self.solve_ms[:steps],
-            success=self.success[:steps], rescued=self.rescued[:steps], fallback=self.fallback[:steps],
-            deadline_miss=self.deadline_miss[:steps], iterations=self.iterations[:steps],
-            sample_time_s=self.sample_time_s,
+            plans=self.plans[:steps], d_des=self.d_des, sample_time_s=self.sample_time_s,
+            **{name: getattr(self, name)[:steps] for name in PER_AGENT},
         )
 
     @property
@@ -174,9 +188,37 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
             "deadline_misses": int(record.deadline_miss.sum()),
             "solve_ms": percentiles(record.solve_ms),
         },
+        "faults": fault_metrics(record),
         "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
         "wall_s": float(wall_s),
     }
+
+
+def fault_metrics(record: FlightRecord) -> dict[str, Any]:
+    """Fault modes and switches per agent, re-parented and lost samples (``metrics.json``:
+    ``faults``). A switch is a change of mode or of the vehicle followed between two samples
+    the agent flew."""
+    from ndmpc.control.policy import MODES
+
+    out: dict[str, Any] = {"switches": 0, "samples_in_mode": dict.fromkeys(MODES, 0), "lost_samples": 0,
+                           "rejoins": 0, "agents": {}}
+    for n, vid in enumerate(record.ids[1:]):
+        mode, followed, lost = record.mode[:, n], record.followed[:, n], record.lost[:, n]
+        flown = mode >= 0
+        key = np.stack([mode, followed], axis=1)[flown]
+        switches = int(np.sum(np.any(key[1:] != key[:-1], axis=1))) if key.shape[0] > 1 else 0
+        rejoins = int(np.sum(lost[:-1] & ~lost[1:]))
+        agent = {"switches": switches, "lost_samples": int(lost.sum()), "rejoins": rejoins,
+                 "max_leader_age": int(record.leader_age[:, n].max(initial=-1)),
+                 "followed": sorted({int(f) for f in followed[flown]}),
+                 "samples_in_mode": {m: int(np.sum(mode == c)) for c, m in enumerate(MODES)}}
+        out["agents"][str(int(vid))] = agent
+        out["switches"] += switches
+        out["lost_samples"] += agent["lost_samples"]
+        out["rejoins"] += rejoins
+        for m in MODES:
+            out["samples_in_mode"][m] += agent["samples_in_mode"][m]
+    return out
 
 
 def write_metrics(metrics: dict[str, Any], path: str | Path) -> None:

@@ -2,7 +2,8 @@
 
 Information pattern (SPEC section 4), sample by sample:
 
-1. the network delivers every broadcast stamped ``k - tau``;
+1. the emulated network delivers to each agent what its links carry at k (every broadcast
+   stamped ``k - tau`` with the paper's network; :class:`ndmpc.supervisor.network.Network`);
 2. every agent decides from its own configuration at k (no delay), the input applied at k-1,
    and the freshest broadcasts it holds (:class:`ndmpc.control.AgentController`);
 3. every vehicle, V0 included, broadcasts its configuration at k and its plan;
@@ -22,21 +23,14 @@ from ndmpc.control.information import Broadcast, Inbox, prior_broadcast
 from ndmpc.control.problem import build_problem
 from ndmpc.leader.reference import reference_inputs
 from ndmpc.record import FlightRecord
-from ndmpc.supervisor.world import DelayLine, World
-
-
-def listens_to(scenario: Scenario, vehicle_id: int) -> list[int]:
-    """The vehicles whose broadcasts agent ``vehicle_id`` uses: its leader and every other
-    vehicle (for the collision constraint (21), l = 1..N, l != i)."""
-    leader = scenario.vehicle(vehicle_id).leader
-    others = [v for v in scenario.ids if v != vehicle_id]
-    return sorted({leader, *others})
+from ndmpc.supervisor.network import Network, listens_to
+from ndmpc.supervisor.world import World
 
 
 def priors(scenario: Scenario, sources: list[int]) -> dict[int, Broadcast]:
     """:func:`prior_broadcast` of each source: everyone at rest at its start."""
     starts = {VIRTUAL_LEADER_ID: scenario.leader.start, **{v.id: v.start for v in scenario.vehicles}}
-    return {s: prior_broadcast(s, np.asarray(starts[s]), scenario.horizon, scenario.network.tau) for s in sources}
+    return {s: prior_broadcast(s, np.asarray(starts[s]), scenario.horizon) for s in sources}
 
 
 def leader_plan(u0: np.ndarray, k: int, horizon: int) -> np.ndarray:
@@ -55,6 +49,7 @@ def simulate(
     *,
     progress: Callable[[int], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    network: dict | None = None,
 ) -> FlightRecord:
     """Fly the scenario in one process and return its record.
 
@@ -63,12 +58,13 @@ def simulate(
     progress : called with k after each sample (a progress bar).
     should_stop : polled each sample; a true answer ends the flight early, and the record
         keeps every sample that ran.
+    network : when given, filled with the network's report (what it lost, cut, duplicated).
     """
     K, p = scenario.steps, scenario.horizon
     controllers = make_controllers(scenario)
     inboxes = {vid: Inbox(priors(scenario, listens_to(scenario, vid))) for vid in scenario.ids}
     world = World(scenario)
-    net = DelayLine(scenario.network.tau)
+    net = Network(scenario)
     u0 = reference_inputs(scenario, K + p)
     rec = FlightRecord.empty(scenario)
     rec.q[0] = world.q
@@ -78,10 +74,9 @@ def simulate(
         if should_stop is not None and should_stop():
             ran = k
             break
-        for msg in net.due(k):
-            for inbox in inboxes.values():
-                if msg.vehicle in inbox.news:
-                    inbox.receive(msg)
+        for receiver, msgs in net.due(k).items():
+            for msg in msgs:
+                inboxes[receiver].receive(msg)
         u = np.zeros_like(world.q)
         u[0] = u0[k]
         rec.plans[k, 0] = leader_plan(u0, k, p)
@@ -94,28 +89,34 @@ def simulate(
             rec.rescued[k, n - 1] = dec.rescued
             rec.fallback[k, n - 1] = dec.fallback
             rec.iterations[k, n - 1] = dec.iterations
-        for n, vid in enumerate(world.ids):
-            net.send(Broadcast(vid, k, world.q[n].copy(), rec.plans[k, n].copy()))
+            rec.mode[k, n - 1] = dec.choice.mode
+            rec.followed[k, n - 1] = dec.choice.leader
+            rec.leader_age[k, n - 1] = dec.choice.age
+        net.send(k, [Broadcast(vid, k, world.q[n].copy(), rec.plans[k, n].copy()) for n, vid in enumerate(world.ids)])
         rec.u[k] = u
         world.apply(u)
         rec.q[k + 1] = world.q
         u_applied = u
         if progress is not None:
             progress(k)
+    if network is not None:
+        network.update(net.report())
     return rec if ran == K else rec.truncated(ran)
 
 
-def run_simulation(scenario: Scenario, *, show_progress: bool = False) -> tuple[FlightRecord, float]:
-    """:func:`simulate` with an optional tqdm bar; returns the record and wall time [s]."""
+def run_simulation(scenario: Scenario, *, show_progress: bool = False) -> tuple[FlightRecord, float, dict]:
+    """:func:`simulate` with an optional tqdm bar; returns the record, wall time [s] and the
+    network's report (:meth:`Network.report`)."""
     bar = None
     if show_progress:
         from tqdm import tqdm
 
         bar = tqdm(total=scenario.steps, unit="sample", desc=f"simulate {scenario.name}")
     t0 = time.perf_counter()
+    network: dict = {}
     try:
-        rec = simulate(scenario, progress=(lambda k: bar.update(1)) if bar else None)
+        rec = simulate(scenario, progress=(lambda k: bar.update(1)) if bar else None, network=network)
     finally:
         if bar is not None:
             bar.close()
-    return rec, time.perf_counter() - t0
+    return rec, time.perf_counter() - t0, network

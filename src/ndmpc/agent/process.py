@@ -16,7 +16,8 @@ from ndmpc.bus.session import open_session
 from ndmpc.config import Scenario
 from ndmpc.control.controller import AgentController
 from ndmpc.control.information import Broadcast, Inbox
-from ndmpc.simulate import listens_to, priors
+from ndmpc.simulate import priors
+from ndmpc.supervisor.network import listens_to
 
 
 class AgentNode:
@@ -34,7 +35,8 @@ class AgentNode:
                 self.inbox.receive(b)
         dec = self.controller.decide(k, q, u_applied, self.inbox.news)
         return StateMessage(Broadcast(self.vid, k, q, dec.plan), solve_ms=dec.solve_ms, success=dec.success,
-                            rescued=dec.rescued, fallback=dec.fallback, iterations=dec.iterations)
+                            rescued=dec.rescued, fallback=dec.fallback, iterations=dec.iterations,
+                            mode=dec.choice.mode, followed=dec.choice.leader, leader_age=dec.choice.age)
 
 
 def run(scenario: Scenario, vid: int, args: argparse.Namespace) -> int:
@@ -48,7 +50,8 @@ def run(scenario: Scenario, vid: int, args: argparse.Namespace) -> int:
     print(json.dumps({"agent": vid, "stop_reason": stats.stop_reason, "samples": stats.samples, "solves": c.solves, "failures": c.failures,
                       "fallbacks": c.fallbacks, "rescues": c.rescues,
                       "clipped": c.clipped, "solver_statuses": c.statuses, "bad_messages": stats.bad_messages,
-                      "bad_reasons": stats.bad_reasons,
+                      "bad_reasons": stats.bad_reasons, "modes": c.modes, "switches": c.switches,
+                      "stale_ticks": stats.stale_ticks, "skipped_ticks": stats.skipped_ticks,
                       "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
                       "solve_ms_total": float(sum(c.solve_ms)),
                       "cpu_s_flight": time.process_time() - cpu0,

@@ -6,10 +6,9 @@ key                                             content (msgpack, see :mod:`.mes
 ==============================================  =========================================
 ``ndmpc/<run>/vehicle/<id>/state``              a vehicle's broadcast of sample k (agent or
                                                 V0 -> supervisor): configuration and plan
-``ndmpc/<run>/supervisor/net``                  the broadcasts the network delivers at k
-                                                (stamped ``k - tau``), one bundle a sample
 ``ndmpc/<run>/supervisor/tick/<id>``            sample k begins: vehicle id's measured
-                                                configuration and the input applied at k-1
+                                                configuration, the input applied at k-1 and
+                                                the broadcasts its network links deliver at k
 ``ndmpc/<run>/supervisor/stop``                 the flight is over (or aborted)
 ``ndmpc/<run>/alive/<role>/<id>``               liveliness tokens (role: agent, leader,
                                                 supervisor)
@@ -33,10 +32,6 @@ def check_run_id(run_id: str) -> str:
 
 def state(run: str, vid: int | str) -> str:
     return f"{PREFIX}/{run}/vehicle/{vid}/state"
-
-
-def net(run: str) -> str:
-    return f"{PREFIX}/{run}/supervisor/net"
 
 
 def tick(run: str, vid: int | str) -> str:

@@ -7,7 +7,7 @@ Arrays travel as raw little-endian float64 bytes (exact, compact): a configurati
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
@@ -83,7 +83,9 @@ class StateMessage:
     rescued: bool = False
     fallback: bool = False
     iterations: int = 0
-    extra: dict = field(default_factory=dict)
+    mode: int = 0  # fault mode (ndmpc.control.policy.MODES)
+    followed: int = -1  # the vehicle followed at k (-1: V0's own message)
+    leader_age: int = -1  # age of the freshest data from the own leader [samples]
 
 
 def encode_state(run: str, msg: StateMessage) -> bytes:
@@ -93,6 +95,7 @@ def encode_state(run: str, msg: StateMessage) -> bytes:
         "q": _f64(b.q), "plan": _f64(b.plan),
         "solve_ms": float(msg.solve_ms), "ok": bool(msg.success), "rescued": bool(msg.rescued),
         "fallback": bool(msg.fallback), "iter": int(msg.iterations),
+        "mode": int(msg.mode), "lead": int(msg.followed), "age": int(msg.leader_age),
     })
 
 
@@ -108,47 +111,62 @@ def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None =
     try:
         diagnostics = dict(solve_ms=float(d.get("solve_ms", float("nan"))), success=bool(d.get("ok", True)),
                            rescued=bool(d.get("rescued", False)), fallback=bool(d.get("fallback", False)),
-                           iterations=int(d.get("iter", 0)))
+                           iterations=int(d.get("iter", 0)), mode=int(d.get("mode", 0)),
+                           followed=int(d.get("lead", -1)), leader_age=int(d.get("age", -1)))
     except (TypeError, ValueError, OverflowError):
-        raise BadMessage("diagnostics: solve_ms, ok, rescued, fallback, iter of the wrong types") from None
+        raise BadMessage("diagnostics: solve_ms, ok, rescued, fallback, iter, mode, lead, age of the wrong types") from None
+    if not 0 <= diagnostics["mode"] < 4:
+        raise BadMessage(f"diagnostics: fault mode {diagnostics['mode']} unknown")
     return StateMessage(Broadcast(d["id"], k, q, plan), **diagnostics)
 
 
-def encode_net(run: str, k: int, broadcasts: list[Broadcast]) -> bytes:
-    return msgpack.packb({
-        "v": SCHEMA, "t": "net", "run": run, "id": 0, "k": int(k),
-        "msgs": [[int(b.vehicle), int(b.k), _f64(b.q), _f64(b.plan)] for b in broadcasts],
-    })
+def broadcast_entry(b: Broadcast) -> list:
+    """A broadcast as a tick carries it: ``[id, k, q bytes, plan bytes]`` (encode once, send to
+    every receiver)."""
+    return [int(b.vehicle), int(b.k), _f64(b.q), _f64(b.plan)]
 
 
-def decode_net(payload: bytes, *, run: str, horizon: int, steps: int | None = None) -> tuple[int, list[Broadcast]]:
-    d = _header(_unpack(payload), run, "net")
-    if d["id"] != 0:
-        raise BadMessage(f"net bundle from id {d['id']}: only the supervisor (0) sends them")
+@dataclass(frozen=True)
+class Tick:
+    """Sample k begins for one vehicle: what it measures and what its network links deliver.
+
+    Attributes
+    ----------
+    k : the sample.
+    q : (4,) measured configuration at k [earth frame].
+    u_applied : (4,) the input applied at k-1 [normalised; body frame].
+    delivered : the broadcasts that reach this vehicle at k (stamped k - tau or older).
+    """
+
+    k: int
+    q: np.ndarray
+    u_applied: np.ndarray
+    delivered: list[Broadcast]
+
+
+def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray, entries: list[list] = ()) -> bytes:
+    """``entries`` are :func:`broadcast_entry` items."""
+    return msgpack.packb({"v": SCHEMA, "t": "tick", "run": run, "id": int(vid), "k": int(k),
+                          "q": _f64(q), "u": _f64(u_applied), "msgs": list(entries)})
+
+
+def decode_tick(payload: bytes, *, run: str, vid: int, horizon: int, steps: int | None = None) -> Tick:
+    d = _header(_unpack(payload), run, "tick")
+    if d["id"] != vid:
+        raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
     k = _sample(d["k"], steps)
+    q, u = _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
     msgs = d.get("msgs")
     if not isinstance(msgs, list):
         raise BadMessage("msgs: expected a list")
     out = []
     for m in msgs:
-        if not (isinstance(m, list) and len(m) == 4 and isinstance(m[0], int) and isinstance(m[1], int)):
+        if not (isinstance(m, list) and len(m) == 4 and all(isinstance(x, int) and not isinstance(x, bool) for x in m[:2])):
             raise BadMessage("msgs: each entry is [id, k, q, plan]")
         if m[1] > k:
             raise BadMessage(f"msgs: a broadcast stamped {m[1]} delivered at sample {k}")
-        out.append(Broadcast(m[0], m[1], _array(m[2], (4,), "q"), _array(m[3], (horizon, 4), "plan")))
-    return k, out
-
-
-def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray) -> bytes:
-    return msgpack.packb({"v": SCHEMA, "t": "tick", "run": run, "id": int(vid), "k": int(k),
-                          "q": _f64(q), "u": _f64(u_applied)})
-
-
-def decode_tick(payload: bytes, *, run: str, vid: int, steps: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
-    d = _header(_unpack(payload), run, "tick")
-    if d["id"] != vid:
-        raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
-    return _sample(d["k"], steps), _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
+        out.append(Broadcast(m[0], m[1], _array(m[2], (4,), "msgs q"), _array(m[3], (horizon, 4), "msgs plan")))
+    return Tick(k, q, u, out)
 
 
 def encode_stop(run: str, reason: str) -> bytes:

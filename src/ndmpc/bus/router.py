@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -17,13 +18,17 @@ READY = "ndmpc router listening on"
 
 def run(args: argparse.Namespace) -> int:
     args.mode = "router"
-    endpoints = list(args.listen) or ["tcp/0.0.0.0:7447"]
+    endpoints = list(args.listen)
+    if not endpoints and args.zenoh_config:  # a config file's own listeners (ndmpc secure-config)
+        endpoints = json.loads(zenoh.Config.from_file(args.zenoh_config).get_json("listen/endpoints") or "[]")
+    endpoints = endpoints or ["tcp/0.0.0.0:7447"]
     resolved = []
     for ep in endpoints:
         # zenoh 1.10 does not report the port it picked for :0, so pick one here
-        if ep.startswith("tcp/") and ep.endswith(":0"):
-            host = ep[4:].rsplit(":", 1)[0]
-            ep = f"tcp/{host}:{free_tcp_port(host if host != '0.0.0.0' else '127.0.0.1')}"
+        proto, _, address = ep.partition("/")
+        if proto in ("tcp", "tls") and address.endswith(":0"):
+            host = address.rsplit(":", 1)[0]
+            ep = f"{proto}/{host}:{free_tcp_port(host if host != '0.0.0.0' else '127.0.0.1')}"
         resolved.append(ep)
     args.listen = resolved
     done = threading.Event()

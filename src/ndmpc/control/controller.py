@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.control.information import Broadcast, predict
+from ndmpc.control.information import Broadcast
+from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice, predict_aged
 from ndmpc.control.problem import LocalProblem, build_problem
 from ndmpc.control.solver import CompiledSqp, NlpSolver
 from ndmpc.model import displacement, formation_update
@@ -32,6 +33,9 @@ class Decision:
     fallback : the input is the previous plan's next element (the solve failed).
     iterations : solver iterations.
     cost : objective value of the returned iterate.
+    status : the solver's status text.
+    rescued : the fast SQP solve failed and the Ipopt retry succeeded.
+    choice : whom the agent followed and in which fault mode (:mod:`ndmpc.control.policy`).
     """
 
     u: np.ndarray
@@ -43,6 +47,7 @@ class Decision:
     cost: float
     status: str
     rescued: bool
+    choice: LeaderChoice
 
 
 @dataclass
@@ -54,6 +59,8 @@ class ControllerStats:
     rescues: int = 0
     clipped: int = 0
     statuses: dict[str, int] = field(default_factory=dict)
+    modes: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MODES, 0))  # samples in each
+    switches: int = 0  # changes of fault mode or of the vehicle followed
 
 
 def clip_to_limits(u: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> np.ndarray:
@@ -67,6 +74,9 @@ def clip_to_limits(u: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_m
 def fallback_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> np.ndarray:
     """SPEC 3's safe input: the previous plan shifted by one, each element clipped to the limits.
 
+    Beyond the end of the previous plan the vehicle brakes to a hover (a zero input, reached
+    within the rate limits): after p fallbacks in a row nothing tells where it should go.
+
     Parameters
     ----------
     previous_plan : (p, 4) the plan of k-1 (``u[k-1..k+p-2|k-1]``).
@@ -76,7 +86,7 @@ def fallback_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.nd
     -------
     (p, 4) the new plan; its first element is the input to apply at k.
     """
-    shifted = np.vstack([previous_plan[1:], previous_plan[-1:]])
+    shifted = np.vstack([previous_plan[1:], np.zeros_like(previous_plan[-1:])])
     out = np.empty_like(shifted)
     prev = u_applied
     for h in range(shifted.shape[0]):
@@ -137,9 +147,9 @@ class AgentController:
     def __init__(self, scenario: Scenario, vehicle_id: int, *, problem: LocalProblem | None = None) -> None:
         self.scenario = scenario
         self.id = vehicle_id
-        spec = scenario.vehicle(vehicle_id)
-        self.leader_id = spec.leader
-        self.d_des = np.asarray(spec.offset, dtype=float)
+        self.policy = FaultPolicy(scenario, vehicle_id)
+        self.hold_age = scenario.fault_ages[1]
+        self._last_choice: tuple[int, int] | None = None
         self.others = [v for v in scenario.ids if v != vehicle_id]
         self.horizon = scenario.horizon
         self.problem = problem or build_problem(scenario, len(self.others))
@@ -162,7 +172,7 @@ class AgentController:
         self.stats = ControllerStats()
 
     def parameters(
-        self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast]
+        self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast], choice: LeaderChoice
     ) -> np.ndarray:
         """The NLP parameters of sample k from this agent's information.
 
@@ -170,11 +180,12 @@ class AgentController:
         ----------
         q_own : (4,) own configuration at k, measured without delay [earth frame].
         u_applied : (4,) the input actually applied at k-1.
-        news : the freshest broadcast of each vehicle this agent listens to (its leader
-            must be there; a missing other vehicle drops its collision constraint).
+        news : the freshest broadcast of each vehicle this agent listens to (its leader and
+            ancestors must be there; a missing other vehicle drops its collision constraint).
+        choice : the vehicle to follow and at which displacement (:class:`FaultPolicy`).
         """
         p = self.horizon
-        q_lead, u_lead = predict(news[self.leader_id], k, p)
+        q_lead, u_lead = predict_aged(news[choice.leader], k, p, self.hold_age)
         others_d = np.zeros((len(self.others), 4))
         others_u = np.zeros((len(self.others), p, 4))
         active = np.zeros(len(self.others))
@@ -182,13 +193,13 @@ class AgentController:
             msg = news.get(vid)
             if msg is None:
                 continue
-            q_l, u_l = predict(msg, k, p)
+            q_l, u_l = predict_aged(msg, k, p, self.hold_age)
             others_d[n] = displacement(q_l, q_own)
             others_u[n] = u_l
             active[n] = 1.0
         return self.problem.pack(
             d0=displacement(q_lead, q_own),
-            d_des=self.d_des,
+            d_des=choice.d_des,
             u_leader=u_lead,
             u_applied=u_applied,
             u_prev_plan=self.plan[1:],
@@ -201,7 +212,12 @@ class AgentController:
         """Solve the local problem of sample k and return the input to apply (never raises on
         a failed solve: it falls back to the previous plan, and counts it)."""
         u_applied = np.asarray(u_applied, dtype=float)
-        params = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news)
+        choice = self.policy.choose(k, news)
+        self.stats.modes[MODES[choice.mode]] += 1
+        if self._last_choice is not None and self._last_choice != (choice.mode, choice.leader):
+            self.stats.switches += 1
+        self._last_choice = (choice.mode, choice.leader)
+        params = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news, choice)
         p = self.horizon
         # warm start: the previous solution shifted by one sample
         x0 = self._x.copy()
@@ -211,7 +227,7 @@ class AgentController:
         sl = self.problem.slices
         x0[4 * p : 4 * p + 4], x0[4 * p + 4 :] = auxiliary_warm_start(
             params[sl["d0"]],
-            self.d_des,
+            choice.d_des,
             plan0,
             params[sl["u_leader"]].reshape(p, 4),
             self.scenario.safety.d_contraction_m,
@@ -250,4 +266,5 @@ class AgentController:
             self._lam_x = self._lam_g = None  # the multipliers of a failed solve mislead
             fallback = True
         self.plan = plan
-        return Decision(plan[0].copy(), plan, solve_ms, res.success, fallback, res.iterations, res.f, res.status, rescued)
+        return Decision(plan[0].copy(), plan, solve_ms, res.success, fallback, res.iterations, res.f, res.status, rescued,
+                        choice)

@@ -57,13 +57,15 @@ def predict(message: Broadcast, k: int, horizon: int) -> tuple[np.ndarray, np.nd
     return q, future
 
 
-def prior_broadcast(vehicle: int, q0: np.ndarray, horizon: int, tau: int) -> Broadcast:
+def prior_broadcast(vehicle: int, q0: np.ndarray, horizon: int) -> Broadcast:
     """What everyone knows before any message has arrived: the vehicle at rest at its start.
 
     Vehicles start at rest at the configurations of the scenario, which every agent reads;
-    stamped ``-tau`` with a zero plan, it predicts exactly ``q0`` for every ``k < tau``.
+    with a zero plan it predicts exactly ``q0`` at every k. It is stamped -1, the sample before
+    the flight: older than any real message, and only as old at k as the first message
+    could be (so its age does not make the fault policy act before anything could arrive).
     """
-    return Broadcast(vehicle, -tau, np.asarray(q0, dtype=float), np.zeros((horizon, 4)))
+    return Broadcast(vehicle, -1, np.asarray(q0, dtype=float), np.zeros((horizon, 4)))
 
 
 class Inbox:

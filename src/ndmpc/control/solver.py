@@ -306,7 +306,8 @@ class CompiledSqp:
         success = flag == 0 and bool(np.all(np.isfinite(x)))
         if success:
             z = np.concatenate([x, self._out[2]])
-            pr_inf = float(np.max(np.maximum(self._lbz - z, z - self._ubz), initial=0.0))
+            with np.errstate(invalid="ignore"):  # a NaN constraint value fails the test below
+                pr_inf = float(np.max(np.maximum(self._lbz - z, z - self._ubz), initial=0.0))
             self._lib.kkt(self._kkt_arg, self._kkt_res, self._kkt_iw, self._kkt_w, 0)
             success = pr_inf < self.tol_pr and float(self._du[0]) < self.tol_du
         return SolveResult(x=x, lam_x=self._out[3].copy(), lam_g=self._out[4].copy(), f=float(self._out[1][0]),

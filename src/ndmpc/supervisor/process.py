@@ -1,13 +1,21 @@
 """The supervisor process (``ndmpc supervisor``): ground truth, the lock-step clock, the
 network emulator, the record and the Rerun stream.
 
-Sample k begins when the supervisor publishes, for every vehicle, its measured configuration
-and the input applied at k-1 (``tick``), together with the network bundle of k: every
-broadcast stamped ``k - tau`` (:class:`~ndmpc.supervisor.world.DelayLine`). It then waits
-for every vehicle's state of k, up to ``solver.deadline_ms`` after the tick. A vehicle that
-misses the deadline gets the next element of its last plan applied (clipped to the limits),
-counted as a deadline miss, and its late broadcast is never delivered. All inputs of k are
-applied together.
+Sample k begins when the supervisor publishes, for every vehicle, its tick: its measured
+configuration, the input applied at k-1 and what its network links deliver at k
+(:class:`~ndmpc.supervisor.network.Network`). It then waits for every vehicle's state of k, up
+to ``solver.deadline_ms`` after the tick. A vehicle that misses the deadline gets the next
+element of its last plan applied (clipped to the limits, a hover beyond the plan), counted as
+a deadline miss, and its late broadcast is never delivered. All inputs of k are applied
+together.
+
+Vehicle faults (``faults.on_agent_loss: continue``, the default): when an agent's or V0's
+process disappears (its liveliness token goes: milliseconds for a killed process on one host,
+the zenoh lease across a broken link) the supervisor stops waiting for it from that sample on;
+its vehicle's inner loop flies the rest of its last plan and hovers, recorded as ``lost``, and
+its broadcasts stop. When the same agent comes back it gets its ticks again, the first one
+carrying the newest broadcast of every vehicle it listens to, and resumes. With ``end`` a
+departing peer ends the flight (exit code 4).
 """
 
 from __future__ import annotations
@@ -27,17 +35,19 @@ from ndmpc.bus import keys
 from ndmpc.bus.messages import (
     BadMessage,
     StateMessage,
+    broadcast_entry,
     decode_state,
-    encode_net,
     encode_stop,
     encode_tick,
 )
 from ndmpc.bus.session import alive_ids, open_session, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.control.controller import fallback_plan
+from ndmpc.control.information import Broadcast
 from ndmpc.outputs import write_artefacts
 from ndmpc.record import FlightRecord
-from ndmpc.supervisor.world import DelayLine, World
+from ndmpc.supervisor.network import Network, listens_to
+from ndmpc.supervisor.world import World
 
 PROGRESS_EVERY = 50  # samples between progress lines on stdout
 
@@ -49,13 +59,22 @@ class StartupError(RuntimeError):
 class Supervisor:
     """One flight's supervisor over an open zenoh session."""
 
-    def __init__(self, scenario: Scenario, session: zenoh.Session, run: str, *, recorder=None) -> None:
+    def __init__(self, scenario: Scenario, session: zenoh.Session, run: str, *, recorder=None,
+                 pace_s: float = 0.0, stop: threading.Event | None = None) -> None:
         self.sc = scenario
+        self.pace_s = pace_s  # each sample lasts at least this long (0: as fast as the agents)
         self.session = session
         self.run = run
         self.recorder = recorder
         self.world = World(scenario)
-        self.net = DelayLine(scenario.network.tau)
+        self.net = Network(scenario)
+        self.sources = {vid: listens_to(scenario, vid) for vid in scenario.ids}
+        self.sources[VIRTUAL_LEADER_ID] = []
+        self.gone: set[int] = set()  # vehicles whose process is gone (read by the clock thread)
+        self.membership: queue.Queue[tuple[str, int]] = queue.Queue()  # ("lost" | "back", id)
+        self.events: list[dict] = []  # lost and rejoined, with the sample they took effect
+        self.undeliverable = 0
+        self.leader_lost_samples = 0
         self.record = FlightRecord.empty(scenario)
         self.record.q[0] = self.world.q
         self.inbox: queue.Queue[StateMessage] = queue.Queue()
@@ -64,8 +83,7 @@ class Supervisor:
         self.late_messages = 0
         self.bytes_in = 0
         self.bytes_ticks = 0
-        self.bytes_net = 0
-        self.stop_requested = threading.Event()
+        self.stop_requested = stop or threading.Event()  # set by a signal or a peer that left
         self.stop_reason = ""
         self.k = 0
         self.wait_s: list[float] = []  # per sample: from ticks published to the last state in
@@ -92,7 +110,6 @@ class Supervisor:
         s = self.session
         self._sub = s.declare_subscriber(f"{keys.PREFIX}/{self.run}/vehicle/*/state", self._on_state)
         self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids}
-        self._net = publisher(s, keys.net(self.run))
         self._stop = publisher(s, keys.stop(self.run))
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0))
         expected = {"agent": {str(v) for v in self.sc.ids}, "leader": {"0"}}
@@ -107,63 +124,112 @@ class Supervisor:
         if any(missing.values()):
             names = [f"agent {i}" for i in sorted(missing["agent"], key=int)] + (["leader"] if missing["leader"] else [])
             raise StartupError(f"run {self.run!r}: never appeared within {startup_timeout_s:.0f} s: {', '.join(names)}")
-        pubs = [*self._ticks.values(), self._net]
-        if not wait_for(lambda: all(p.matching_status.matching for p in pubs), max(1.0, deadline - time.monotonic())):
+        pubs = list(self._ticks.values())
+
+        def matched() -> bool:
+            return all(p.matching_status.matching for p in pubs)
+
+        wait_for(lambda: self.stop_requested.is_set() or matched(), max(1.0, deadline - time.monotonic()))
+        if not matched():
             raise StartupError(f"run {self.run!r}: peers are alive but not subscribed to their ticks")
-        # from now on a peer that leaves (its process ended, its token gone) ends the flight
+        # from now on a peer that leaves (its process ended, its token gone) is lost, or ends
+        # the flight (faults.on_agent_loss)
         self._peers = s.liveliness().declare_subscriber(f"{keys.PREFIX}/{self.run}/alive/*/*", self._on_peer)
         self.startup_s = time.monotonic() - t0
 
     def _on_peer(self, sample: zenoh.Sample) -> None:
-        if sample.kind != zenoh.SampleKind.DELETE:
+        role, vid_text = str(sample.key_expr).split("/")[-2:]
+        if role not in ("agent", "leader") or not vid_text.isdigit() or int(vid_text) not in self.world.row:
             return
-        role, vid = str(sample.key_expr).split("/")[-2:]
-        if role in ("agent", "leader") and not self.stop_requested.is_set():
-            self.stop_reason = f"{role} {vid} left" if role == "agent" else "leader left"
-            self.stop_requested.set()
+        vid = int(vid_text)
+        if sample.kind == zenoh.SampleKind.DELETE:
+            if self.sc.faults.on_agent_loss == "end":
+                if not self.stop_requested.is_set():
+                    self.stop_reason = f"{role} {vid} left" if role == "agent" else "leader left"
+                    self.stop_requested.set()
+                return
+            self.gone.add(vid)  # at once: the clock stops waiting for it within this sample
+            self.membership.put(("lost", vid))
+        else:
+            self.membership.put(("back", vid))
 
     def close(self, reason: str) -> None:
         try:
             self._stop.put(encode_stop(self.run, reason))
         finally:
             peers = [self._peers] if hasattr(self, "_peers") else []
-            for h in (*peers, self._token, self._sub, self._net, self._stop, *self._ticks.values()):
+            for h in (*peers, self._token, self._sub, self._stop, *self._ticks.values()):
                 h.undeclare()
 
     # -- the clock --------------------------------------------------------------------------
+    def _membership(self, k: int, rejoining: set[int]) -> None:
+        """Apply the peers that left or came back since the last sample."""
+        while True:
+            try:
+                what, vid = self.membership.get_nowait()
+            except queue.Empty:
+                return
+            who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
+            if what == "lost":
+                self.events.append({"event": "lost", "who": who, "sample": k})
+                print(f"ndmpc supervisor: {who} lost at sample {k}; its vehicle hovers", flush=True)
+            elif vid in self.gone:
+                self.gone.discard(vid)
+                rejoining.add(vid)
+                self.events.append({"event": "rejoined", "who": who, "sample": k})
+                print(f"ndmpc supervisor: {who} rejoined at sample {k}", flush=True)
+
     def fly(self) -> int:
         """Fly until the end or a stop request; returns the number of samples flown."""
         sc, world, rec = self.sc, self.world, self.record
-        n_all = len(world.ids)
         deadline_s = sc.solver.deadline_ms / 1e3
         u_applied = np.zeros_like(world.q)
-        last_plan = np.zeros((n_all, sc.horizon, 4))
-        stamp = {vid: -sc.network.tau for vid in world.ids}  # newest delivered broadcast
-        leader_of = {v.id: v.leader for v in sc.vehicles}
+        last_plan = np.zeros((len(world.ids), sc.horizon, 4))
+        newest: dict[int, Broadcast] = {}  # the newest broadcast of each vehicle delivered to anyone
+        rejoining: set[int] = set()
+        t_first = time.monotonic()
         for k in range(sc.steps):
+            if self.pace_s > 0:  # sample k starts no earlier than k pace_s after sample 0
+                self.stop_requested.wait(max(0.0, t_first + k * self.pace_s - time.monotonic()))
             if self.stop_requested.is_set():
                 return k
             self.k = k
-            bundle = self.net.due(k)
-            for b in bundle:
-                stamp[b.vehicle] = max(stamp[b.vehicle], b.k)
-            payload = encode_net(self.run, k, bundle)
-            self._net.put(payload)
-            self.bytes_net += len(payload)
+            self._membership(k, rejoining)
+            due = self.net.due(k)
+            for msgs in due.values():
+                for b in msgs:
+                    if b.vehicle not in newest or newest[b.vehicle].k < b.k:
+                        newest[b.vehicle] = b
+            entries: dict[tuple[int, int], list] = {}  # one encoding per broadcast, sent to many
+            expected = set()
             for n, vid in enumerate(world.ids):
-                payload = encode_tick(self.run, vid, k, world.q[n], u_applied[n])
+                msgs = due.get(vid, [])
+                if vid in self.gone:
+                    self.undeliverable += len(msgs)
+                    continue
+                if vid in rejoining:  # catch up: the newest data of every vehicle it listens to
+                    msgs = [newest[s] for s in self.sources[vid] if s in newest] + msgs
+                    rejoining.discard(vid)
+                items = []
+                for b in msgs:
+                    key = (b.vehicle, b.k)
+                    if key not in entries:
+                        entries[key] = broadcast_entry(b)
+                    items.append(entries[key])
+                payload = encode_tick(self.run, vid, k, world.q[n], u_applied[n], items)
                 self._ticks[vid].put(payload)
                 self.bytes_ticks += len(payload)
+                expected.add(vid)
             t_tick = time.monotonic()
             if k == 0:
                 self.first_tick_unix = time.time()
             got: dict[int, StateMessage] = {}
-            while len(got) < n_all:
+            while not expected - self.gone <= got.keys():
                 left = deadline_s - (time.monotonic() - t_tick)
                 if left <= 0 or self.stop_requested.is_set():
                     break
                 try:
-                    msg = self.inbox.get(timeout=min(left, 0.05))
+                    msg = self.inbox.get(timeout=min(left, 0.01))
                 except queue.Empty:
                     continue
                 if msg.broadcast.k != k:
@@ -171,34 +237,44 @@ class Supervisor:
                     continue
                 got[msg.broadcast.vehicle] = msg
             self.wait_s.append(time.monotonic() - t_tick)
-            if self.stop_requested.is_set() and len(got) < n_all:
+            if self.stop_requested.is_set() and not expected - self.gone <= got.keys():
                 return k  # this sample never completed: the record keeps samples < k
             u = np.empty_like(world.q)
+            sent = []
             for n, vid in enumerate(world.ids):
                 msg = got.get(vid)
-                if msg is None:  # deadline miss: the inner loop flies on along the last plan
+                if msg is None:  # deadline miss or a lost process: the inner loop flies on
                     plan = fallback_plan(last_plan[n], u_applied[n], sc.u_max, sc.du_max)
-                    if vid != VIRTUAL_LEADER_ID:
-                        rec.deadline_miss[k, n - 1] = True
+                    lost = vid in self.gone and vid not in got
+                    if vid == VIRTUAL_LEADER_ID:
+                        self.leader_lost_samples += int(lost)
+                    else:
+                        rec.lost[k, n - 1] = lost
+                        rec.deadline_miss[k, n - 1] = not lost
                         rec.fallback[k, n - 1] = True
                 else:
                     plan = msg.broadcast.plan
-                    self.net.send(msg.broadcast)
+                    sent.append(msg.broadcast)
                     if vid != VIRTUAL_LEADER_ID:
-                        rec.solve_ms[k, n - 1] = msg.solve_ms
-                        rec.success[k, n - 1] = msg.success
-                        rec.rescued[k, n - 1] = msg.rescued
-                        rec.fallback[k, n - 1] = msg.fallback
-                        rec.iterations[k, n - 1] = msg.iterations
+                        i = n - 1
+                        rec.solve_ms[k, i] = msg.solve_ms
+                        rec.success[k, i] = msg.success
+                        rec.rescued[k, i] = msg.rescued
+                        rec.fallback[k, i] = msg.fallback
+                        rec.iterations[k, i] = msg.iterations
+                        rec.mode[k, i] = msg.mode
+                        rec.followed[k, i] = msg.followed
+                        rec.leader_age[k, i] = msg.leader_age
                 u[n] = plan[0]
                 rec.plans[k, n] = plan
                 last_plan[n] = plan
+            self.net.send(k, sent)
             rec.u[k] = u
             world.apply(u)
             rec.q[k + 1] = world.q
             u_applied = u
             if self.recorder is not None:
-                self.recorder.sample(k, rec, {vid: k - stamp[lead] for vid, lead in leader_of.items()})
+                self.recorder.sample(k, rec)
             if (k + 1) % PROGRESS_EVERY == 0:
                 print(f"ndmpc supervisor: sample {k + 1}/{sc.steps}", flush=True)
         return sc.steps
@@ -207,44 +283,57 @@ class Supervisor:
 def run(scenario: Scenario, args: argparse.Namespace) -> int:
     """``ndmpc supervisor``: fly, write the artefacts and finalise the recording, and only then
     tell the other processes that the flight is over (so nothing that stops with them, a
-    ``docker compose`` abort say, can cut the record short)."""
+    ``docker compose`` abort say, can cut the record short).
+
+    SIGTERM and SIGINT are handled from the start: one that comes before the recording exists
+    leaves nothing behind; one that comes later, in start-up or in flight, leaves a finalised
+    recording and metrics covering every sample flown (none, in start-up)."""
     from ndmpc.supervisor.recording import Recorder
 
+    stop = threading.Event()
+    signalled: list[str] = []
+
+    def on_signal(signum, _frame) -> None:
+        signalled.append(signal.Signals(signum).name)
+        stop.set()
+
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, on_signal)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    recorder = Recorder(scenario, out / "flight.rrd", run_id=args.run_id, connect=args.rerun_connect,
-                        spawn=args.spawn, enabled=not args.no_rerun)
     with open_session(args) as session:
-        sup = Supervisor(scenario, session, args.run_id, recorder=recorder)
-
-        def on_signal(signum, _frame) -> None:
-            sup.stop_reason = sup.stop_reason or signal.Signals(signum).name
-            sup.stop_requested.set()
-
-        for s in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(s, on_signal)
+        if stop.is_set():
+            return exit_code(signalled[0])
+        recorder = Recorder(scenario, out / "flight.rrd", run_id=args.run_id, connect=args.rerun_connect,
+                            spawn=args.spawn, enabled=not args.no_rerun)
+        sup = Supervisor(scenario, session, args.run_id, recorder=recorder, pace_s=args.pace_ms / 1e3, stop=stop)
         t0 = time.monotonic()
         reason, rc = "aborted", 1
         try:
+            flown, fly_s = 0, 0.0
             try:
                 sup.open(args.startup_timeout)
             except StartupError as err:
-                print(f"ndmpc supervisor: {err}", file=sys.stderr)
-                reason, rc = "startup failed", 3
-                return rc
-            print(f"ndmpc supervisor: run {args.run_id!r}: {len(scenario.vehicles)} agents and the leader are up "
-                  f"after {sup.startup_s:.2f} s; flying {scenario.steps} samples", flush=True)
-            t_fly = time.monotonic()
-            try:
-                flown = sup.fly()
-            except Exception as err:  # a bug must not lose the samples already flown
-                flown, reason = sup.k, f"error: {err!r}"
-                print(f"ndmpc supervisor: flight aborted at sample {sup.k}: {err!r}", file=sys.stderr)
-            fly_s = time.monotonic() - t_fly
+                if not stop.is_set():
+                    print(f"ndmpc supervisor: {err}", file=sys.stderr)
+                    reason, rc = "startup failed", 3
+                    return rc
+            if not stop.is_set():
+                print(f"ndmpc supervisor: run {args.run_id!r}: {len(scenario.vehicles)} agents and the leader are up "
+                      f"after {sup.startup_s:.2f} s; flying {scenario.steps} samples", flush=True)
+                t_fly = time.monotonic()
+                try:
+                    flown = sup.fly()
+                except Exception as err:  # a bug must not lose the samples already flown
+                    flown, reason = sup.k, f"error: {err!r}"
+                    print(f"ndmpc supervisor: flight aborted at sample {sup.k}: {err!r}", file=sys.stderr)
+                fly_s = time.monotonic() - t_fly
             if not reason.startswith("error"):
-                reason = sup.stop_reason or ("done" if flown == scenario.steps else "aborted")
+                first = sup.stop_reason or (signalled[0] if signalled else "")
+                reason = first or ("done" if flown == scenario.steps else "aborted")
             rec = sup.record if flown == scenario.steps else sup.record.truncated(flown)
-            extra = {"distributed": distributed_metrics(sup, scenario, rec, flown, fly_s, reason, args.run_id)}
+            extra = {"network": sup.net.report(),
+                     "distributed": distributed_metrics(sup, scenario, rec, flown, fly_s, reason, args.run_id)}
             metrics = write_artefacts(rec, scenario, out, wall_s=time.monotonic() - t0, extra=extra)
             recorder.finish(metrics)
             rc = exit_code(reason)
@@ -290,10 +379,13 @@ def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, 
         "bad_messages": sup.bad_messages,
         "bad_reasons": sup.bad_reasons,
         "late_messages": sup.late_messages,
+        "peer_events": sup.events,
+        "leader_lost_samples": sup.leader_lost_samples,
+        "undeliverable_messages": sup.undeliverable,
         # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
         "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
-        # what one vehicle receives a sample: its tick plus the network bundle, which carries
-        # every vehicle's delayed broadcast (each agent listens to all of them)
-        "bytes_received_per_vehicle_sample": (sup.bytes_ticks + sup.bytes_net * n_veh) / max(1, flown * n_veh),
+        # what one vehicle receives a sample: its tick, which carries the broadcasts its links
+        # deliver (each agent listens to every other vehicle and its ancestors)
+        "bytes_received_per_vehicle_sample": sup.bytes_ticks / max(1, flown * n_veh),
         "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
     }

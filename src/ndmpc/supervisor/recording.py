@@ -9,8 +9,11 @@ Entities (timelines ``step`` = k and ``time`` = k Ts):
   ``world/links`` leader-follower segments, ``world/plans/Vi`` each agent's predicted path,
   ``world/reference`` V0's whole reference path (static);
 - ``displacement/{x,y,z,psi}/Vi`` and ``.../Vi_desired``: Fig. 4 as time series;
-- ``solver/solve_ms/Vi``, ``network/message_age/Vi`` (age of the leader data used at k
-  [samples]), ``safety/min_separation_m``.
+- ``solver/solve_ms/Vi``, ``network/message_age/Vi`` (age of the freshest data from the own
+  leader at k [samples]), ``safety/min_separation_m``;
+- ``faults/mode/Vi`` (0 nominal, 1 predict, 2 hold, 3 reparent, -1 process gone) and
+  ``faults/events``, a text log line at every switch of mode or of the vehicle followed, and
+  whenever a process is lost or rejoins.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ def blueprint(ids: list[int]) -> rrb.Blueprint:
                 rrb.Horizontal(
                     rrb.TimeSeriesView(name="solve time [ms]", origin="solver"),
                     rrb.TimeSeriesView(name="message age [samples]", origin="network"),
+                    rrb.TimeSeriesView(name="fault mode", origin="faults/mode"),
                     rrb.TimeSeriesView(name="min separation [m]", origin="safety"),
                 ),
                 row_shares=[3, 1],
@@ -64,6 +68,7 @@ class Recorder:
         self.enabled = enabled
         self._queue: queue.Queue = queue.Queue()
         self._closed = False
+        self._state: dict[int, tuple[int, int]] = {}  # agent -> (mode shown, vehicle followed)
         if not enabled:
             return
         self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{run_id}-{scenario.name}-{scenario.seed}")
@@ -91,11 +96,12 @@ class Recorder:
                 s.log(f"displacement/{comp}/V{v.id}", rr.SeriesLines(names=f"V{v.id} from V{v.leader}"), static=True)
 
     # -- producer side (supervisor loop) ---------------------------------------------------
-    def sample(self, k: int, record: FlightRecord, ages: dict[int, int] | None = None) -> None:
+    def sample(self, k: int, record: FlightRecord) -> None:
         if not self.enabled or self._closed:
             return
         lo = max(0, k + 1 - TRAIL)
-        self._queue.put((k, record.q[lo : k + 2].copy(), record.plans[k].copy(), record.solve_ms[k].copy(), ages or {}))
+        faults = np.stack([record.mode[k], record.followed[k], record.leader_age[k], record.lost[k]]).astype(int)
+        self._queue.put((k, record.q[lo : k + 2].copy(), record.plans[k].copy(), record.solve_ms[k].copy(), faults))
 
     # -- consumer side ---------------------------------------------------------------------
     def _run(self) -> None:
@@ -109,7 +115,8 @@ class Recorder:
                 self.errors = getattr(self, "errors", 0) + 1
                 self.last_error = repr(err)
 
-    def _log(self, k: int, q_hist: np.ndarray, plans: np.ndarray, solve_ms: np.ndarray, ages: dict[int, int]) -> None:
+    def _log(self, k: int, q_hist: np.ndarray, plans: np.ndarray, solve_ms: np.ndarray, faults: np.ndarray) -> None:
+        """``faults`` (4, N): mode, vehicle followed, leader data age, lost, per agent at k."""
         s, sc = self.stream, self.sc
         ids = [0, *sc.ids]
         row = {v: n for n, v in enumerate(ids)}
@@ -138,8 +145,16 @@ class Recorder:
                 s.log(f"displacement/{comp}/V{v.id}_desired", rr.Scalars(v.offset[c]))
             if np.isfinite(solve_ms[n]):
                 s.log(f"solver/solve_ms/V{v.id}", rr.Scalars(solve_ms[n]))
-            if v.id in ages:
-                s.log(f"network/message_age/V{v.id}", rr.Scalars(ages[v.id]))
+            mode, followed, age, lost = faults[:, n]
+            if age >= 0:
+                s.log(f"network/message_age/V{v.id}", rr.Scalars(age))
+            shown = -1 if lost else mode
+            s.log(f"faults/mode/V{v.id}", rr.Scalars(shown))
+            before = self._state.get(v.id)
+            now = (int(shown), int(followed))
+            if before is not None and before != now:
+                s.log("faults/events", rr.TextLog(_switch_text(v.id, before, now, age), level="WARN"))
+            self._state[v.id] = now
         if len(sc.ids) > 1:
             s.log("safety/min_separation_m", rr.Scalars(horizontal_separations(q_k[1:]).min()))
 
@@ -157,6 +172,15 @@ class Recorder:
         self.stream.disconnect()
 
     close = finish
+
+
+def _switch_text(vid: int, before: tuple[int, int], now: tuple[int, int], age: int) -> str:
+    from ndmpc.control.policy import MODES
+
+    def name(state: tuple[int, int]) -> str:
+        return "process gone" if state[0] < 0 else f"{MODES[state[0]]} (following V{state[1]})"
+
+    return f"V{vid}: {name(before)} -> {name(now)}; leader data {age} samples old"
 
 
 def _summary_markdown(metrics: dict) -> str:

@@ -1,13 +1,10 @@
-"""Ground truth and the emulated network, shared by the single-process and distributed flights."""
+"""Ground truth, shared by the single-process and distributed flights."""
 
 from __future__ import annotations
-
-from collections import defaultdict
 
 import numpy as np
 
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
-from ndmpc.control.information import Broadcast
 from ndmpc.model import step
 
 
@@ -32,20 +29,3 @@ class World:
         """Apply all inputs of the current sample together: ``u`` (N + 1, 4) [body frames]."""
         self.q = step(self.q, u)
         self.k += 1
-
-
-class DelayLine:
-    """Delivers every broadcast ``tau`` samples after the sample it is stamped with."""
-
-    def __init__(self, tau: int) -> None:
-        if tau < 1:
-            raise ValueError("tau must be >= 1 sample in a lock-step flight")
-        self.tau = tau
-        self._pending: dict[int, list[Broadcast]] = defaultdict(list)
-
-    def send(self, message: Broadcast) -> None:
-        self._pending[message.k + self.tau].append(message)
-
-    def due(self, k: int) -> list[Broadcast]:
-        """The messages delivered at sample k, in the order they were sent."""
-        return self._pending.pop(k, [])

@@ -1,0 +1,156 @@
+"""The emulated inter-vehicle network: one directed link per (sender, receiver) pair, each
+with its own delay, jitter, loss, burst loss, duplication, reordering and scheduled cuts
+(``network`` in the scenario, :class:`ndmpc.config.Network`).
+
+Determinism: the fate of every message on every link is drawn from a generator seeded by
+``(scenario.seed, k)`` for the sample ``k`` it was sent, the same number of draws for every
+link whether or not its sender sent anything. So a flight is a function of its config, and the
+single-process and distributed flights see the same network even when a vehicle misses a
+deadline or disappears.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ndmpc.config import VIRTUAL_LEADER_ID, LinkFaults, Scenario
+from ndmpc.control.information import Broadcast
+
+_STREAM = 0x6E6574  # "net": keeps these draws apart from any other use of the seed
+_DRAWS = 6  # per link and sample: burst, loss, jitter, reorder, duplicate, the copy's jitter
+
+
+def listens_to(scenario: Scenario, vehicle_id: int) -> list[int]:
+    """The vehicles whose broadcasts agent ``vehicle_id`` receives: every ancestor up to V0 (its
+    leader, and whom it may re-parent to) and every other vehicle (for the collision
+    constraint (21), l = 1..N, l != i)."""
+    leader_of = {v.id: v.leader for v in scenario.vehicles}
+    ancestors = []
+    node = leader_of[vehicle_id]
+    while True:
+        ancestors.append(node)
+        if node == VIRTUAL_LEADER_ID:
+            break
+        node = leader_of[node]
+    others = [v for v in scenario.ids if v != vehicle_id]
+    return sorted({*ancestors, *others})
+
+
+@dataclass
+class NetworkStats:
+    """What the network did, summed over links (``metrics.json``: ``network``)."""
+
+    sent: int = 0  # messages offered to a link
+    delivered: int = 0
+    lost: int = 0  # Bernoulli and burst losses
+    cut: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    undeliverable: int = 0  # due at a receiver whose process was gone
+    by_link: dict[str, dict[str, int]] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "by_link"} | {"by_link": self.by_link}
+
+
+def _link_params(scenario: Scenario, sender: int, receiver: int) -> LinkFaults:
+    """The network's defaults with every override that matches the link applied in order
+    (an override changes only the keys it sets)."""
+    net = scenario.network
+    values = {name: getattr(net, name) for name in LinkFaults.model_fields}
+    for o in net.links:
+        if o.sender in ("*", sender) and o.receiver in ("*", receiver):
+            for name in o.model_fields_set & set(LinkFaults.model_fields):
+                values[name] = getattr(o, name)
+    if values["tau"] is None:
+        values["tau"] = net.tau
+    return LinkFaults(**values)
+
+
+class Network:
+    """Delivers each broadcast to each receiver that listens to its sender, per link.
+
+    ``send(k, broadcasts)`` once per sample with every broadcast of k that reached the network
+    (a vehicle that missed its deadline sent none); ``due(k)`` the messages each receiver gets
+    at k. Receivers are the agents (V0 listens to no one).
+    """
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.seed = scenario.seed
+        self.links: list[tuple[int, int]] = [(s, r) for r in scenario.ids for s in listens_to(scenario, r)]
+        params = [_link_params(scenario, s, r) for s, r in self.links]
+        self.tau = np.array([p.tau for p in params])
+        self.jitter = np.array([p.jitter for p in params])
+        self.loss = np.array([p.loss for p in params])
+        self.burst_enter = np.array([p.burst_enter for p in params])
+        self.burst_leave = np.array([p.burst_leave for p in params])
+        self.duplicate = np.array([p.duplicate for p in params])
+        self.reorder = np.array([p.reorder for p in params])
+        self.random = bool(np.any(self.jitter) or np.any(self.loss) or np.any(self.burst_enter)
+                           or np.any(self.duplicate) or np.any(self.reorder))
+        self.bad = np.zeros(len(self.links), bool)  # burst state of each link
+        self.by_sender: dict[int, list[int]] = defaultdict(list)
+        for n, (s, _) in enumerate(self.links):
+            self.by_sender[s].append(n)
+        self.cuts = [(c.from_step, c.to_step, set(c.vehicles), {tuple(x) for x in c.links})
+                     for c in scenario.network.cuts]
+        self._pending: dict[int, dict[int, list[Broadcast]]] = defaultdict(lambda: defaultdict(list))
+        self.stats = NetworkStats()
+        self._link_stats = [{"sent": 0, "lost": 0, "cut": 0} for _ in self.links]
+
+    def is_cut(self, k: int, sender: int, receiver: int) -> bool:
+        """Whether the link sender -> receiver delivers nothing sent at sample k."""
+        return any(a <= k < b and (sender in vs or receiver in vs or (sender, receiver) in ls)
+                   for a, b, vs, ls in self.cuts)
+
+    def _draws(self, k: int) -> np.ndarray:
+        """(links, _DRAWS) uniforms of sample k; advances every link's burst state."""
+        if not self.random:
+            return np.full((len(self.links), _DRAWS), 0.5)
+        u = np.random.default_rng([self.seed, _STREAM, k]).random((len(self.links), _DRAWS))
+        enter = ~self.bad & (u[:, 0] < self.burst_enter)
+        leave = self.bad & (u[:, 0] < self.burst_leave)
+        self.bad = (self.bad | enter) & ~leave
+        return u
+
+    def send(self, k: int, broadcasts: list[Broadcast]) -> None:
+        """Offer every broadcast of sample k to the links of its sender."""
+        u = self._draws(k)
+        st = self.stats
+        for b in broadcasts:
+            for n in self.by_sender.get(b.vehicle, []):
+                s, r = self.links[n]
+                ls = self._link_stats[n]
+                st.sent += 1
+                ls["sent"] += 1
+                if self.is_cut(k, s, r):
+                    st.cut += 1
+                    ls["cut"] += 1
+                    continue
+                if self.bad[n] or u[n, 1] < self.loss[n]:
+                    st.lost += 1
+                    ls["lost"] += 1
+                    continue
+                delay = self.tau[n] + int(u[n, 2] * (self.jitter[n] + 1))
+                if u[n, 3] < self.reorder[n]:
+                    delay += self.jitter[n] + 2
+                    st.reordered += 1
+                self._pending[k + delay][r].append(b)
+                if u[n, 4] < self.duplicate[n]:
+                    st.duplicated += 1
+                    self._pending[k + self.tau[n] + int(u[n, 5] * (self.jitter[n] + 1))][r].append(b)
+
+    def due(self, k: int) -> dict[int, list[Broadcast]]:
+        """Receiver id -> the messages it gets at sample k, in the order they were sent."""
+        out = self._pending.pop(k, {})
+        self.stats.delivered += sum(len(msgs) for msgs in out.values())
+        return dict(out)
+
+    def report(self) -> dict:
+        """The ``network`` block of ``metrics.json``: totals and per-link counts."""
+        self.stats.by_link = {f"{s}->{r}": dict(ls) for (s, r), ls in zip(self.links, self._link_stats, strict=True)
+                              if ls["lost"] or ls["cut"]}
+        return self.stats.as_dict()
