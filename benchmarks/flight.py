@@ -33,7 +33,7 @@ def main() -> int:
     args = ap.parse_args()
     sc = load_scenario(args.config)
     simulate(sc.model_copy(update={"steps": 2}))  # warm the compile cache for both
-    sim_s, fly_s, launch_s, msg_ms, sample_ms, sent_b, recv_b = [], [], [], [], [], [], []
+    sim_s, fly_s, launch_s, msg_ms, comp_ms, sample_ms, sent_b, recv_b = [], [], [], [], [], [], [], []
     for r in range(args.repeats):
         t0 = time.perf_counter()
         simulate(sc)
@@ -48,11 +48,13 @@ def main() -> int:
         fly_s.append(d["fly_s"])
         launch_s.append(d["launch_to_first_sample_s"])
         msg_ms.append(d["messaging_ms_per_sample_p50"])
+        comp_ms.append(d["compute_ms_per_sample_p50"])
         sample_ms.append(d["sample_ms_p50"])
         sent_b.append(d["bytes_sent_per_vehicle_sample"])
         recv_b.append(d["bytes_received_per_vehicle_sample"])
     med = {k: float(np.median(v)) for k, v in dict(simulate_s=sim_s, fly_s=fly_s, launch_to_first_sample_s=launch_s,
-                                                    messaging_ms_per_sample=msg_ms, sample_ms=sample_ms,
+                                                    messaging_ms_per_sample=msg_ms, compute_ms_per_sample=comp_ms,
+                                                    sample_ms=sample_ms,
                                                     bytes_sent_per_vehicle_sample=sent_b,
                                                     bytes_received_per_vehicle_sample=recv_b).items()}
     med["fly_over_simulate"] = med["fly_s"] / med["simulate_s"]

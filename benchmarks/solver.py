@@ -5,9 +5,11 @@
 Every solver solves the same recorded problems (parameters and warm start as the agent met
 them) in the same run: the fast path (SQP + DAQP, exact Hessian, the whole solver generated as C
 and called through ctypes), the same SQP inside CasADi (compiled functions), CasADi Ipopt with
-its default options, Ipopt tuned (compiled functions, warm start, small initial barrier) and
-scipy's SLSQP (an SQP active-set method like the paper's MATLAB solver; needs the ``bench``
-extra) on every ``--slsqp-every``-th problem. Prints p50 / p99 / max per solve, the ratio to
+its default options, Ipopt tuned (compiled functions, warm start, small initial barrier),
+do-mpc (what a user would reach for; it cannot express the auxiliary ``a``, ``S`` of
+(25b)-(25d), so it solves a nearby problem, see ``benchmarks/dompc.py``) and scipy's SLSQP (an
+SQP active-set method like the paper's MATLAB solver) on every ``--slsqp-every``-th problem;
+do-mpc and scipy need the ``bench`` extra. Prints p50 / p99 / max per solve, the ratio to
 the fast path, and how far each solver's cost is from Ipopt's.
 """
 
@@ -105,6 +107,25 @@ def main() -> int:
         results[f"scipy SLSQP (every {args.slsqp_every}th)"] = {
             "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
             "success": ok, "solves": len(subset), "costs": costs, "subset_every": args.slsqp_every}
+    try:
+        from benchmarks.dompc import DoMpcAgent
+
+        agents = {v: DoMpcAgent(sc, problem) for v in sc.ids}
+    except ImportError:
+        print("do-mpc is not installed (pip install '.[bench]'): do-mpc skipped", file=sys.stderr)
+    else:
+        for agent in agents.values():  # its first make_step builds the solver: not timed
+            agent.solve(problems[0].params)
+        ms, ok = [], 0
+        for pr in problems:  # each agent's controller sees its own problems in flight order
+            t0 = time.perf_counter()
+            ok += int(agents[pr.vehicle].solve(pr.params)[0])
+            ms.append((time.perf_counter() - t0) * 1e3)
+        a = np.asarray(ms)
+        results["do-mpc (Ipopt; without (25b)-(25d))"] = {
+            "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
+            "success": ok, "solves": len(problems), "costs": [float("nan")] * len(problems),
+            "note": "a nearby problem: do-mpc cannot express the auxiliary a, S of (25b)-(25d)"}
     base = results["fast path (sqp+daqp as C, ctypes)"]
     ref_all = np.asarray(results["ipopt (CasADi defaults)"]["costs"])
     rows = []

@@ -35,7 +35,7 @@ from .test_distributed import (
 def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> bytes:
     """One message of ``kind`` (state, tick) that a receiver must refuse."""
     f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
-    good = {"state": {"q": f64(4), "plan": f64(12)},
+    good = {"state": {"q": f64(4), "plan": f64(12), "diag": [0.1, True, False, False, 3, 0, 1, 1, 0.1]},
             "tick": {"q": f64(4), "u": f64(4), "msgs": [[1, 0, f64(4), f64(12)]]}}[kind]
     base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), **good}
     choice = rng.randrange(15)
@@ -65,11 +65,11 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
         d["k"] = "seven"
     elif choice == 11:
         if kind == "state":
-            d["solve_ms"] = "slow"
+            d["diag"] = ["slow", True, False, False, 3, 0, 1, 1, 0.1]
         else:
             d["u"] = [0.0, 0.0, 0.0, 0.0]
     elif kind == "state":
-        d["mode"] = rng.choice([9, -1, "hold"])
+        d["diag"] = rng.choice([[0.1, True, False, False, 3, 9, 1, 1, 0.1], [0.1], None, "diag"])
     elif choice == 12:
         d["msgs"] = [[1, d["k"] + 3, f64(4), f64(12)]]  # a broadcast stamped in the future
     elif choice == 13:

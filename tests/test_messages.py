@@ -58,8 +58,13 @@ def test_state_carries_the_fault_mode() -> None:
     msg = StateMessage(state().broadcast, mode=3, followed=1, leader_age=9)
     back = decode_state(encode_state(RUN, msg), run=RUN, horizon=3)
     assert (back.mode, back.followed, back.leader_age) == (3, 1, 9)
+    diag = msgpack.unpackb(encode_state(RUN, msg))["diag"]
     with pytest.raises(BadMessage, match="fault mode"):
-        decode_state(tamper(mode=7), run=RUN, horizon=3)
+        decode_state(tamper(diag=[*diag[:5], 7, *diag[6:]]), run=RUN, horizon=3)
+    with pytest.raises(BadMessage, match="iterations is not a int"):
+        decode_state(tamper(diag=[*diag[:4], 2.5, *diag[5:]]), run=RUN, horizon=3)
+    with pytest.raises(BadMessage, match="expected a list of 9"):
+        decode_state(tamper(diag=diag[:3]), run=RUN, horizon=3)
 
 
 def tamper(**fields) -> bytes:
@@ -71,7 +76,7 @@ def tamper(**fields) -> bytes:
 @pytest.mark.parametrize("payload, reason", [
     (b"\xc1\xff garbage", "not msgpack"),
     (msgpack.packb([1, 2, 3]), "not a msgpack map"),
-    (tamper(v=2), "schema version"),
+    (tamper(v=99), "schema version"),
     (tamper(run="other"), "run id"),
     (tamper(t="tick"), "message type"),
     (tamper(k="7"), "k: expected an integer"),

@@ -104,9 +104,13 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
                 forwarded = float("inf")
             time.sleep(0.05)
         rc = supervisor.returncode
-        for p in procs[1:-1]:  # leader and agents leave on the supervisor's stop message
+        # leader and agents leave on the supervisor's stop message; one that died before it
+        # could send one (killed during start-up) leaves them waiting: then do not wait long
+        grace = GRACE_S if rc >= 0 and stopping["sig"] is None else 2.0
+        deadline = time.monotonic() + grace
+        for p in procs[1:-1]:
             try:
-                p.wait(timeout=GRACE_S)
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 _stop(p)
     finally:

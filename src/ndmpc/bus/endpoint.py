@@ -3,9 +3,11 @@ out per sample, until the supervisor says stop or disappears."""
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import signal
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -116,7 +118,9 @@ def serve(
             tick = ticks[-1]
             stats.skipped_ticks += len(ticks) - 1
             delivered = [b for t in ticks for b in t.delivered]
+            t0 = time.perf_counter()
             out = step(tick.k, tick.q, tick.u_applied, delivered)
+            out = dataclasses.replace(out, step_ms=(time.perf_counter() - t0) * 1e3)
             payload = encode_state(run, out)
             stats.bytes_out += len(payload)
             pub.put(payload)

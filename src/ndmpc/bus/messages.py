@@ -15,7 +15,7 @@ import numpy as np
 
 from ndmpc.control.information import Broadcast
 
-SCHEMA = 1
+SCHEMA = 2  # 2: one tick per vehicle carrying its deliveries; diagnostics as an array
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
 
 
@@ -86,6 +86,13 @@ class StateMessage:
     mode: int = 0  # fault mode (ndmpc.control.policy.MODES)
     followed: int = -1  # the vehicle followed at k (-1: V0's own message)
     leader_age: int = -1  # age of the freshest data from the own leader [samples]
+    step_ms: float = float("nan")  # the process's time from its tick to this message [ms]
+
+
+# the diagnostics of a state message, in the order of its "diag" array (compact: no key names)
+DIAGNOSTICS = ("solve_ms", "success", "rescued", "fallback", "iterations", "mode", "followed", "leader_age",
+               "step_ms")
+_DIAG_TYPES = (float, bool, bool, bool, int, int, int, int, float)
 
 
 def encode_state(run: str, msg: StateMessage) -> bytes:
@@ -93,9 +100,7 @@ def encode_state(run: str, msg: StateMessage) -> bytes:
     return msgpack.packb({
         "v": SCHEMA, "t": "state", "run": run, "id": int(b.vehicle), "k": int(b.k),
         "q": _f64(b.q), "plan": _f64(b.plan),
-        "solve_ms": float(msg.solve_ms), "ok": bool(msg.success), "rescued": bool(msg.rescued),
-        "fallback": bool(msg.fallback), "iter": int(msg.iterations),
-        "mode": int(msg.mode), "lead": int(msg.followed), "age": int(msg.leader_age),
+        "diag": [kind(getattr(msg, name)) for name, kind in zip(DIAGNOSTICS, _DIAG_TYPES, strict=True)],
     })
 
 
@@ -108,13 +113,16 @@ def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None =
     k = _sample(d["k"], steps)
     q = _array(d.get("q"), (4,), "q")
     plan = _array(d.get("plan"), (horizon, 4), "plan")
-    try:
-        diagnostics = dict(solve_ms=float(d.get("solve_ms", float("nan"))), success=bool(d.get("ok", True)),
-                           rescued=bool(d.get("rescued", False)), fallback=bool(d.get("fallback", False)),
-                           iterations=int(d.get("iter", 0)), mode=int(d.get("mode", 0)),
-                           followed=int(d.get("lead", -1)), leader_age=int(d.get("age", -1)))
-    except (TypeError, ValueError, OverflowError):
-        raise BadMessage("diagnostics: solve_ms, ok, rescued, fallback, iter, mode, lead, age of the wrong types") from None
+    diag = d.get("diag")
+    if not isinstance(diag, list) or len(diag) != len(DIAGNOSTICS):
+        raise BadMessage(f"diagnostics: expected a list of {len(DIAGNOSTICS)} ({', '.join(DIAGNOSTICS)})")
+    for name, kind, value in zip(DIAGNOSTICS, _DIAG_TYPES, diag, strict=True):
+        ok = isinstance(value, bool) if kind is bool else (
+            isinstance(value, int) and not isinstance(value, bool) if kind is int else
+            isinstance(value, float | int) and not isinstance(value, bool))
+        if not ok:
+            raise BadMessage(f"diagnostics: {name} is not a {kind.__name__}")
+    diagnostics = dict(zip(DIAGNOSTICS, diag, strict=True))
     if not 0 <= diagnostics["mode"] < 4:
         raise BadMessage(f"diagnostics: fault mode {diagnostics['mode']} unknown")
     return StateMessage(Broadcast(d["id"], k, q, plan), **diagnostics)

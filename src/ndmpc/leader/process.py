@@ -34,6 +34,7 @@ def run(scenario: Scenario, args: argparse.Namespace) -> int:
     with open_session(args) as session:
         stats = serve(session, run=args.run_id, vid=VIRTUAL_LEADER_ID, role="leader", horizon=scenario.horizon,
                       step=leader_step(scenario), steps=scenario.steps)
-    print(json.dumps({"leader": 0, "samples": stats.samples, "bad_messages": stats.bad_messages,
+    print(json.dumps({"leader": 0, "stop_reason": stats.stop_reason, "samples": stats.samples,
+                      "bad_messages": stats.bad_messages,
                       "bad_reasons": stats.bad_reasons}), file=sys.stderr)
     return 0

@@ -87,6 +87,7 @@ class Supervisor:
         self.stop_reason = ""
         self.k = 0
         self.wait_s: list[float] = []  # per sample: from ticks published to the last state in
+        self.compute_s: list[float] = []  # per sample: the longest a process took from tick to state
         self.startup_s = float("nan")
         self.first_tick_unix = float("nan")
 
@@ -237,6 +238,8 @@ class Supervisor:
                     continue
                 got[msg.broadcast.vehicle] = msg
             self.wait_s.append(time.monotonic() - t_tick)
+            steps = [m.step_ms for m in got.values() if np.isfinite(m.step_ms)]
+            self.compute_s.append(max(steps, default=0.0) / 1e3)
             if self.stop_requested.is_set() and not expected - self.gone <= got.keys():
                 return k  # this sample never completed: the record keeps samples < k
             u = np.empty_like(world.q)
@@ -364,7 +367,7 @@ def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, 
                         reason: str, run_id: str) -> dict:
     """The ``distributed`` block of ``metrics.json``."""
     wait = np.asarray(sup.wait_s[:flown])
-    solve_wall = np.nanmax(rec.solve_ms, axis=1) / 1e3 if flown else np.zeros(0)
+    compute = np.asarray(sup.compute_s[:flown])
     n_veh = len(scenario.vehicles) + 1
     return {
         "run_id": run_id,
@@ -374,8 +377,11 @@ def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, 
         "first_tick_unix": sup.first_tick_unix,
         "fly_s": fly_s,
         "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
-        # the wait for the slowest agent, less that agent's solve: messaging and synchronisation
-        "messaging_ms_per_sample_p50": float(np.median(wait - solve_wall) * 1e3) if flown else float("nan"),
+        # the wait for the last state of a sample, less the longest time any process spent
+        # from its tick to its state (decoding, prediction, solve, encoding): what the
+        # messages and the synchronisation cost
+        "messaging_ms_per_sample_p50": float(np.median(wait - compute) * 1e3) if flown else float("nan"),
+        "compute_ms_per_sample_p50": float(np.median(compute) * 1e3) if flown else float("nan"),
         "bad_messages": sup.bad_messages,
         "bad_reasons": sup.bad_reasons,
         "late_messages": sup.late_messages,
