@@ -98,3 +98,61 @@ def test_paper_flight_across_namespaces(tmp_path: Path) -> None:
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
     check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr
+
+
+@pytest.mark.slow
+def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
+    """Agent 3's host loses its link to the router (the veth is set down) for about 20
+    samples: its vehicle flies out its last plan and hovers (deadline misses), V4 sees V3's
+    data age and re-parents to V2; when the link is back, agent 3 catches up on the newest
+    tick, everyone returns to nominal, and nothing collides or violates a limit."""
+    import json
+    import time
+
+    import yaml
+
+    from .test_distributed import wait_for_line
+
+    data = yaml.safe_load((CONFIGS / "paper.yaml").read_text())
+    data["solver"]["deadline_ms"] = 100  # a sample without agent 3 lasts 0.1 s, not Ts
+    cfg = tmp_path / "paper_cut.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    tag = f"nc{os.getpid() % 100000}"
+    run = f"t-nscut-{os.getpid()}"
+    hosts = ["leader", *[f"a{v}" for v in (1, 2, 3, 4, 5)], "sup"]
+    out = tmp_path / "out"
+    with star_network(tag, hosts) as net, processes(tmp_path) as procs:
+        def flags(host: str) -> list[str]:
+            return ["--mode", "client", "--connect", f"tcp/{net[host][1]}:7447", "--no-multicast-scouting",
+                    "--run-id", run]
+
+        def in_ns(host: str) -> list[str]:
+            return ["ip", "netns", "exec", net[host][0]]
+
+        procs.spawn("router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
+                    prefix=in_ns("router"))
+        procs.spawn("leader", "leader", "--config", str(cfg), *flags("leader"), prefix=in_ns("leader"))
+        for v in (1, 2, 3, 4, 5):
+            procs.spawn(f"agent{v}", "agent", "--config", str(cfg), "--id", str(v), *flags(f"a{v}"),
+                        prefix=in_ns(f"a{v}"))
+        sup = procs.spawn("supervisor", "supervisor", "--config", str(cfg), "--out", str(out), *flags("sup"),
+                          "--pace-ms", "50", prefix=in_ns("sup"))
+        wait_for_line(tmp_path / "supervisor.log", "sample 100/", proc=sup)
+        link = f"{tag[-6:]}r{hosts.index('a3') + 1}"  # the router's end of a3's veth
+        sh("ip", "-n", net["router"][0], "link", "set", link, "down")
+        time.sleep(2.0)  # about 20 samples of 0.1 s
+        sh("ip", "-n", net["router"][0], "link", "set", link, "up")
+        assert procs.wait("supervisor", 300) == 0, procs.log("supervisor")[-3000:]
+        assert procs.wait("agent3", 30) == 0
+        agent3 = json.loads(procs.log("agent3").strip().splitlines()[-1])
+    m = json.loads((out / "metrics.json").read_text())
+    rec = FlightRecord.load(out / "trajectories.npz")
+    misses = rec.deadline_miss[:, 2]
+    assert misses.sum() >= 15 and not rec.deadline_miss[:, [0, 1, 3, 4]].any()
+    assert m["faults"]["lost_samples"] == 0  # shorter than the zenoh lease: never lost
+    v4 = m["faults"]["agents"]["4"]
+    assert v4["switches"] >= 2 and v4["samples_in_mode"]["reparent"] > 0 and 2 in v4["followed"], v4
+    assert rec.mode[-1].tolist() == [0] * 5 and rec.followed[-1, 3] == 3
+    assert agent3["skipped_ticks"] + m["distributed"]["late_messages"] >= 1, agent3
+    assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
+    assert m["distributed"]["stop_reason"] == "done"

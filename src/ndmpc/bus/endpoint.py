@@ -57,8 +57,9 @@ def serve(
     For each sample k it waits for its tick (measured configuration, applied input, and what
     its network links deliver at k), calls ``step(k, q, u_applied, delivered)`` and publishes
     the returned state. Malformed messages (and samples outside ``0..steps-1``) are counted and
-    dropped; a tick of a sample already flown is counted (``stale_ticks``) and ignored. It ends on the supervisor's stop message, when the supervisor's
-    liveliness token disappears, on SIGTERM/SIGINT, or after ``idle_timeout_s`` of silence.
+    dropped; a tick of a sample already flown is counted (``stale_ticks``) and ignored. It
+    ends on the supervisor's stop message, when the supervisor's liveliness token disappears,
+    on SIGTERM/SIGINT, or after ``idle_timeout_s`` of silence.
     """
     stats = EndpointStats()
     events: queue.Queue = queue.Queue()
