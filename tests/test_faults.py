@@ -301,3 +301,18 @@ def test_sigterm_at_random_moments_leaves_verified_recordings(tmp_path: Path) ->
         assert rec.steps == m["steps"] == m["distributed"]["samples_flown"]
         assert np.all(np.isfinite(rec.q)) and np.all(np.isfinite(rec.u))
     assert written >= 3
+
+
+def test_records_from_before_the_fault_arrays_still_load(tmp_path: Path) -> None:
+    rec = simulate(make_scenario("paper", steps=4))
+    rec.save(tmp_path / "new.npz")
+    with np.load(tmp_path / "new.npz") as z:
+        old = {k: z[k] for k in z.files if k not in ("mode", "followed", "leader_age", "lost")}
+    np.savez(tmp_path / "old.npz", **old)
+    back = FlightRecord.load(tmp_path / "old.npz")
+    np.testing.assert_array_equal(back.q, rec.q)
+    assert (back.mode == -1).all() and not back.lost.any() and back.followed[0].tolist() == [0, 1, 2, 3, 4]
+    del old["q"]
+    np.savez(tmp_path / "bad.npz", **old)
+    with pytest.raises(ValueError, match="not a flight record"):
+        FlightRecord.load(tmp_path / "bad.npz")

@@ -45,6 +45,7 @@ from ndmpc.model import displacement, horizontal_separations, wrap_angle
 
 ARRAYS = ("ids", "leaders", "q", "u", "plans", "d", "d_des", "solve_ms", "success", "rescued", "fallback",
           "deadline_miss", "iterations", "mode", "followed", "leader_age", "lost", "sample_time_s")
+FAULT_ARRAYS = ("mode", "followed", "leader_age", "lost")  # absent from records made before them
 PER_AGENT = ("solve_ms", "success", "rescued", "fallback", "deadline_miss", "iterations", "mode", "followed",
              "leader_age", "lost")
 FINAL_WINDOW = 100  # samples over which final errors are taken
@@ -129,7 +130,15 @@ class FlightRecord:
     @classmethod
     def load(cls, path: str | Path) -> FlightRecord:
         with np.load(path) as z:
-            kwargs = {name: z[name] for name in ARRAYS if name != "d"}
+            kwargs = {name: z[name] for name in ARRAYS if name != "d" and name in z}
+        missing = [name for name in ARRAYS if name != "d" and name not in kwargs]
+        if set(missing) - set(FAULT_ARRAYS):
+            raise ValueError(f"{path}: not a flight record (no {', '.join(missing)})")
+        if missing:  # a record from before the fault arrays: nothing known about them
+            shape = kwargs["solve_ms"].shape
+            empty = {"mode": np.full(shape, -1, np.int8), "followed": np.tile(kwargs["leaders"][1:], (shape[0], 1)),
+                     "leader_age": np.full(shape, -1, np.int32), "lost": np.zeros(shape, bool)}
+            kwargs.update({name: empty[name] for name in missing})
         kwargs["sample_time_s"] = float(kwargs["sample_time_s"])
         return cls(**kwargs)
 
