@@ -63,6 +63,30 @@ def star_network(tag: str, hosts: list[str]) -> Iterator[dict[str, tuple[str, st
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
 
 
+def in_ns(net: dict[str, tuple[str, str]], host: str) -> list[str]:
+    """The command prefix that runs a process on ``host`` (in its namespace)."""
+    return ["ip", "netns", "exec", net[host][0]]
+
+
+def spawn_namespaced_flight(procs, net: dict[str, tuple[str, str]], run: str, cfg: str, out: Path,
+                            ids: list[int], *supervisor_args: str):
+    """Router, V0 (host ``leader``), one agent per id (host ``a<id>``) and the supervisor (host
+    ``sup``), each in its own namespace, reaching the router across its veth; returns the
+    supervisor's process."""
+    def flags(host: str) -> list[str]:
+        return ["--mode", "client", "--connect", f"tcp/{net[host][1]}:7447", "--no-multicast-scouting",
+                "--run-id", run]
+
+    procs.spawn("router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
+                prefix=in_ns(net, "router"))
+    procs.spawn("leader", "leader", "--config", cfg, *flags("leader"), prefix=in_ns(net, "leader"))
+    for v in ids:
+        procs.spawn(f"agent{v}", "agent", "--config", cfg, "--id", str(v), *flags(f"a{v}"),
+                    prefix=in_ns(net, f"a{v}"))
+    return procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *flags("sup"),
+                       *supervisor_args, prefix=in_ns(net, "sup"))
+
+
 @pytest.mark.slow
 def test_paper_flight_across_namespaces(tmp_path: Path) -> None:
     sc = make_scenario("paper")
@@ -72,28 +96,15 @@ def test_paper_flight_across_namespaces(tmp_path: Path) -> None:
     hosts = ["leader", *[f"a{v}" for v in sc.ids], "sup"]
     out = tmp_path / "out"
     with star_network(tag, hosts) as net, processes(tmp_path) as procs:
-        def flags(host: str) -> list[str]:
-            return ["--mode", "client", "--connect", f"tcp/{net[host][1]}:7447", "--no-multicast-scouting",
-                    "--run-id", run]
-
-        def in_ns(host: str) -> list[str]:
-            return ["ip", "netns", "exec", net[host][0]]
-
-        procs.spawn("router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
-                    prefix=in_ns("router"))
-        procs.spawn("leader", "leader", "--config", cfg, *flags("leader"), prefix=in_ns("leader"))
-        for v in sc.ids:
-            procs.spawn(f"agent{v}", "agent", "--config", cfg, "--id", str(v), *flags(f"a{v}"), prefix=in_ns(f"a{v}"))
-        procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *flags("sup"),
-                    prefix=in_ns("sup"))
+        spawn_namespaced_flight(procs, net, run, cfg, out, sc.ids)
         assert procs.wait("supervisor", 600) == 0, procs.log("supervisor")
         for v in sc.ids:
             assert procs.wait(f"agent{v}", 30) == 0
         # the hosts really are apart: a host cannot reach another host's address directly
         a2_address = net["a2"][1].rsplit(".", 1)[0] + ".2"
-        probe = subprocess.run([*in_ns("a1"), "ping", "-c", "1", "-W", "1", a2_address], capture_output=True)
+        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "1", a2_address], capture_output=True)
         assert probe.returncode != 0
-        router_probe = subprocess.run([*in_ns("a1"), "ping", "-c", "1", "-W", "2", net["a1"][1]], capture_output=True)
+        router_probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "2", net["a1"][1]], capture_output=True)
         assert router_probe.returncode == 0
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
     check = rrd_verify(out / "flight.rrd")
@@ -122,21 +133,7 @@ def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
     hosts = ["leader", *[f"a{v}" for v in (1, 2, 3, 4, 5)], "sup"]
     out = tmp_path / "out"
     with star_network(tag, hosts) as net, processes(tmp_path) as procs:
-        def flags(host: str) -> list[str]:
-            return ["--mode", "client", "--connect", f"tcp/{net[host][1]}:7447", "--no-multicast-scouting",
-                    "--run-id", run]
-
-        def in_ns(host: str) -> list[str]:
-            return ["ip", "netns", "exec", net[host][0]]
-
-        procs.spawn("router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
-                    prefix=in_ns("router"))
-        procs.spawn("leader", "leader", "--config", str(cfg), *flags("leader"), prefix=in_ns("leader"))
-        for v in (1, 2, 3, 4, 5):
-            procs.spawn(f"agent{v}", "agent", "--config", str(cfg), "--id", str(v), *flags(f"a{v}"),
-                        prefix=in_ns(f"a{v}"))
-        sup = procs.spawn("supervisor", "supervisor", "--config", str(cfg), "--out", str(out), *flags("sup"),
-                          "--pace-ms", "50", prefix=in_ns("sup"))
+        sup = spawn_namespaced_flight(procs, net, run, str(cfg), out, [1, 2, 3, 4, 5], "--pace-ms", "50")
         wait_for_line(tmp_path / "supervisor.log", "sample 100/", proc=sup)
         link = f"{tag[-6:]}r{hosts.index('a3') + 1}"  # the router's end of a3's veth
         sh("ip", "-n", net["router"][0], "link", "set", link, "down")
