@@ -246,6 +246,8 @@ def test_agent_killed_and_restarted_rejoins(tmp_path: Path) -> None:
     assert [e["event"] for e in events] == ["lost", "rejoined"]
     assert events[0]["sample"] - k_lost <= 1  # noticed within a sample
     assert lost.sum() >= 40 and m["faults"]["agents"]["3"]["rejoins"] == 1
+    # what its 5 sources sent it while it was gone (its first lost sample had its tick already)
+    assert m["network"]["undeliverable"] >= 5 * (int(lost.sum()) - 1)
     # while lost, V3 flew out its last plan and then hovered
     speeds = np.linalg.norm(rec.u[k_lost + 15 : k_lost + int(lost.sum()), 3, :3], axis=1)
     assert np.all(speeds < 1e-9)

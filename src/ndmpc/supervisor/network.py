@@ -49,7 +49,7 @@ class NetworkStats:
     cut: int = 0
     duplicated: int = 0
     reordered: int = 0
-    undeliverable: int = 0  # due at a receiver whose process was gone
+    undeliverable: int = 0  # due at a receiver whose process was gone (the supervisor counts these)
     by_link: dict[str, dict[str, int]] = field(default_factory=dict)
 
     def as_dict(self) -> dict:

@@ -73,7 +73,6 @@ class Supervisor:
         self.gone: set[int] = set()  # vehicles whose process is gone (read by the clock thread)
         self.membership: queue.Queue[tuple[str, int]] = queue.Queue()  # ("lost" | "back", id)
         self.events: list[dict] = []  # lost and rejoined, with the sample they took effect
-        self.undeliverable = 0
         self.leader_lost_samples = 0
         self.record = FlightRecord.empty(scenario)
         self.record.q[0] = self.world.q
@@ -206,7 +205,7 @@ class Supervisor:
             for n, vid in enumerate(world.ids):
                 msgs = due.get(vid, [])
                 if vid in self.gone:
-                    self.undeliverable += len(msgs)
+                    self.net.stats.undeliverable += len(msgs)  # its process is gone
                     continue
                 if vid in rejoining:  # catch up: the newest data of every vehicle it listens to
                     msgs = [newest[s] for s in self.sources[vid] if s in newest] + msgs
@@ -387,7 +386,6 @@ def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, 
         "late_messages": sup.late_messages,
         "peer_events": sup.events,
         "leader_lost_samples": sup.leader_lost_samples,
-        "undeliverable_messages": sup.undeliverable,
         # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
         "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
         # what one vehicle receives a sample: its tick, which carries the broadcasts its links
