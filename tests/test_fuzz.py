@@ -16,7 +16,7 @@ import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import SCHEMA
+from ndmpc.bus.messages import SCHEMA, encode_tick
 from ndmpc.bus.session import open_session
 from ndmpc.config import ConfigError, parse_scenario
 from ndmpc.record import FlightRecord
@@ -107,6 +107,10 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
                 sent[target] += 1
                 if i % 100 == 0:
                     time.sleep(0.005)  # spread over the flight
+            # well-formed ticks of a sample already flown (a replay): ignored and counted
+            stale = encode_tick(run, 1, 0, np.zeros(4), np.zeros(4))
+            for _ in range(20):
+                pubs["tick1"].put(stale)
             assert "sample 1200/" not in (tmp_path / "supervisor.log").read_text(), "fuzzing outlasted the flight"
             for p in [*pubs["state"], pubs["tick0"], pubs["tick1"], pubs["tick2"]]:
                 p.undeclare()
@@ -117,6 +121,7 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
     m = json.loads((out / "metrics.json").read_text())
     assert m["distributed"]["bad_messages"] == sent["state"], m["distributed"]["bad_reasons"]
     assert logs["agent1"]["bad_messages"] == sent["tick1"]
+    assert logs["agent1"]["stale_ticks"] == 20 and logs["agent2"]["stale_ticks"] == 0
     assert logs["agent2"]["bad_messages"] == sent["tick2"]
     assert logs["leader"]["bad_messages"] == sent["tick0"]
     assert m["solver"]["deadline_misses"] == 0
