@@ -3,12 +3,14 @@ in-process CasADi solver and the reference Ipopt, on problems recorded from a re
 
 from __future__ import annotations
 
+import subprocess
+
 import casadi as ca
 import numpy as np
 import pytest
 
 import ndmpc.simulate as simulate_module
-from ndmpc.control.solver import CompiledSqp, NlpSolver
+from ndmpc.control.solver import CompiledSqp, NlpSolver, patch_symm_schur
 
 from .conftest import make_scenario
 
@@ -61,34 +63,108 @@ def active(problem, x: np.ndarray, params: np.ndarray, tol: float = 1e-6) -> set
 
 
 def test_compiled_solver_equals_in_process_solver(recorded) -> None:
+    """Unpatched, the generated solver is the in-process one, operation for operation; where
+    sqpmethod stopped short of complementarity, the second call goes on to a lower cost."""
     sc, problem, problems = recorded
-    fast = CompiledSqp(problem, sc.solver.max_iter)
+    fast = CompiledSqp(problem, sc.solver.max_iter, patch_schur=False)
     slow = NlpSolver(problem, "sqp", sc.solver.max_iter, jit=False)
+    second = 0
     for params, x0, lx, lg in problems:
         a, b = fast.solve(params, x0, lx, lg), slow.solve(params, x0, lx, lg)
+        if a.status == "Solve_Succeeded_on_second_call":
+            second += 1
+            assert b.success and a.f < b.f
+            continue
         assert a.success == b.success
         if a.success:
             np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
+    assert second == fast.resolves and second <= 0.05 * len(problems)
+
+
+def test_patched_solver_reaches_the_in_process_optimum(recorded) -> None:
+    """With the eigen-decomposition corrected, the iterates differ within the tolerances and
+    the optimum does not: the same cost to 1e-6 (relative) wherever both succeed, or a lower
+    one where the in-process solver stopped short of complementarity."""
+    sc, problem, problems = recorded
+    fast = CompiledSqp(problem, sc.solver.max_iter)
+    slow = NlpSolver(problem, "sqp", sc.solver.max_iter, jit=False)
+    both = fast_only = slow_only = 0
+    for params, x0, lx, lg in problems:
+        a, b = fast.solve(params, x0, lx, lg), slow.solve(params, x0, lx, lg)
+        fast_only += a.success and not b.success
+        slow_only += b.success and not a.success
+        if a.success and b.success:
+            both += 1
+            if a.status == "Solve_Succeeded_on_second_call":  # went on where b stopped short
+                assert a.f <= b.f + 1e-9 * max(1.0, abs(b.f))
+                continue
+            assert abs(a.f - b.f) <= 1e-6 * max(1.0, abs(b.f))
+            np.testing.assert_allclose(a.x[: 4 * sc.horizon], b.x[: 4 * sc.horizon], rtol=0, atol=1e-4)
+    # some moved obstacles make (21) infeasible: neither solves those
+    assert both >= 0.9 * len(problems) and slow_only <= fast_only, (both, fast_only, slow_only)
+
+
+def test_schur_patch_decomposes_a_numerically_reducible_hessian(tmp_path) -> None:
+    """A Hessian block that is structurally dense but numerically block-diagonal (as when the
+    z-inputs decouple) with clustered eigenvalues: CasADi's symmetric QR gives up within 50
+    iterations; the patched one returns the eigen-reflected matrix (Q |D| Q^T, from numpy)."""
+    rng = np.random.default_rng(0)
+
+    def similar(eigs):
+        q, _ = np.linalg.qr(rng.normal(size=(len(eigs), len(eigs))))
+        m = q @ np.diag(eigs) @ q.T
+        return (m + m.T) / 2
+
+    H = np.zeros((6, 6))
+    H[:3, :3] = similar([13.0268, 13.0368, -2.0])
+    H[3:, 3:] = similar([13.03, 17.6, 1.0])
+    sym = ca.MX.sym("H", ca.Sparsity.dense(6, 6))
+    fn = ca.Function("cvx", [sym], [ca.convexify(sym, {"strategy": "eigen-reflect", "max_iter_eig": 50})])
+    w, V = np.linalg.eigh(H)
+    expected = V @ np.diag(np.maximum(np.abs(w), 1e-7)) @ V.T
+    for patched in (False, True):
+        cg = ca.CodeGenerator(f"cvx_{patched}.c")
+        cg.add(fn)
+        cg.generate(str(tmp_path) + "/")
+        source = tmp_path / f"cvx_{patched}.c"
+        if patched:
+            source.write_text(patch_symm_schur(source.read_text()))
+        library = tmp_path / f"cvx_{patched}.so"
+        subprocess.run(["cc", "-O2", "-fPIC", "-shared", str(source), "-o", str(library), "-lm"], check=True)
+        compiled = ca.external("cvx", str(library))
+        if patched:
+            np.testing.assert_allclose(np.asarray(compiled(H)), expected, rtol=0, atol=1e-9)
+        else:
+            with pytest.raises(RuntimeError, match="Evaluation failed"):
+                compiled(H)
+    with pytest.raises(RuntimeError, match="expected one casadi_cvx_symm_schur"):
+        patch_symm_schur("int main() { return 0; }")
 
 
 def test_fast_path_against_the_reference_optimum(recorded) -> None:
-    """Where both converge, the fast path reaches Ipopt's optimum (cost within 1e-6, relative)
-    on most problems, including ones where (25d) and (21) bind.
+    """Where both converge, the fast path reaches Ipopt's optimum (cost within 1e-6, relative,
+    the same active constraints), including problems where (25d) and (21) bind.
 
-    Known gap (issue 5): the problem is non-convex in (a, s), and SQP started from a
-    component-symmetric (a, s) keeps the symmetry; Ipopt breaks it and sometimes finds a lower
-    cost (by up to 0.2 %, with plans a few mm/sample apart). The share asserted here is the
-    share seen (about 92 %), so a regression shows.
+    Both are local solvers of a problem that is non-convex in (a, s): from the canonical start
+    (``auxiliary_warm_start``) both keep ``a`` in one component. Where Ipopt, at its tight
+    tolerance, runs out of iterations, the fast path's point must cost no more than Ipopt's.
     """
     sc, problem, problems = recorded
     fast = CompiledSqp(problem, sc.solver.max_iter)
-    ref = NlpSolver(problem, "ipopt", 500, options={"ipopt": {"tol": 1e-10, "acceptable_tol": 1e-10}})
-    same = compared = binding_collision = binding_contraction = 0
+    # bound_relax_factor 0: by default Ipopt relaxes every bound by 1e-8, which, with
+    # multipliers of order 100, lowers its cost by 1e-6 relative below the exact problem's
+    ref = NlpSolver(problem, "ipopt", 500,
+                    options={"ipopt": {"tol": 1e-10, "acceptable_tol": 1e-10, "bound_relax_factor": 0.0}})
+    same = compared = binding_collision = binding_contraction = ref_stuck = 0
     n_rate = 4 * sc.horizon
     for params, x0, lx, lg in problems:
         a = fast.solve(params, x0, lx, lg)
         b = ref.solve(params, x0)
-        assert a.success <= b.success  # never a solution where the reference finds none
+        if a.success and not b.success:
+            assert b.status == "Maximum_Iterations_Exceeded", b.status
+            assert a.f <= b.f + 1e-6 * max(1.0, abs(b.f))
+            ref_stuck += 1
+            continue
         if not (a.success and b.success):
             continue  # infeasible (some moved obstacles make (21) so), or the Ipopt retry's case
         compared += 1
@@ -98,6 +174,7 @@ def test_fast_path_against_the_reference_optimum(recorded) -> None:
             assert act <= active(problem, b.x, params, tol=1e-5)
             binding_contraction += any(n_rate <= i < n_rate + sc.horizon for i in act)
             binding_collision += any(i >= n_rate + sc.horizon for i in act)
-    assert compared >= 0.8 * len(problems)
-    assert same >= 0.9 * compared, (same, compared)
+    print(f"same {same} of {compared}, reference out of iterations {ref_stuck}")
+    assert compared >= 0.8 * len(problems) and ref_stuck <= 0.02 * len(problems)
+    assert same == compared, (same, compared)
     assert binding_contraction >= 10 and binding_collision >= 10

@@ -104,11 +104,19 @@ def auxiliary_warm_start(
 ) -> tuple[np.ndarray, np.ndarray]:
     """A feasible, near-optimal start for the auxiliary vector ``a`` and the diagonal ``s``.
 
-    For a fixed plan, (25b)-(25d) with a uniform ``s`` reduce to: minimise
+    For a fixed plan, (25b)-(25d) with one geometric sequence reduce to: minimise
     ``|a|^2 sum_h s^(2h)`` subject to ``s^h |a| >= r_h = |e_xyz[h+1]| - d_contraction``.
     Solving that on a grid of ``s`` gives a start that meets the contraction constraint.
     Without it, the solver meets two traps: the constraint's gradient in ``a`` vanishes at
     ``a = 0``, and a previous optimum with ``s -> 0`` would need an enormous ``a``.
+
+    The start is canonical: the whole of ``a`` in its first component, the other components
+    zero with ``s`` at the regularisation's centre ``s_max / 2``. Only ``|S^h a|`` enters the
+    problem, so this is the same start as spreading ``a`` evenly (what this function did
+    before), less the regularisation of three idle components. A spread start is a saddle of
+    the regularised problem that SQP keeps (its iterates stay symmetric) and Ipopt leaves, so
+    the two solvers reached costs 1e-6 to 1e-3 apart on 1 % of the paper's problems; from the
+    canonical start they agree (``tests/test_fast_path.py``).
 
     Parameters
     ----------
@@ -125,13 +133,16 @@ def auxiliary_warm_start(
         d = formation_update(d, plan[h], u_leader[h])
         need[h] = np.linalg.norm((d - d_des)[:3]) - d_contraction
     floor = 1e-3  # keep |a| off zero, where the constraint's gradient in a vanishes
+    a, s = np.zeros(4), np.full(4, 0.5 * s_max)
     if np.all(need <= 0):
-        return np.full(4, floor / 2), np.full(4, 0.5 * s_max)
+        a[0] = floor
+        return a, s
     grid = np.linspace(0.05, 1.0, 20) * s_max
     powers = grid[:, None] ** np.arange(plan.shape[0])[None, :]  # (grid, p)
     norm_a = np.max(np.maximum(need, 0)[None, :] / powers, axis=1) * 1.01 + floor
     best = int(np.argmin(norm_a**2 * np.sum(powers**2, axis=1)))
-    return np.full(4, norm_a[best] / 2), np.full(4, grid[best])
+    a[0], s[0] = norm_a[best], grid[best]
+    return a, s
 
 
 class AgentController:

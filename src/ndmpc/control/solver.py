@@ -207,6 +207,59 @@ def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Pa
                            solver.generate_dependencies, [])
 
 
+# CasADi 3.8's symmetric QR (casadi_cvx_symm_schur, behind the eigen-* convexification) picks
+# its active block as "after the leading zeros of the off-diagonal, before the trailing ones".
+# When a zero sits inside (a Hessian block that is numerically, not structurally, reducible:
+# here the z-inputs decouple from x, y, psi whenever (25d) is slack), the implicit QR step runs
+# over the whole span, its Givens chase stops at the zero, and the part above converges only
+# linearly under a shift taken from the part below: tens of thousands of iterations where the
+# eigenvalues cluster (x and z share their weights). That was the whole p99 tail of the fast
+# path. The patch is Golub & Van Loan's Alg. 8.3.3 as written: the active block is the
+# bottom-most unreduced one. The trace format (block size, start, offset) is unchanged.
+SCHUR_PATCH = "gvl833"
+_SCHUR_BLOCK_CASADI = """    p = 0;
+    q = 0;
+    sp = 0;
+    sq = 0;
+    for (i=0;i<n-1;++i) {
+      if (t_off[n-i-2]==0 && sq==0) {
+        q++;
+      } else {
+        sq = 1;
+      }
+      if (t_off[i]==0 && sp==0) {
+        p++;
+      } else {
+        sp = 1;
+      }
+      if (q==n-1) {
+        q = n;
+        p = 0;
+      }
+    }
+"""
+_SCHUR_BLOCK_GVL = """    (void) sp; (void) sq;
+    q = 0;
+    while (q<n-1 && t_off[n-q-2]==0) q++;
+    if (q==n-1) q = n;
+    p = 0;
+    if (q<n) {
+      p = n-q-2;
+      while (p>0 && t_off[p-1]!=0) p--;
+    }
+"""
+
+
+def patch_symm_schur(source: str) -> str:
+    """Replace CasADi's block selection in the generated symmetric QR by Alg. 8.3.3 (see
+    :data:`SCHUR_PATCH`). Refuses a source it does not recognise rather than guessing."""
+    count = source.count(_SCHUR_BLOCK_CASADI)
+    if count != 1:
+        raise RuntimeError(f"generated solver: expected one casadi_cvx_symm_schur block selection, found {count} "
+                           f"(casadi {ca.__version__}); the patch in ndmpc.control.solver needs updating")
+    return source.replace(_SCHUR_BLOCK_CASADI, _SCHUR_BLOCK_GVL)
+
+
 _LOADED: dict[Path, tuple[ctypes.CDLL, int]] = {}
 
 
@@ -231,34 +284,62 @@ def _load_generated(library: Path) -> tuple[ctypes.CDLL, int]:
 class CompiledSqp:
     """The whole SQP solver (``sqpmethod`` with DAQP, as :func:`solver_options` sets it)
     generated as C by CasADi, compiled once and called through ctypes with preallocated
-    buffers: no Python-side argument conversion, no stats dictionary. It computes what the
-    in-process solver computes, operation for operation (a test holds them equal).
+    buffers: no Python-side argument conversion, no stats dictionary.
+
+    With ``patch_schur`` (the default) the eigen-decomposition inside is corrected
+    (:data:`SCHUR_PATCH`): the same algorithm converging where CasADi's stalls, so its
+    Hessians, and hence its iterates, agree with the in-process solver's only to the
+    convergence tolerance. Without it, it computes what the in-process solver computes,
+    operation for operation (a test holds both facts).
 
     Success is sqpmethod's convergence test applied to the returned point (the generated code
     does not report why it stopped); iteration counts are not reported (``iterations`` is -1).
     """
 
-    def __init__(self, problem: LocalProblem, max_iter: int = 50) -> None:
+    def __init__(self, problem: LocalProblem, max_iter: int = 50, *, patch_schur: bool = True) -> None:
         name, opts = solver_options("sqp", max_iter)
         opts = dict(opts)
         nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
         casadi_dir = Path(ca.__file__).parent
-        stem = f"sqp_{problem.hash()}_{_options_digest(name, opts)}"
+        stem = f"sqp_{problem.hash()}_{_options_digest(name, opts)}" + (f"_{SCHUR_PATCH}" if patch_schur else "")
 
         # The generated solver returns 0 also when it stops on its iteration or step-size limit
-        # (the in-process one reports those as failures): a second generated function gives the
-        # convergence test's dual infeasibility at the returned point, and :meth:`solve` applies
-        # sqpmethod's own test, pr_inf < tol_pr and du_inf < tol_du, to the output.
-        lam_x, lam_g = ca.SX.sym("lam_x", problem.x.shape[0]), ca.SX.sym("lam_g", problem.g.shape[0])
+        # (the in-process one reports those as failures): a second generated function, kkt,
+        # measures the returned point and :meth:`solve` judges it. Its outputs:
+        # - pr_inf and du_inf, sqpmethod's own test (pr_inf < tol_pr, du_inf < tol_du), the
+        #   dual part relative to the largest multiplier: where the yaw-rate limit binds its
+        #   multiplier is about 1e4, and the generated solver's multipliers (the last QP's) are
+        #   then 1e-7 off in relative terms, which read as du_inf ~ 1e-4 at a point equal to
+        #   the in-process solver's to 5e-12 (it judges with its own multipliers);
+        # - comp_inf, max |multiplier| x distance to its bound, which sqpmethod does not test
+        #   (see solve), against tol_comp, also relative (an active bound met to tol_pr = 1e-9
+        #   gives 1e-9 |multiplier|);
+        # - the largest |multiplier|, the scale of both.
+        # All in C, because the same test in numpy cost more than the solve's median.
+        nx = problem.x.shape[0]
+        lam_x, lam_g = ca.SX.sym("lam_x", nx), ca.SX.sym("lam_g", problem.g.shape[0])
         grad_lag = ca.gradient(problem.f, problem.x) + ca.mtimes(ca.jacobian(problem.g, problem.x).T, lam_g) + lam_x
-        kkt = ca.Function("kkt", [problem.x, problem.p, lam_x, lam_g], [ca.norm_inf(grad_lag)])
-        self.tol_pr, self.tol_du = opts["tol_pr"], opts["tol_du"]
+        z, lam = ca.vertcat(problem.x, problem.g), ca.vertcat(lam_x, lam_g)
+        lbz, ubz = np.concatenate([problem.lbx, problem.lbg]), np.concatenate([problem.ubx, problem.ubg])
+        pr = [ca.fmax(float(lo) - z[i], z[i] - float(hi)) for i, (lo, hi) in enumerate(zip(lbz, ubz, strict=True))]
+        # a positive multiplier holds the upper bound, a negative one the lower (CasADi's sign)
+        comp = [ca.fabs(lam[i]) * ca.if_else(lam[i] > 0, float(hi) - z[i], ca.if_else(lam[i] < 0, z[i] - float(lo), 0))
+                for i, (lo, hi) in enumerate(zip(lbz, ubz, strict=True))]
+        measures = ca.vertcat(ca.mmax(ca.vertcat(0, *pr)), ca.norm_inf(grad_lag), ca.mmax(ca.vertcat(0, *comp)),
+                              ca.fmax(1, ca.norm_inf(lam)))
+        kkt = ca.Function("kkt", [problem.x, problem.p, lam_x, lam_g], [measures])
+        self.tol_pr, self.tol_du, self.tol_comp = opts["tol_pr"], opts["tol_du"], 1e-7
+        self.resolves = 0  # solves that needed a second call (see solve)
+        stem += "_k2"  # the version of kkt
 
         def generate(c_file: str) -> None:
             cg = ca.CodeGenerator(c_file, {"with_header": True})
             cg.add(ca.nlpsol("local", name, nlp, opts))
             cg.add(kkt)
             cg.generate()
+            if patch_schur:
+                source = Path(c_file)
+                source.write_text(patch_symm_schur(source.read_text()))
 
         library = _compile_cached(stem, generate, [f"-I{casadi_dir / 'include'}", str(casadi_dir / "libdaqpstat.a")])
         self._lib, self._mem = _load_generated(library)
@@ -275,8 +356,8 @@ class CompiledSqp:
         ptr = ctypes.POINTER(ctypes.c_double)
         self._arg = (ptr * n_arg)(*[b.ctypes.data_as(ptr) for b in self._in])
         self._res = (ptr * n_res)(*[b.ctypes.data_as(ptr) for b in self._out])
-        # kkt(x, p, lam_x, lam_g) -> du_inf, reading the solver's outputs in place
-        self._du = np.zeros(1)
+        # kkt(x, p, lam_x, lam_g) -> (pr_inf, du_inf, comp_inf, scale), reading the solver's outputs in place
+        self._kkt_out = np.zeros(4)
         for fn in ("kkt", "kkt_work"):
             getattr(self._lib, fn).restype = ctypes.c_int
         ksz = [ctypes.c_longlong() for _ in range(4)]
@@ -285,9 +366,20 @@ class CompiledSqp:
         self._kkt_w = (ctypes.c_double * max(1, ksz[3].value))()
         kin = [self._out[0], self._in[1], self._out[3], self._out[4]]
         self._kkt_arg = (ptr * max(4, ksz[0].value))(*[b.ctypes.data_as(ptr) for b in kin])
-        self._kkt_res = (ptr * max(1, ksz[1].value))(self._du.ctypes.data_as(ptr))
-        self._lbz = np.concatenate([problem.lbx, problem.lbg]).astype(float)
-        self._ubz = np.concatenate([problem.ubx, problem.ubg]).astype(float)
+        self._kkt_res = (ptr * max(1, ksz[1].value))(self._kkt_out.ctypes.data_as(ptr))
+
+    def _run(self, x0: np.ndarray, lam_x0: np.ndarray | None, lam_g0: np.ndarray | None) -> tuple[int, bool, bool]:
+        """One call of the generated solver (the parameters already in place); returns its flag,
+        sqpmethod's convergence test on the output and whether complementarity holds."""
+        self._in[0][:] = x0
+        self._in[6][:] = 0.0 if lam_x0 is None else lam_x0
+        self._in[7][:] = 0.0 if lam_g0 is None else lam_g0
+        flag = self._lib.local(self._arg, self._res, self._iw, self._w, self._mem)
+        if flag != 0 or not np.isfinite(self._out[0]).all():  # (a finite x has finite g)
+            return flag, False, False
+        self._lib.kkt(self._kkt_arg, self._kkt_res, self._kkt_iw, self._kkt_w, 0)
+        pr_inf, du_inf, comp_inf, scale = self._kkt_out
+        return flag, bool(pr_inf < self.tol_pr and du_inf < self.tol_du * scale), bool(comp_inf < self.tol_comp * scale)
 
     def solve(
         self,
@@ -297,19 +389,19 @@ class CompiledSqp:
         lam_g0: np.ndarray | None = None,
     ) -> SolveResult:
         """As :meth:`NlpSolver.solve`."""
-        self._in[0][:] = x0
         self._in[1][:] = params
-        self._in[6][:] = 0.0 if lam_x0 is None else lam_x0
-        self._in[7][:] = 0.0 if lam_g0 is None else lam_g0
-        flag = self._lib.local(self._arg, self._res, self._iw, self._w, self._mem)
-        x = self._out[0].copy()
-        success = flag == 0 and bool(np.all(np.isfinite(x)))
-        if success:
-            z = np.concatenate([x, self._out[2]])
-            with np.errstate(invalid="ignore"):  # a NaN constraint value fails the test below
-                pr_inf = float(np.max(np.maximum(self._lbz - z, z - self._ubz), initial=0.0))
-            self._lib.kkt(self._kkt_arg, self._kkt_res, self._kkt_iw, self._kkt_w, 0)
-            success = pr_inf < self.tol_pr and float(self._du[0]) < self.tol_du
-        return SolveResult(x=x, lam_x=self._out[3].copy(), lam_g=self._out[4].copy(), f=float(self._out[1][0]),
-                           success=success, iterations=-1,
-                           status="Solve_Succeeded" if success else f"failed (generated solver returned {flag})")
+        flag, success, complementary = self._run(x0, lam_x0, lam_g0)
+        status = "Solve_Succeeded"
+        if success and not complementary:
+            # sqpmethod's test has no complementarity: it can stop where a multiplier still
+            # holds a constraint that the last step left slack (seen with s, whose curvature is
+            # only the 1e-3 regularisation). Started again from that point with cold
+            # multipliers, its first QP finds the active set again. Counted in the status.
+            self.resolves += 1
+            status = "Solve_Succeeded_on_second_call"
+            flag, success, complementary = self._run(self._out[0].copy(), None, None)
+        success = success and complementary
+        if not success:
+            status = f"failed (generated solver returned {flag}{'' if flag else ', not converged'})"
+        return SolveResult(x=self._out[0].copy(), lam_x=self._out[3].copy(), lam_g=self._out[4].copy(),
+                           f=float(self._out[1][0]), success=success, iterations=-1, status=status)
