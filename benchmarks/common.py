@@ -74,6 +74,16 @@ def time_solves(solver: NlpSolver, problems: list[RecordedSolve], *, warm_duals:
             "success": ok, "solves": len(problems), "costs": costs}
 
 
+def flight_cpu_s(out: Path, metrics: dict) -> float:
+    """CPU seconds the agents, V0 and the supervisor of a finished ``ndmpc fly`` in ``out``
+    spent (each process's own count from session start to the end, in its log's last line;
+    the router's is not included)."""
+    total = metrics["distributed"]["supervisor_cpu_s"]
+    for log in [*(out / "logs").glob("agent_*.log"), *(out / "logs").glob("leader*.log")]:
+        total += json.loads(log.read_text().strip().splitlines()[-1])["cpu_s_flight"]
+    return float(total)
+
+
 def machine() -> dict:
     import os
 

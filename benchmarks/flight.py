@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import ROOT, machine, table, write_json
+from benchmarks.common import ROOT, flight_cpu_s, machine, table, write_json
 from ndmpc.config import load_scenario
 from ndmpc.simulate import simulate
 
@@ -34,6 +34,7 @@ def main() -> int:
     sc = load_scenario(args.config)
     simulate(sc.model_copy(update={"steps": 2}))  # warm the compile cache for both
     sim_s, fly_s, launch_s, msg_ms, comp_ms, sample_ms, sent_b, recv_b = [], [], [], [], [], [], [], []
+    cpu_ms, cores = [], []  # CPU of all processes but the router per sample, and the cores it keeps busy
     for r in range(args.repeats):
         t0 = time.perf_counter()
         simulate(sc)
@@ -44,7 +45,10 @@ def main() -> int:
             if res.returncode != 0:
                 print(res.stdout + res.stderr, file=sys.stderr)
                 return 1
-            d = json.loads((Path(tmp) / "metrics.json").read_text())["distributed"]
+            m = json.loads((Path(tmp) / "metrics.json").read_text())
+            d = m["distributed"]
+            cpu_ms.append(flight_cpu_s(Path(tmp), m) / sc.steps * 1e3)
+            cores.append(cpu_ms[-1] / (d["fly_s"] / sc.steps * 1e3))
         fly_s.append(d["fly_s"])
         launch_s.append(d["launch_to_first_sample_s"])
         msg_ms.append(d["messaging_ms_per_sample_p50"])
@@ -56,7 +60,8 @@ def main() -> int:
                                                     messaging_ms_per_sample=msg_ms, compute_ms_per_sample=comp_ms,
                                                     sample_ms=sample_ms,
                                                     bytes_sent_per_vehicle_sample=sent_b,
-                                                    bytes_received_per_vehicle_sample=recv_b).items()}
+                                                    bytes_received_per_vehicle_sample=recv_b,
+                                                    cpu_ms_per_sample=cpu_ms, cores_busy=cores).items()}
     med["fly_over_simulate"] = med["fly_s"] / med["simulate_s"]
     print(f"{sc.name}: {sc.steps} samples, {len(sc.vehicles)} agents; medians of {args.repeats} repeats "
           "(fly without the Rerun recording)")

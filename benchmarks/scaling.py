@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from benchmarks.common import ROOT, machine, table, write_json
+from benchmarks.common import ROOT, flight_cpu_s, machine, table, write_json
 from ndmpc.config import parse_scenario
 from ndmpc.scenarios import grid_scenario
 from ndmpc.simulate import simulate
@@ -36,9 +36,8 @@ def fly_once(cfg: Path, out: Path, n: int) -> dict:
     m = json.loads((out / "metrics.json").read_text())
     rss = []
     for log in sorted((out / "logs").glob("agent_*.log")):
-        last = log.read_text().strip().splitlines()[-1]
-        rss.append(json.loads(last)["peak_rss_mib"])
-    return {"metrics": m, "peak_rss_mib": rss}
+        rss.append(json.loads(log.read_text().strip().splitlines()[-1])["peak_rss_mib"])
+    return {"metrics": m, "peak_rss_mib": rss, "cpu_s": flight_cpu_s(out, m)}
 
 
 def main() -> int:
@@ -72,21 +71,27 @@ def main() -> int:
                 "solver_failures": m["solver"]["failures"],
                 "deadline_misses": m["solver"]["deadline_misses"],
                 "min_separation_m": m["min_separation_m"],
+                # CPU the agents, V0 and the supervisor spent per sample (the router's is not
+                # counted), and how many of the machine's cores that keeps busy
+                "cpu_ms_per_sample": r["cpu_s"] / sc.steps * 1e3,
             }
+            row["cores_busy"] = row["cpu_ms_per_sample"] / row["fly_ms_per_sample"]
             results.append(row)
             rows.append([n, row["simulate_ms_per_sample"], row["fly_ms_per_sample"], row["messaging_ms_per_sample"],
                          row["launch_to_first_sample_s"], row["peak_rss_mib_per_agent"],
                          row["bytes_sent_per_vehicle_sample"], row["bytes_received_per_vehicle_sample"],
+                         row["cpu_ms_per_sample"], row["cores_busy"],
                          f"{row['solver_failures']}/{row['deadline_misses']}"])
             print(f"N={n} done", file=sys.stderr)
     print(f"generated grid formations, {args.steps} samples each; fly without recording")
     print(table(rows, ["N", "simulate ms/sample", "fly ms/sample", "messaging ms", "launch s", "RSS MiB/agent",
-                       "B sent/veh", "B recv/veh", "failures/misses"]))
+                       "B sent/veh", "B recv/veh", "CPU ms/sample", "cores busy", "failures/misses"]))
     ns = np.array([r["n"] for r in results], float)
-    fly = np.array([r["fly_ms_per_sample"] for r in results])
     if len(ns) >= 2:
-        slope = np.polyfit(np.log(ns), np.log(fly), 1)[0]
-        print(f"fly per-sample time grows as N^{slope:.2f} over N = {int(ns[0])}..{int(ns[-1])}")
+        for key, what in (("fly_ms_per_sample", "fly per-sample time"), ("simulate_ms_per_sample", "simulate per-sample time"),
+                          ("cpu_ms_per_sample", "fly CPU per sample")):
+            slope = np.polyfit(np.log(ns), np.log([r[key] for r in results]), 1)[0]
+            print(f"{what} grows as N^{slope:.2f} over N = {int(ns[0])}..{int(ns[-1])}")
     write_json(args.out, {"machine": machine(), "steps": args.steps, "results": results})
     plot(results, args.out.with_suffix(".png"))
     return 0

@@ -90,6 +90,8 @@ def main() -> int:
         "ipopt tuned (jit, warm)": (NlpSolver(problem, "ipopt", 200, jit=True, options=tuned), True),
     }
     results = {name: time_solves(s, problems, warm_duals=duals) for name, (s, duals) in solvers.items()}
+    fast = solvers["fast path (sqp+daqp as C, ctypes)"][0]
+    results["fast path (sqp+daqp as C, ctypes)"]["second_calls"] = fast.resolves  # see CompiledSqp.solve
     try:
         slsqp = Slsqp(problem)
     except ImportError:
@@ -139,6 +141,7 @@ def main() -> int:
     print(f"{len(problems)} local problems recorded from configs/paper.yaml ({sc.horizon=}, "
           f"{len(sc.vehicles)} agents), solved once each by every solver in this run")
     print(table(rows, ["solver", "p50 ms", "p99 ms", "max ms", "success", "p50 / fast", "cost rel diff p99"]))
+    print(f"fast path: {fast.resolves} solves needed the second call (complementarity), timed within their solve")
     write_json(args.out, {"machine": machine(), "problems": len(problems), "results": results})
     return 0
 

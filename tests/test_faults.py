@@ -28,6 +28,7 @@ from ndmpc.control.policy import (
     FaultPolicy,
     compose_offsets,
     predict_aged,
+    predict_aged_many,
 )
 from ndmpc.model import displacement, rotate_body_to_earth, step
 from ndmpc.record import FlightRecord, compute_metrics
@@ -100,6 +101,12 @@ def test_cuts_overrides_duplicates_reorder_and_bursts() -> None:
     assert 60 < len(lost) < 220 and np.mean(runs) > 2.5, (len(lost), runs)
     # 20 samples without 3's 4 out-links and the 3 in-links that carry traffic here
     assert net.report()["cut"] == 20 * (4 + 3)
+    # the array form of the cut schedule is its definition, link by link (a link cut too)
+    net.cuts.append((50, 60, set(), {(2, 4)}))
+    for k in (5, 10, 29, 30, 55):
+        for sender, links in net.by_sender.items():
+            expected = [net.is_cut(k, *net.links[n]) for n in links]
+            assert net._cut_mask(k, sender, links).tolist() == expected
 
 
 def test_network_config_errors_name_the_key() -> None:
@@ -165,6 +172,20 @@ def test_stale_data_means_a_stopped_vehicle() -> None:
     q, future = predict_aged(msg, 30, 3, hold_age=4)  # stopped where it was at stamp + 4
     np.testing.assert_allclose(q, step(step(step(step(np.zeros(4), plan[0]), plan[1]), plan[2]), plan[2]))
     assert not future.any()
+
+
+def test_predictions_of_many_vehicles_at_once_equal_one_by_one() -> None:
+    rng = np.random.default_rng(3)
+    msgs = [Broadcast(v, int(rng.integers(0, 12)), rng.normal(size=4), rng.normal(size=(3, 4)) * 0.3)
+            for v in range(1, 9)]
+    for k, hold_age in ((12, 4), (15, 2), (11, 20)):
+        q, future = predict_aged_many(msgs, k, 4, hold_age)
+        for n, msg in enumerate(msgs):
+            q1, future1 = predict_aged(msg, k, 4, hold_age)
+            np.testing.assert_allclose(q[n], q1, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(future[n], future1)
+    with pytest.raises(ValueError, match="stamped 11, after k = 10"):
+        predict_aged_many(msgs, 10, 3, 4)
 
 
 # -- flights ----------------------------------------------------------------------------------

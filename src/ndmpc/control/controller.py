@@ -13,7 +13,7 @@ import numpy as np
 
 from ndmpc.config import Scenario
 from ndmpc.control.information import Broadcast
-from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice, predict_aged
+from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice, predict_aged, predict_aged_many
 from ndmpc.control.problem import LocalProblem, build_problem
 from ndmpc.control.solver import CompiledSqp, NlpSolver
 from ndmpc.model import displacement, formation_update
@@ -200,14 +200,12 @@ class AgentController:
         others_d = np.zeros((len(self.others), 4))
         others_u = np.zeros((len(self.others), p, 4))
         active = np.zeros(len(self.others))
-        for n, vid in enumerate(self.others):
-            msg = news.get(vid)
-            if msg is None:
-                continue
-            q_l, u_l = predict_aged(msg, k, p, self.hold_age)
-            others_d[n] = displacement(q_l, q_own)
-            others_u[n] = u_l
-            active[n] = 1.0
+        known = [(n, news[vid]) for n, vid in enumerate(self.others) if vid in news]
+        if known:
+            slots = [n for n, _ in known]
+            q_l, others_u[slots] = predict_aged_many([m for _, m in known], k, p, self.hold_age)
+            others_d[slots] = displacement(q_l, q_own)
+            active[slots] = 1.0
         return self.problem.pack(
             d0=displacement(q_lead, q_own),
             d_des=choice.d_des,

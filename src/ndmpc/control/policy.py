@@ -28,7 +28,7 @@ import numpy as np
 
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.control.information import Broadcast, predict
-from ndmpc.model import rotate_body_to_earth
+from ndmpc.model import rotate_body_to_earth, step
 
 MODES = ("nominal", "predict", "hold", "reparent")
 NOMINAL, PREDICT, HOLD, REPARENT = range(4)
@@ -65,6 +65,36 @@ def predict_aged(message: Broadcast, k: int, horizon: int, hold_age: int) -> tup
         return predict(message, k, horizon)
     q, _ = predict(message, message.k + hold_age, horizon)
     return q, np.zeros((horizon, 4))
+
+
+def predict_aged_many(
+    messages: list[Broadcast], k: int, horizon: int, hold_age: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict_aged` of several vehicles at once (their plans of one length), in array
+    operations: an agent predicts every other vehicle each sample, so this is the part of its
+    work that grows with N.
+
+    Returns
+    -------
+    q : (n, 4) [earth frame], future : (n, horizon, 4) [each sender's body frame]
+    """
+    n = len(messages)
+    plans = np.array([m.plan for m in messages], dtype=float)  # (n, P, 4)
+    q = np.array([m.q for m in messages], dtype=float)
+    ages = k - np.array([m.k for m in messages])
+    if np.any(ages < 0):
+        late = messages[int(np.argmin(ages))]
+        raise ValueError(f"message of vehicle {late.vehicle} is stamped {late.k}, after k = {k}")
+    last = plans.shape[1] - 1
+    held = ages > hold_age
+    rolled = np.where(held, hold_age, ages)  # samples each configuration is rolled forward
+    for m in range(int(rolled.max(initial=0))):
+        moving = np.flatnonzero(rolled > m)
+        q[moving] = step(q[moving], plans[moving, min(m, last)])
+    index = np.minimum(ages[:, None] + np.arange(horizon)[None, :], last)  # (n, horizon)
+    future = plans[np.arange(n)[:, None], index]
+    future[held] = 0.0
+    return q, future
 
 
 @dataclass(frozen=True)

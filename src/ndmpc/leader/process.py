@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 
 import numpy as np
 
@@ -31,10 +32,11 @@ def leader_step(scenario: Scenario):
 
 
 def run(scenario: Scenario, args: argparse.Namespace) -> int:
+    cpu0 = time.process_time()
     with open_session(args) as session:
         stats = serve(session, run=args.run_id, vid=VIRTUAL_LEADER_ID, role="leader", horizon=scenario.horizon,
                       step=leader_step(scenario), steps=scenario.steps)
     print(json.dumps({"leader": 0, "stop_reason": stats.stop_reason, "samples": stats.samples,
-                      "bad_messages": stats.bad_messages,
-                      "bad_reasons": stats.bad_reasons}), file=sys.stderr)
+                      "bad_messages": stats.bad_messages, "bad_reasons": stats.bad_reasons,
+                      "cpu_s_flight": time.process_time() - cpu0}), file=sys.stderr)
     return 0

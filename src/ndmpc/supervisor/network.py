@@ -92,19 +92,35 @@ class Network:
         self.random = bool(np.any(self.jitter) or np.any(self.loss) or np.any(self.burst_enter)
                            or np.any(self.duplicate) or np.any(self.reorder))
         self.bad = np.zeros(len(self.links), bool)  # burst state of each link
-        self.by_sender: dict[int, list[int]] = defaultdict(list)
+        self.receiver = np.array([r for _, r in self.links], dtype=int)
+        by_sender: dict[int, list[int]] = defaultdict(list)
         for n, (s, _) in enumerate(self.links):
-            self.by_sender[s].append(n)
+            by_sender[s].append(n)
+        self.by_sender = {s: np.array(ns, dtype=int) for s, ns in by_sender.items()}
         self.cuts = [(c.from_step, c.to_step, set(c.vehicles), {tuple(x) for x in c.links})
                      for c in scenario.network.cuts]
         self._pending: dict[int, dict[int, list[Broadcast]]] = defaultdict(lambda: defaultdict(list))
         self.stats = NetworkStats()
-        self._link_stats = [{"sent": 0, "lost": 0, "cut": 0} for _ in self.links]
+        # per link: sent, lost, cut (arrays: the supervisor offers N^2 messages a sample)
+        self._link_counts = np.zeros((len(self.links), 3), dtype=np.int64)
 
     def is_cut(self, k: int, sender: int, receiver: int) -> bool:
         """Whether the link sender -> receiver delivers nothing sent at sample k."""
         return any(a <= k < b and (sender in vs or receiver in vs or (sender, receiver) in ls)
                    for a, b, vs, ls in self.cuts)
+
+    def _cut_mask(self, k: int, sender: int, links: np.ndarray) -> np.ndarray:
+        """:meth:`is_cut` for the given links of one sender, as a mask."""
+        mask = np.zeros(links.size, bool)
+        for a, b, vs, ls in self.cuts:
+            if not a <= k < b:
+                continue
+            if sender in vs:
+                mask[:] = True
+                break
+            receivers = self.receiver[links]
+            mask |= np.isin(receivers, list(vs)) | np.isin(receivers, [r for s, r in ls if s == sender])
+        return mask
 
     def _draws(self, k: int) -> np.ndarray:
         """(links, _DRAWS) uniforms of sample k; advances every link's burst state."""
@@ -121,27 +137,32 @@ class Network:
         u = self._draws(k)
         st = self.stats
         for b in broadcasts:
-            for n in self.by_sender.get(b.vehicle, []):
-                s, r = self.links[n]
-                ls = self._link_stats[n]
-                st.sent += 1
-                ls["sent"] += 1
-                if self.is_cut(k, s, r):
-                    st.cut += 1
-                    ls["cut"] += 1
-                    continue
-                if self.bad[n] or u[n, 1] < self.loss[n]:
-                    st.lost += 1
-                    ls["lost"] += 1
-                    continue
-                delay = self.tau[n] + int(u[n, 2] * (self.jitter[n] + 1))
-                if u[n, 3] < self.reorder[n]:
-                    delay += self.jitter[n] + 2
-                    st.reordered += 1
-                self._pending[k + delay][r].append(b)
-                if u[n, 4] < self.duplicate[n]:
-                    st.duplicated += 1
-                    self._pending[k + self.tau[n] + int(u[n, 5] * (self.jitter[n] + 1))][r].append(b)
+            links = self.by_sender.get(b.vehicle)
+            if links is None:
+                continue
+            ul = u[links]
+            cut = self._cut_mask(k, b.vehicle, links)
+            lost = ~cut & (self.bad[links] | (ul[:, 1] < self.loss[links]))
+            sent = ~cut & ~lost
+            jitter = self.jitter[links]
+            delay = self.tau[links] + (ul[:, 2] * (jitter + 1)).astype(int)
+            reordered = sent & (ul[:, 3] < self.reorder[links])
+            delay[reordered] += jitter[reordered] + 2
+            duplicated = sent & (ul[:, 4] < self.duplicate[links])
+            copy_delay = self.tau[links] + (ul[:, 5] * (jitter + 1)).astype(int)
+            st.sent += links.size
+            st.cut += int(cut.sum())
+            st.lost += int(lost.sum())
+            st.reordered += int(reordered.sum())
+            st.duplicated += int(duplicated.sum())
+            self._link_counts[links, 0] += 1
+            self._link_counts[links, 1] += lost
+            self._link_counts[links, 2] += cut
+            receivers = self.receiver[links]
+            for j in np.flatnonzero(sent):  # in link order, a copy right after its original
+                self._pending[k + int(delay[j])][int(receivers[j])].append(b)
+                if duplicated[j]:
+                    self._pending[k + int(copy_delay[j])][int(receivers[j])].append(b)
 
     def due(self, k: int) -> dict[int, list[Broadcast]]:
         """Receiver id -> the messages it gets at sample k, in the order they were sent."""
@@ -151,6 +172,6 @@ class Network:
 
     def report(self) -> dict:
         """The ``network`` block of ``metrics.json``: totals and per-link counts."""
-        self.stats.by_link = {f"{s}->{r}": dict(ls) for (s, r), ls in zip(self.links, self._link_stats, strict=True)
-                              if ls["lost"] or ls["cut"]}
+        self.stats.by_link = {f"{s}->{r}": {"sent": int(c[0]), "lost": int(c[1]), "cut": int(c[2])}
+                              for (s, r), c in zip(self.links, self._link_counts, strict=True) if c[1] or c[2]}
         return self.stats.as_dict()

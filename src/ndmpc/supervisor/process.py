@@ -86,6 +86,7 @@ class Supervisor:
         self.stop_reason = ""
         self.k = 0
         self.wait_s: list[float] = []  # per sample: from ticks published to the last state in
+        self.cpu_s = 0.0  # CPU time of this process over the flight (set by run)
         self.compute_s: list[float] = []  # per sample: the longest a process took from tick to state
         self.startup_s = float("nan")
         self.first_tick_unix = float("nan")
@@ -323,13 +324,14 @@ def run(scenario: Scenario, args: argparse.Namespace) -> int:
             if not stop.is_set():
                 print(f"ndmpc supervisor: run {args.run_id!r}: {len(scenario.vehicles)} agents and the leader are up "
                       f"after {sup.startup_s:.2f} s; flying {scenario.steps} samples", flush=True)
-                t_fly = time.monotonic()
+                t_fly, cpu_fly = time.monotonic(), time.process_time()
                 try:
                     flown = sup.fly()
                 except Exception as err:  # a bug must not lose the samples already flown
                     flown, reason = sup.k, f"error: {err!r}"
                     print(f"ndmpc supervisor: flight aborted at sample {sup.k}: {err!r}", file=sys.stderr)
                 fly_s = time.monotonic() - t_fly
+                sup.cpu_s = time.process_time() - cpu_fly
             if not reason.startswith("error"):
                 first = sup.stop_reason or (signalled[0] if signalled else "")
                 reason = first or ("done" if flown == scenario.steps else "aborted")
@@ -375,6 +377,8 @@ def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, 
         "startup_s": sup.startup_s,
         "first_tick_unix": sup.first_tick_unix,
         "fly_s": fly_s,
+        # CPU time of the supervisor process over the flight (all its threads: Rerun included)
+        "supervisor_cpu_s": sup.cpu_s,
         "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
         # the wait for the last state of a sample, less the longest time any process spent
         # from its tick to its state (decoding, prediction, solve, encoding): what the
