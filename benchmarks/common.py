@@ -62,16 +62,16 @@ def record_problems(scenario: Scenario) -> tuple[list[RecordedSolve], dict]:
 
 def time_solves(solver: NlpSolver, problems: list[RecordedSolve], *, warm_duals: bool = True) -> dict:
     """Solve every recorded problem once; per-solve wall time [ms] and outcome."""
-    ms, ok, costs = [], 0, []
+    ms, ok, costs = [], [], []
     for pr in problems:
         t0 = time.perf_counter()
         res = solver.solve(pr.params, pr.x0, pr.lam_x0 if warm_duals else None, pr.lam_g0 if warm_duals else None)
         ms.append((time.perf_counter() - t0) * 1e3)
-        ok += int(res.success)
+        ok.append(bool(res.success))
         costs.append(res.f)
     a = np.asarray(ms)
     return {"p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
-            "success": ok, "solves": len(problems), "costs": costs}
+            "success": int(sum(ok)), "solves": len(problems), "costs": costs, "ok": ok}
 
 
 def flight_cpu_s(out: Path, metrics: dict) -> float:

@@ -88,10 +88,19 @@ def main() -> int:
         "sqp+daqp in CasADi (compiled fns)": (NlpSolver(problem, "sqp", sc.solver.max_iter, jit=True), True),
         "ipopt (CasADi defaults)": (NlpSolver(problem, "ipopt", 3000, jit=False, ipopt_defaults=True), False),
         "ipopt tuned (jit, warm)": (NlpSolver(problem, "ipopt", 200, jit=True, options=tuned), True),
+        # the reference of "the same solution": tight, and without Ipopt's default relaxation of
+        # every bound by 1e-8 (which lowers its cost below the exact problem's)
+        "ipopt reference (tol 1e-10, exact bounds)": (
+            NlpSolver(problem, "ipopt", 500, options={"ipopt": {"tol": 1e-10, "acceptable_tol": 1e-10,
+                                                                 "bound_relax_factor": 0.0}}), False),
     }
     results = {name: time_solves(s, problems, warm_duals=duals) for name, (s, duals) in solvers.items()}
     fast = solvers["fast path (sqp+daqp as C, ctypes)"][0]
     results["fast path (sqp+daqp as C, ctypes)"]["second_calls"] = fast.resolves  # see CompiledSqp.solve
+    f, r = results["fast path (sqp+daqp as C, ctypes)"], results["ipopt reference (tol 1e-10, exact bounds)"]
+    both = [i for i in range(len(problems)) if f["ok"][i] and r["ok"][i]]
+    same = sum(abs(f["costs"][i] - r["costs"][i]) <= 1e-6 * max(1.0, abs(r["costs"][i])) for i in both)
+    f["same_cost_as_reference"] = {"same": int(same), "compared": len(both)}
     try:
         slsqp = Slsqp(problem)
     except ImportError:
@@ -138,10 +147,12 @@ def main() -> int:
         rows.append([name, r["p50_ms"], r["p99_ms"], r["max_ms"], f"{r['success']}/{r['solves']}",
                      r["p50_ms"] / base["p50_ms"], r["cost_rel_diff_to_ipopt_p99"]])
         del r["costs"]
+        r.pop("ok", None)
     print(f"{len(problems)} local problems recorded from configs/paper.yaml ({sc.horizon=}, "
           f"{len(sc.vehicles)} agents), solved once each by every solver in this run")
     print(table(rows, ["solver", "p50 ms", "p99 ms", "max ms", "success", "p50 / fast", "cost rel diff p99"]))
-    print(f"fast path: {fast.resolves} solves needed the second call (complementarity), timed within their solve")
+    print(f"fast path: {fast.resolves} solves needed the second call (complementarity), timed within their solve; "
+          f"the same cost as the reference (1e-6 relative) on {same} of the {len(both)} problems both solved")
     write_json(args.out, {"machine": machine(), "problems": len(problems), "results": results})
     return 0
 
