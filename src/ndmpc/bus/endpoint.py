@@ -62,7 +62,8 @@ def serve(
     on SIGTERM/SIGINT, or after ``idle_timeout_s`` of silence.
     """
     stats = EndpointStats()
-    events: queue.Queue = queue.Queue()
+    # SimpleQueue: in C, and reentrant (the signal handler puts into it on the main thread)
+    events: queue.SimpleQueue = queue.SimpleQueue()
 
     def on_tick(sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()

@@ -7,6 +7,7 @@ Arrays travel as raw little-endian float64 bytes (exact, compact): a configurati
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,15 +31,28 @@ def _f64(a: np.ndarray) -> bytes:
 def _array(raw: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     if not isinstance(raw, bytes | bytearray):
         raise BadMessage(f"{name}: expected float64 bytes")
-    n = int(np.prod(shape))
+    n = math.prod(shape)
     if len(raw) != 8 * n:
         raise BadMessage(f"{name}: {len(raw)} bytes, expected {8 * n} for shape {shape}")
     a = np.frombuffer(raw, dtype="<f8").reshape(shape).astype(float)
-    if not np.all(np.isfinite(a)):
-        raise BadMessage(f"{name}: NaN or infinite values")
-    if np.any(np.abs(a) > MAX_ABS):
+    if not (np.abs(a) <= MAX_ABS).all():  # one pass; NaN fails the comparison too
+        if not np.isfinite(a).all():
+            raise BadMessage(f"{name}: NaN or infinite values")
         raise BadMessage(f"{name}: absurd magnitude (> {MAX_ABS:g})")
     return a
+
+
+def _arrays(raws: list[Any], shape: tuple[int, ...], name: str) -> np.ndarray:
+    """:func:`_array` of many fields of one shape at once: (len(raws), *shape). A tick carries
+    a broadcast of every vehicle its agent hears, so this is what grows with N; the checks and
+    their messages are :func:`_array`'s."""
+    n = math.prod(shape)
+    for raw in raws:
+        if not isinstance(raw, bytes | bytearray):
+            raise BadMessage(f"{name}: expected float64 bytes")
+        if len(raw) != 8 * n:
+            raise BadMessage(f"{name}: {len(raw)} bytes, expected {8 * n} for shape {shape}")
+    return _array(b"".join(raws), (len(raws), *shape), name)
 
 
 def _sample(k: int, steps: int | None) -> int:
@@ -167,14 +181,14 @@ def decode_tick(payload: bytes, *, run: str, vid: int, horizon: int, steps: int 
     msgs = d.get("msgs")
     if not isinstance(msgs, list):
         raise BadMessage("msgs: expected a list")
-    out = []
     for m in msgs:
         if not (isinstance(m, list) and len(m) == 4 and all(isinstance(x, int) and not isinstance(x, bool) for x in m[:2])):
             raise BadMessage("msgs: each entry is [id, k, q, plan]")
         if m[1] > k:
             raise BadMessage(f"msgs: a broadcast stamped {m[1]} delivered at sample {k}")
-        out.append(Broadcast(m[0], m[1], _array(m[2], (4,), "msgs q"), _array(m[3], (horizon, 4), "msgs plan")))
-    return Tick(k, q, u, out)
+    qs = _arrays([m[2] for m in msgs], (4,), "msgs q")
+    plans = _arrays([m[3] for m in msgs], (horizon, 4), "msgs plan")
+    return Tick(k, q, u, [Broadcast(m[0], m[1], qs[n], plans[n]) for n, m in enumerate(msgs)])
 
 
 def encode_stop(run: str, reason: str) -> bytes:

@@ -133,36 +133,45 @@ class Network:
         return u
 
     def send(self, k: int, broadcasts: list[Broadcast]) -> None:
-        """Offer every broadcast of sample k to the links of its sender."""
+        """Offer every broadcast of sample k to the links of its sender (all links of all
+        senders in one array pass: the supervisor offers N^2 messages a sample)."""
         u = self._draws(k)
+        sending = [b for b in broadcasts if b.vehicle in self.by_sender]
+        if not sending:
+            return
+        per_sender = [self.by_sender[b.vehicle] for b in sending]
+        links = np.concatenate(per_sender)
+        owner = np.repeat(np.arange(len(sending)), [ls.size for ls in per_sender])
+        if any(a <= k < b for a, b, _, _ in self.cuts):
+            cut = np.concatenate([self._cut_mask(k, b.vehicle, ls) for b, ls in zip(sending, per_sender, strict=True)])
+        else:
+            cut = np.zeros(links.size, bool)
+        ul = u[links]
+        lost = ~cut & (self.bad[links] | (ul[:, 1] < self.loss[links]))
+        sent = ~cut & ~lost
+        jitter = self.jitter[links]
+        delay = self.tau[links] + (ul[:, 2] * (jitter + 1)).astype(int)
+        reordered = sent & (ul[:, 3] < self.reorder[links])
+        delay[reordered] += jitter[reordered] + 2
+        duplicated = sent & (ul[:, 4] < self.duplicate[links])
+        copy_delay = self.tau[links] + (ul[:, 5] * (jitter + 1)).astype(int)
         st = self.stats
-        for b in broadcasts:
-            links = self.by_sender.get(b.vehicle)
-            if links is None:
-                continue
-            ul = u[links]
-            cut = self._cut_mask(k, b.vehicle, links)
-            lost = ~cut & (self.bad[links] | (ul[:, 1] < self.loss[links]))
-            sent = ~cut & ~lost
-            jitter = self.jitter[links]
-            delay = self.tau[links] + (ul[:, 2] * (jitter + 1)).astype(int)
-            reordered = sent & (ul[:, 3] < self.reorder[links])
-            delay[reordered] += jitter[reordered] + 2
-            duplicated = sent & (ul[:, 4] < self.duplicate[links])
-            copy_delay = self.tau[links] + (ul[:, 5] * (jitter + 1)).astype(int)
-            st.sent += links.size
-            st.cut += int(cut.sum())
-            st.lost += int(lost.sum())
-            st.reordered += int(reordered.sum())
-            st.duplicated += int(duplicated.sum())
-            self._link_counts[links, 0] += 1
-            self._link_counts[links, 1] += lost
-            self._link_counts[links, 2] += cut
-            receivers = self.receiver[links]
-            for j in np.flatnonzero(sent):  # in link order, a copy right after its original
-                self._pending[k + int(delay[j])][int(receivers[j])].append(b)
-                if duplicated[j]:
-                    self._pending[k + int(copy_delay[j])][int(receivers[j])].append(b)
+        st.sent += links.size
+        st.cut += int(cut.sum())
+        st.lost += int(lost.sum())
+        st.reordered += int(reordered.sum())
+        st.duplicated += int(duplicated.sum())
+        np.add.at(self._link_counts, links, np.stack([np.ones(links.size, np.int64), lost, cut], axis=1))
+        pending = self._pending
+        # Python lists: element access in this loop over N^2 links is what it costs
+        receivers, delay, owner = self.receiver[links].tolist(), (k + delay).tolist(), owner.tolist()
+        copies = set(np.flatnonzero(duplicated).tolist())
+        copy_at = (k + copy_delay).tolist()
+        for j in np.flatnonzero(sent).tolist():  # in sending order, a copy right after its original
+            b = sending[owner[j]]
+            pending[delay[j]][receivers[j]].append(b)
+            if j in copies:
+                pending[copy_at[j]][receivers[j]].append(b)
 
     def due(self, k: int) -> dict[int, list[Broadcast]]:
         """Receiver id -> the messages it gets at sample k, in the order they were sent."""

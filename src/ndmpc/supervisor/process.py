@@ -71,12 +71,12 @@ class Supervisor:
         self.sources = {vid: listens_to(scenario, vid) for vid in scenario.ids}
         self.sources[VIRTUAL_LEADER_ID] = []
         self.gone: set[int] = set()  # vehicles whose process is gone (read by the clock thread)
-        self.membership: queue.Queue[tuple[str, int]] = queue.Queue()  # ("lost" | "back", id)
+        self.membership: queue.SimpleQueue[tuple[str, int]] = queue.SimpleQueue()  # ("lost" | "back", id)
         self.events: list[dict] = []  # lost and rejoined, with the sample they took effect
         self.leader_lost_samples = 0
         self.record = FlightRecord.empty(scenario)
         self.record.q[0] = self.world.q
-        self.inbox: queue.Queue[StateMessage] = queue.Queue()
+        self.inbox: queue.SimpleQueue[StateMessage] = queue.SimpleQueue()  # in C: one hand-off per state
         self.bad_messages = 0
         self.bad_reasons: dict[str, int] = {}
         self.late_messages = 0
@@ -197,11 +197,12 @@ class Supervisor:
             self.k = k
             self._membership(k, rejoining)
             due = self.net.due(k)
-            for msgs in due.values():
-                for b in msgs:
-                    if b.vehicle not in newest or newest[b.vehicle].k < b.k:
-                        newest[b.vehicle] = b
-            entries: dict[tuple[int, int], list] = {}  # one encoding per broadcast, sent to many
+            # the N^2 deliveries carry at most a few broadcasts per sender: work on those
+            distinct = {id(b): b for msgs in due.values() for b in msgs}
+            for b in distinct.values():
+                if b.vehicle not in newest or newest[b.vehicle].k < b.k:
+                    newest[b.vehicle] = b
+            entries = {key: broadcast_entry(b) for key, b in distinct.items()}  # encoded once, sent to many
             expected = set()
             for n, vid in enumerate(world.ids):
                 msgs = due.get(vid, [])
@@ -211,12 +212,7 @@ class Supervisor:
                 if vid in rejoining:  # catch up: the newest data of every vehicle it listens to
                     msgs = [newest[s] for s in self.sources[vid] if s in newest] + msgs
                     rejoining.discard(vid)
-                items = []
-                for b in msgs:
-                    key = (b.vehicle, b.k)
-                    if key not in entries:
-                        entries[key] = broadcast_entry(b)
-                    items.append(entries[key])
+                items = [entries[id(b)] if id(b) in entries else broadcast_entry(b) for b in msgs]
                 payload = encode_tick(self.run, vid, k, world.q[n], u_applied[n], items)
                 self._ticks[vid].put(payload)
                 self.bytes_ticks += len(payload)
