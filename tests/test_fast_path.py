@@ -9,8 +9,15 @@ import casadi as ca
 import numpy as np
 import pytest
 
+import ndmpc.control.solver as solver_module
 import ndmpc.simulate as simulate_module
-from ndmpc.control.solver import CompiledSqp, NlpSolver, patch_symm_schur
+from ndmpc.control.problem import cache_dir
+from ndmpc.control.solver import (
+    CompiledSqp,
+    NlpSolver,
+    SchurPatchMismatch,
+    patch_symm_schur,
+)
 
 from .conftest import make_scenario
 
@@ -137,8 +144,23 @@ def test_schur_patch_decomposes_a_numerically_reducible_hessian(tmp_path) -> Non
         else:
             with pytest.raises(RuntimeError, match="Evaluation failed"):
                 compiled(H)
-    with pytest.raises(RuntimeError, match="expected one casadi_cvx_symm_schur"):
+    with pytest.raises(SchurPatchMismatch, match="expected one casadi_cvx_symm_schur"):
         patch_symm_schur("int main() { return 0; }")
+
+
+def test_generated_code_the_patch_does_not_know_falls_back_loudly(recorded, monkeypatch) -> None:
+    """Another CasADi's generated QR: the fast path warns and uses CasADi's own code (the
+    unpatched solver, operation for operation the in-process one) instead of failing."""
+    sc, problem, problems = recorded
+    monkeypatch.setattr(solver_module, "SCHUR_PATCH", "testunknown")  # a fresh cache entry
+    monkeypatch.setattr(solver_module, "_SCHUR_BLOCK_CASADI", "no such code")
+    with pytest.warns(RuntimeWarning, match="uses CasADi's own eigen-decomposition"):
+        fast = CompiledSqp(problem, sc.solver.max_iter)
+    assert not fast.patched
+    assert not list(cache_dir().glob("*testunknown*.[ch]"))  # the failed generation left nothing
+    plain = CompiledSqp(problem, sc.solver.max_iter, patch_schur=False)
+    params, x0, lx, lg = problems[0]
+    np.testing.assert_array_equal(fast.solve(params, x0, lx, lg).x, plain.solve(params, x0, lx, lg).x)
 
 
 def test_fast_path_against_the_reference_optimum(recorded) -> None:

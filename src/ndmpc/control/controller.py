@@ -13,7 +13,13 @@ import numpy as np
 
 from ndmpc.config import Scenario
 from ndmpc.control.information import Broadcast
-from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice, predict_aged, predict_aged_many
+from ndmpc.control.policy import (
+    MODES,
+    FaultPolicy,
+    LeaderChoice,
+    predict_aged,
+    predict_aged_many,
+)
 from ndmpc.control.problem import LocalProblem, build_problem
 from ndmpc.control.solver import CompiledSqp, NlpSolver
 from ndmpc.model import displacement, formation_update

@@ -20,6 +20,7 @@ import hashlib
 import os
 import subprocess
 import sysconfig
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,6 +182,10 @@ def _compile_cached(stem: str, generate: Callable[[str], None], link: list[str])
         try:
             os.chdir(root)
             generate(source.name)
+        except BaseException:
+            source.unlink(missing_ok=True)  # a generator that failed leaves nothing behind
+            root.joinpath(source.stem + ".h").unlink(missing_ok=True)
+            raise
         finally:
             os.chdir(cwd)
         tmp = root / f"{stem}_{os.getpid()}.so"
@@ -250,13 +255,17 @@ _SCHUR_BLOCK_GVL = """    (void) sp; (void) sq;
 """
 
 
+class SchurPatchMismatch(RuntimeError):
+    """The generated code's symmetric QR is not the one :func:`patch_symm_schur` knows."""
+
+
 def patch_symm_schur(source: str) -> str:
     """Replace CasADi's block selection in the generated symmetric QR by Alg. 8.3.3 (see
     :data:`SCHUR_PATCH`). Refuses a source it does not recognise rather than guessing."""
     count = source.count(_SCHUR_BLOCK_CASADI)
     if count != 1:
-        raise RuntimeError(f"generated solver: expected one casadi_cvx_symm_schur block selection, found {count} "
-                           f"(casadi {ca.__version__}); the patch in ndmpc.control.solver needs updating")
+        raise SchurPatchMismatch(f"generated solver: expected one casadi_cvx_symm_schur block selection, found {count} "
+                                 f"(casadi {ca.__version__}); the patch in ndmpc.control.solver needs updating")
     return source.replace(_SCHUR_BLOCK_CASADI, _SCHUR_BLOCK_GVL)
 
 
@@ -301,7 +310,7 @@ class CompiledSqp:
         opts = dict(opts)
         nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
         casadi_dir = Path(ca.__file__).parent
-        stem = f"sqp_{problem.hash()}_{_options_digest(name, opts)}" + (f"_{SCHUR_PATCH}" if patch_schur else "")
+        stem = f"sqp_{problem.hash()}_{_options_digest(name, opts)}_k2"  # k2: the version of kkt below
 
         # The generated solver returns 0 also when it stops on its iteration or step-size limit
         # (the in-process one reports those as failures): a second generated function, kkt,
@@ -330,18 +339,30 @@ class CompiledSqp:
         kkt = ca.Function("kkt", [problem.x, problem.p, lam_x, lam_g], [measures])
         self.tol_pr, self.tol_du, self.tol_comp = opts["tol_pr"], opts["tol_du"], 1e-7
         self.resolves = 0  # solves that needed a second call (see solve)
-        stem += "_k2"  # the version of kkt
 
-        def generate(c_file: str) -> None:
-            cg = ca.CodeGenerator(c_file, {"with_header": True})
-            cg.add(ca.nlpsol("local", name, nlp, opts))
-            cg.add(kkt)
-            cg.generate()
-            if patch_schur:
-                source = Path(c_file)
-                source.write_text(patch_symm_schur(source.read_text()))
+        def generator(patch: bool) -> Callable[[str], None]:
+            def generate(c_file: str) -> None:
+                cg = ca.CodeGenerator(c_file, {"with_header": True})
+                cg.add(ca.nlpsol("local", name, nlp, opts))
+                cg.add(kkt)
+                cg.generate()
+                if patch:
+                    source = Path(c_file)
+                    source.write_text(patch_symm_schur(source.read_text()))
+            return generate
 
-        library = _compile_cached(stem, generate, [f"-I{casadi_dir / 'include'}", str(casadi_dir / "libdaqpstat.a")])
+        link = [f"-I{casadi_dir / 'include'}", str(casadi_dir / "libdaqpstat.a")]
+        library = None
+        if patch_schur:
+            try:
+                library = _compile_cached(f"{stem}_{SCHUR_PATCH}", generator(True), link)
+            except SchurPatchMismatch as err:
+                # another CasADi: its own code is correct, only slower in the tail; say so
+                warnings.warn(f"{err}; the fast path uses CasADi's own eigen-decomposition", RuntimeWarning,
+                              stacklevel=2)
+        self.patched = library is not None  # whether the eigen-decomposition is the corrected one
+        if library is None:
+            library = _compile_cached(stem, generator(False), link)
         self._lib, self._mem = _load_generated(library)
         sizes = [ctypes.c_longlong() for _ in range(4)]
         self._lib.local_work(*[ctypes.byref(v) for v in sizes])
