@@ -111,6 +111,21 @@ def test_patched_solver_reaches_the_in_process_optimum(recorded) -> None:
     assert both >= 0.9 * len(problems) and slow_only <= fast_only, (both, fast_only, slow_only)
 
 
+def test_a_constraint_value_that_is_not_finite_fails_the_solve(recorded) -> None:
+    """A dropped vehicle (active 0) at an absurd distance makes its row of (21) 0 x inf = NaN;
+    the generated test's maxima would pass over it, so the solve must still report failure."""
+    sc, problem, problems = recorded
+    fast = CompiledSqp(problem, sc.solver.max_iter)
+    params, x0, lx, lg = problems[0]
+    assert fast.solve(params, x0, lx, lg).success
+    sl = problem.slices
+    bad = params.copy()
+    bad[sl["others_d"].start] = 1e200  # vehicle l = 0's x displacement
+    bad[sl["others_active"].start] = 0.0
+    res = fast.solve(bad, x0, lx, lg)
+    assert not res.success and np.isfinite(res.x).all()
+
+
 def test_schur_patch_decomposes_a_numerically_reducible_hessian(tmp_path) -> None:
     """A Hessian block that is structurally dense but numerically block-diagonal (as when the
     z-inputs decouple) with clustered eigenvalues: CasADi's symmetric QR gives up within 50

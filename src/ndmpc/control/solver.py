@@ -396,7 +396,9 @@ class CompiledSqp:
         self._in[6][:] = 0.0 if lam_x0 is None else lam_x0
         self._in[7][:] = 0.0 if lam_g0 is None else lam_g0
         flag = self._lib.local(self._arg, self._res, self._iw, self._w, self._mem)
-        if flag != 0 or not np.isfinite(self._out[0]).all():  # (a finite x has finite g)
+        # kkt's maxima are C's fmax, which passes over NaN: a point whose x or g is not finite
+        # (g is NaN where a dropped vehicle's row is 0 x inf) is judged here, and fails
+        if flag != 0 or not (np.isfinite(self._out[0]).all() and np.isfinite(self._out[2]).all()):
             return flag, False, False
         self._lib.kkt(self._kkt_arg, self._kkt_res, self._kkt_iw, self._kkt_w, 0)
         pr_inf, du_inf, comp_inf, scale = self._kkt_out
