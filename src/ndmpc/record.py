@@ -95,10 +95,7 @@ class FlightRecord:
             fallback=np.zeros((K, n), bool),
             deadline_miss=np.zeros((K, n), bool),
             iterations=np.zeros((K, n), np.int32),
-            mode=np.full((K, n), -1, np.int8),
-            followed=np.tile(leaders[1:].astype(np.int32), (K, 1)),
-            leader_age=np.full((K, n), -1, np.int32),
-            lost=np.zeros((K, n), bool),
+            **_unknown_faults(leaders, K),
             sample_time_s=scenario.sample_time_s,
         )
 
@@ -135,9 +132,7 @@ class FlightRecord:
         if set(missing) - set(FAULT_ARRAYS):
             raise ValueError(f"{path}: not a flight record (no {', '.join(missing)})")
         if missing:  # a record from before the fault arrays: nothing known about them
-            shape = kwargs["solve_ms"].shape
-            empty = {"mode": np.full(shape, -1, np.int8), "followed": np.tile(kwargs["leaders"][1:], (shape[0], 1)),
-                     "leader_age": np.full(shape, -1, np.int32), "lost": np.zeros(shape, bool)}
+            empty = _unknown_faults(kwargs["leaders"], kwargs["solve_ms"].shape[0])
             kwargs.update({name: empty[name] for name in missing})
         kwargs["sample_time_s"] = float(kwargs["sample_time_s"])
         return cls(**kwargs)
@@ -201,6 +196,14 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
         "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
         "wall_s": float(wall_s),
     }
+
+
+def _unknown_faults(leaders: np.ndarray, steps: int) -> dict[str, np.ndarray]:
+    """The :data:`FAULT_ARRAYS` of ``steps`` samples before anything is known: no mode (-1),
+    every agent following its own leader (``leaders`` (N + 1,), V0's first), no age, not lost."""
+    shape = (steps, len(leaders) - 1)
+    return {"mode": np.full(shape, -1, np.int8), "followed": np.tile(leaders[1:].astype(np.int32), (steps, 1)),
+            "leader_age": np.full(shape, -1, np.int32), "lost": np.zeros(shape, bool)}
 
 
 def fault_metrics(record: FlightRecord) -> dict[str, Any]:

@@ -244,7 +244,7 @@ class Supervisor:
                 msg = got.get(vid)
                 if msg is None:  # deadline miss or a lost process: the inner loop flies on
                     plan = fallback_plan(last_plan[n], u_applied[n], sc.u_max, sc.du_max)
-                    lost = vid in self.gone and vid not in got
+                    lost = vid in self.gone
                     if vid == VIRTUAL_LEADER_ID:
                         self.leader_lost_samples += int(lost)
                     else:
