@@ -85,7 +85,8 @@ def test_compiled_solver_equals_in_process_solver(recorded) -> None:
         assert a.success == b.success
         if a.success:
             np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-9)
-    assert second == fast.resolves and second <= 0.05 * len(problems)
+    # the second call acts on this problem set (2 of 225 when written), and stays rare
+    assert 1 <= second == fast.resolves <= 0.05 * len(problems)
 
 
 def test_patched_solver_reaches_the_in_process_optimum(recorded) -> None:
