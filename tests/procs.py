@@ -91,9 +91,18 @@ def processes(logdir: Path) -> Iterator[Procs]:
 
 
 def leftover(marker: str) -> list[str]:
-    """Command lines of live processes that mention ``marker`` (a run id)."""
-    out = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout
-    return [line for line in out.splitlines() if marker in line and "ps -eo" not in line]
+    """Command lines of live processes that mention ``marker`` (a run id), read from /proc."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            args = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:  # gone meanwhile
+            continue
+        if marker in args:
+            out.append(f"{entry.name} {args}")
+    return out
 
 
 def rrd_verify(path: Path) -> subprocess.CompletedProcess:

@@ -1,10 +1,10 @@
 """Separate hosts: each process in its own network namespace with its own address, reaching
-the others only through the router across veth links. Needs root and iproute2."""
+the others only through the router across veth links. Needs root (skipped without it), and
+iproute2's ``ip`` and iputils' ``ping`` (a failure, not a skip, when they are missing)."""
 
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,13 +16,20 @@ from ndmpc.record import FlightRecord
 from ndmpc.simulate import simulate
 
 from .conftest import CONFIGS, make_scenario
+from .helpers import require_program
 from .procs import processes, rrd_verify
 from .test_distributed import assert_same_flight
 
 pytestmark = [
     pytest.mark.netns,
-    pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None, reason="needs root and ip netns"),
+    pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root"),
 ]
+
+
+@pytest.fixture(autouse=True)
+def _programs() -> None:
+    require_program("ip")
+    require_program("ping")
 
 
 def sh(*cmd: str) -> None:
@@ -100,12 +107,14 @@ def test_paper_flight_across_namespaces(tmp_path: Path) -> None:
         assert procs.wait("supervisor", 600) == 0, procs.log("supervisor")
         for v in sc.ids:
             assert procs.wait(f"agent{v}", 30) == 0
-        # the hosts really are apart: a host cannot reach another host's address directly
+        # the hosts really are apart: a host has no route to another host's address (ping is
+        # there: the fixture requires it, and the probe of the router below answers)
         a2_address = net["a2"][1].rsplit(".", 1)[0] + ".2"
-        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "1", a2_address], capture_output=True)
-        assert probe.returncode != 0
+        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "1", a2_address], capture_output=True,
+                               text=True)
+        assert probe.returncode != 0 and "Network is unreachable" in probe.stderr, probe
         router_probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "2", net["a1"][1]], capture_output=True)
-        assert router_probe.returncode == 0
+        assert router_probe.returncode == 0, router_probe
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
     check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr
