@@ -24,15 +24,21 @@ import numpy as np
 
 from benchmarks.common import ROOT, machine, table, write_json
 from ndmpc.config import Scenario, parse_scenario
-from ndmpc.control.controller import auxiliary_warm_start, fallback_plan
+from ndmpc.control.controller import auxiliary_warm_start
 from ndmpc.control.problem import agent_terms
 from ndmpc.control.solver import NlpSolver
-from ndmpc.leader.reference import reference_inputs
-from ndmpc.model import displacement, horizontal_separations, step, wrap_angle
+from ndmpc.flight.local import simulate
+from ndmpc.formation.reference import reference_inputs
+from ndmpc.model import (
+    displacement,
+    fallback_plan,
+    horizontal_separations,
+    step,
+    wrap_angle,
+)
 from ndmpc.model import symbolic as sym
-from ndmpc.record import count_violations
+from ndmpc.output.metrics import count_violations
 from ndmpc.scenarios import grid_scenario
-from ndmpc.simulate import simulate
 
 
 class Centralised:

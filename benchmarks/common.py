@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 
-import ndmpc.simulate as simulate_module
 from ndmpc.config import Scenario, load_scenario
+from ndmpc.control.agent import make_agents
 from ndmpc.control.solver import NlpSolver
-from ndmpc.simulate import make_controllers, simulate
+from ndmpc.flight.local import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -31,33 +31,24 @@ class RecordedSolve:
 
 
 def record_problems(scenario: Scenario) -> tuple[list[RecordedSolve], dict]:
-    """Fly ``scenario`` in one process and keep every local problem each agent solved."""
+    """Fly ``scenario`` in one process and keep every local problem each agent solved; returns
+    them and the agents' controllers."""
     recorded: list[RecordedSolve] = []
-    controllers: dict = {}
+    agents = make_agents(scenario)
+    for vid, agent in agents.items():
+        solver = agent.controller.solver
+        solve = solver.solve
 
-    def make(sc: Scenario):
-        ctrls = make_controllers(sc)
-        for vid, c in ctrls.items():
-            solve = c.solver.solve
+        def wrapped(params, x0, lam_x0=None, lam_g0=None, _solve=solve, _vid=vid):
+            res = _solve(params, x0, lam_x0, lam_g0)
+            recorded.append(RecordedSolve(_vid, params.copy(), x0.copy(),
+                                          None if lam_x0 is None else lam_x0.copy(),
+                                          None if lam_g0 is None else lam_g0.copy(), res.f))
+            return res
 
-            def wrapped(params, x0, lam_x0=None, lam_g0=None, _solve=solve, _vid=vid):
-                res = _solve(params, x0, lam_x0, lam_g0)
-                recorded.append(RecordedSolve(_vid, params.copy(), x0.copy(),
-                                              None if lam_x0 is None else lam_x0.copy(),
-                                              None if lam_g0 is None else lam_g0.copy(), res.f))
-                return res
-
-            c.solver.solve = wrapped
-        controllers.update(ctrls)
-        return ctrls
-
-    original = simulate_module.make_controllers
-    simulate_module.make_controllers = make
-    try:
-        simulate(scenario)
-    finally:
-        simulate_module.make_controllers = original
-    return recorded, controllers
+        solver.solve = wrapped
+    simulate(scenario, agents=agents)
+    return recorded, {vid: agent.controller for vid, agent in agents.items()}
 
 
 def time_solves(solver: NlpSolver, problems: list[RecordedSolve], *, warm_duals: bool = True) -> dict:

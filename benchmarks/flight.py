@@ -22,7 +22,7 @@ import numpy as np
 
 from benchmarks.common import ROOT, flight_cpu_s, machine, table, write_json
 from ndmpc.config import load_scenario
-from ndmpc.simulate import simulate
+from ndmpc.flight.local import simulate
 
 
 def main() -> int:

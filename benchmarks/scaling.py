@@ -24,8 +24,8 @@ import yaml
 
 from benchmarks.common import ROOT, flight_cpu_s, machine, table, write_json
 from ndmpc.config import parse_scenario
+from ndmpc.flight.local import simulate
 from ndmpc.scenarios import grid_scenario
-from ndmpc.simulate import simulate
 
 
 def fly_once(cfg: Path, out: Path, n: int) -> dict:

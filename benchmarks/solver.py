@@ -32,7 +32,8 @@ from benchmarks.common import (
     time_solves,
     write_json,
 )
-from ndmpc.control.solver import CompiledSqp, NlpSolver
+from ndmpc.control.compiled_sqp import CompiledSqp
+from ndmpc.control.solver import NlpSolver
 
 
 class Slsqp:

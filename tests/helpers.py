@@ -2,13 +2,47 @@
 
 from __future__ import annotations
 
+import copy
 import shutil
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
+import yaml
+
+from ndmpc.config import Scenario, parse_scenario
+from ndmpc.output.record import FlightRecord
 
 ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
 SYSTEM_PACKAGES = ROOT / "scripts" / "system-packages.txt"
+
+
+def scenario_dict(name: str = "paper") -> dict[str, Any]:
+    """``configs/NAME.yaml`` as a mapping."""
+    return yaml.safe_load((CONFIGS / f"{name}.yaml").read_text())
+
+
+def make_scenario(name: str = "paper", **overrides: Any) -> Scenario:
+    """A scenario from ``configs/NAME.yaml`` with dotted-key overrides (``solver__jit=False``)."""
+    data = copy.deepcopy(scenario_dict(name))
+    for key, value in overrides.items():
+        node = data
+        parts = key.split("__")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return parse_scenario(data)
+
+
+def assert_same_flight(rec: FlightRecord, ref: FlightRecord) -> None:
+    """Two records of one scenario: the same trajectories, inputs and plans to 1e-9, and no
+    deadline missed (what every distributed flight must give against the single-process one)."""
+    np.testing.assert_allclose(rec.q, ref.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec.u, ref.u, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(rec.plans, ref.plans, rtol=0, atol=1e-9)
+    assert not rec.deadline_miss.any()
 
 
 def system_packages() -> dict[str, str]:

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import copy
+import random
 
 import pytest
 
 from ndmpc.cli import main
 from ndmpc.config import ConfigError, load_scenario, parse_scenario
 
-from .conftest import CONFIGS, scenario_dict
+from .helpers import CONFIGS, scenario_dict
 
 
 def refuse(data: dict, *fragments: str) -> None:
@@ -90,3 +91,34 @@ def test_cli_reports_config_error_without_traceback(tmp_path, capsys) -> None:
     assert main(["check", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "sample_time_s: Field required" in err and "Traceback" not in err
+
+
+def test_fuzzed_configs_never_raise_anything_but_config_errors() -> None:
+    rng = random.Random(11)
+    base = scenario_dict("paper")
+    values = [None, -1, 0, 1e9, "x", [], {}, [1, 2], True, float("nan"), {"a": 1}, [0, 0, 0, 0]]
+    refused = 0
+    for _ in range(400):
+        data = copy.deepcopy(base)
+        for _ in range(rng.randrange(1, 4)):
+            node, path = data, []
+            while isinstance(node, dict | list) and node and rng.random() < 0.7:
+                key = rng.choice(list(node)) if isinstance(node, dict) else rng.randrange(len(node))
+                if not isinstance(node[key], dict | list):
+                    break
+                path.append(key)
+                node = node[key]
+            if isinstance(node, dict) and node:
+                key = rng.choice(list(node))
+                if rng.random() < 0.3:
+                    del node[key]
+                else:
+                    node[key] = rng.choice(values)
+            elif isinstance(node, list) and node:
+                node[rng.randrange(len(node))] = rng.choice(values)
+        try:
+            parse_scenario(data)
+        except ConfigError as err:
+            refused += 1
+            assert str(err).strip() and "Traceback" not in str(err)
+    assert refused > 300

@@ -16,7 +16,8 @@ from ndmpc.bus.messages import (
     encode_state,
     encode_tick,
 )
-from ndmpc.control.information import Broadcast
+from ndmpc.control.diagnostics import Diagnostics
+from ndmpc.formation.information import Broadcast
 
 RUN = "r1"
 
@@ -24,7 +25,7 @@ RUN = "r1"
 def state(q=None, plan=None, vid=3, k=7) -> StateMessage:
     q = np.array([1.0, -2.0, 3.5, 0.1]) if q is None else q
     plan = np.arange(12.0).reshape(3, 4) / 7 if plan is None else plan
-    return StateMessage(Broadcast(vid, k, q, plan), solve_ms=0.4, success=True, iterations=3)
+    return StateMessage(Broadcast(vid, k, q, plan), Diagnostics(solve_ms=0.4, success=True, iterations=3))
 
 
 def test_state_round_trip_is_exact_and_small() -> None:
@@ -33,7 +34,7 @@ def test_state_round_trip_is_exact_and_small() -> None:
     back = decode_state(raw, run=RUN, horizon=3, sender=3)
     np.testing.assert_array_equal(back.broadcast.q, msg.broadcast.q)
     np.testing.assert_array_equal(back.broadcast.plan, msg.broadcast.plan)
-    assert (back.broadcast.vehicle, back.broadcast.k, back.iterations) == (3, 7, 3)
+    assert (back.broadcast.vehicle, back.broadcast.k, back.diagnostics.iterations) == (3, 7, 3)
     assert len(raw) < 2 * 8 * (4 + 12)  # near the payload: a configuration and a 3 x 4 plan
 
 
@@ -55,8 +56,8 @@ def test_tick_refuses_broadcasts_from_the_future_and_bad_entries() -> None:
 
 
 def test_state_carries_the_fault_mode() -> None:
-    msg = StateMessage(state().broadcast, mode=3, followed=1, leader_age=9)
-    back = decode_state(encode_state(RUN, msg), run=RUN, horizon=3)
+    msg = StateMessage(state().broadcast, Diagnostics(mode=3, followed=1, leader_age=9))
+    back = decode_state(encode_state(RUN, msg), run=RUN, horizon=3).diagnostics
     assert (back.mode, back.followed, back.leader_age) == (3, 1, 9)
     diag = msgpack.unpackb(encode_state(RUN, msg))["diag"]
     with pytest.raises(BadMessage, match="fault mode"):

@@ -1,5 +1,5 @@
 """The local problem (25): every cost term and constraint, against an independent numpy
-transcription of SPEC section 3, and each seen to act where it binds."""
+transcription of SPEC section 3 (``tests/test_controller.py`` sees each act where it binds)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,10 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ndmpc.control.controller import AgentController, clip_to_limits, fallback_plan
-from ndmpc.control.information import Broadcast
 from ndmpc.control.problem import S_REGULARISATION, build_problem
-from ndmpc.model import displacement, formation_update, rotate_body_to_earth
+from ndmpc.model import formation_update, rotate_body_to_earth
 
-from .conftest import make_scenario
+from .helpers import make_scenario
 
 P = 3
 
@@ -98,127 +96,6 @@ def test_constraints_match_spec() -> None:
     np.testing.assert_allclose(prob.ubg[:12], np.tile([0.25, 0.25, 0.25, 0.005], 3))
 
 
-def solo_controller(**overrides) -> AgentController:
-    """Vehicle 2 of the paper, solving with Ipopt-rescued SQP, no JIT (quick to build)."""
-    sc = make_scenario(solver__jit=False, **overrides)
-    return AgentController(sc, 2)
-
-
-def news_for(ctrl: AgentController, q_leader, others: dict[int, np.ndarray], k: int = 0) -> dict[int, Broadcast]:
-    p = ctrl.horizon
-    news = {ctrl.policy.leader: Broadcast(ctrl.policy.leader, k - 1, np.asarray(q_leader, float), np.zeros((p, 4)))}
-    for vid, q in others.items():
-        news[vid] = Broadcast(vid, k - 1, np.asarray(q, float), np.zeros((p, 4)))
-    return news
-
-
-FAR = {1: [1000.0, 1000.0, 10, 0], 3: [-1000.0, 1000.0, 10, 0], 4: [1000.0, -1000.0, 10, 0], 5: [-1000.0, -1000.0, 10, 0]}
-
-
-def test_rate_and_box_bind_far_from_target() -> None:
-    ctrl = solo_controller()
-    q_own = np.array([0.0, 0.0, 10.0, 0.0])
-    leader = [60.0, -10.0, 30.0, 0.0]  # desired offset (10, -10): 50 m too far in x and 20 m low
-    others = {k: v for k, v in FAR.items() if k != 1}
-    u_applied = np.array([2.4, 0.0, 2.4, 0.0])
-    dec = ctrl.decide(0, q_own, u_applied, news_for(ctrl, leader, others))
-    assert dec.success
-    # box: forward and up saturate at Ts * v_max; rate: at most Ts^2 * a_max from u_applied
-    assert dec.plan[:, 0].max() == pytest.approx(2.5, abs=1e-6)
-    assert dec.u[2] == pytest.approx(2.5, abs=1e-6)
-    assert np.all(np.abs(dec.plan) <= ctrl.u_max + 1e-9)
-    ctrl2 = solo_controller()
-    dec2 = ctrl2.decide(0, q_own, np.zeros(4), news_for(ctrl2, leader, others))
-    assert dec2.u[0] == pytest.approx(0.25, abs=1e-6)  # rate-limited from rest
-    steps = np.diff(np.vstack([np.zeros(4), dec2.plan]), axis=0)
-    assert np.all(np.abs(steps) <= ctrl2.du_max + 1e-9)
-    assert np.any(np.isclose(np.abs(steps), ctrl2.du_max, atol=1e-6))
-
-
-def test_collision_constraint_binds() -> None:
-    """An obstacle vehicle sits just outside the radius in the direction of the target."""
-    ctrl = solo_controller()
-    r = ctrl.scenario.collision_radius_m
-    q_own = np.array([0.0, 0.0, 10.0, 0.0])
-    leader = [40.0, -10.0, 10.0, 0.0]  # target straight ahead (+x), 30 m away
-    obstacle = [r + 0.1, 0.0, 10.0, 0.0]
-    others = {3: obstacle, 4: FAR[4], 5: FAR[5]}
-    u_applied = np.zeros(4)  # from rest: forward is limited to 0.25 m, and wanted
-    dec = ctrl.decide(0, q_own, u_applied, news_for(ctrl, leader, others))
-    assert dec.success
-    dist = np.hypot(obstacle[0] - dec.u[0], obstacle[1] - dec.u[1])
-    assert dist >= r - 1e-6
-    assert dist == pytest.approx(r, abs=1e-4)  # active: it would go straight through otherwise
-    # without the obstacle the same vehicle moves further forward
-    free = solo_controller()
-    dec_free = free.decide(0, q_own, u_applied, news_for(free, leader, {3: FAR[3], 4: FAR[4], 5: FAR[5]}))
-    assert dec_free.u[0] == pytest.approx(0.25, abs=1e-6)
-    assert dec.u[0] < 0.15
-
-
-def test_contraction_constraint_binds() -> None:
-    """With the error far above d_contraction the auxiliary vector is exactly as large as needed."""
-    ctrl = solo_controller()
-    q_own = np.array([0.0, 0.0, 10.0, 0.0])
-    leader = [30.0, -10.0, 10.0, 0.0]
-    others = {k: v for k, v in FAR.items() if k != 1}
-    dec = ctrl.decide(0, q_own, np.zeros(4), news_for(ctrl, leader, others))
-    assert dec.success
-    x = ctrl._x
-    a, s = x[12:16], x[16:]
-    d = displacement(np.asarray(leader), q_own)
-    slack = []
-    for h in range(P):
-        d = formation_update(d, dec.plan[h], np.zeros(4))
-        e = np.linalg.norm((d - ctrl.policy.d_des)[:3])
-        bound = np.linalg.norm(s**h * a) + ctrl.scenario.safety.d_contraction_m
-        assert e <= bound + 1e-6
-        slack.append(bound - e)
-    assert min(slack) == pytest.approx(0.0, abs=1e-5)  # nu |a|^2 pushes a down onto the bound
-
-
-@pytest.mark.parametrize("weight, measure", [
-    ("mu", lambda plan, prev: np.abs(plan[:, :3]).sum()),
-    ("lambda", lambda plan, prev: np.abs(plan[:-1] - prev[1:]).sum()),
-    ("sigma", lambda plan, prev: np.abs(np.diff(plan, axis=0)).sum()),
-])
-def test_weights_act(weight: str, measure) -> None:
-    """Raising mu shrinks the inputs, lambda pulls the plan to the previous one, sigma smooths it."""
-    q_own = np.array([0.0, 0.0, 10.0, 0.0])
-    leader = [13.0, -12.0, 10.5, 0.02]  # close to the target: nothing saturates
-    others = {k: v for k, v in FAR.items() if k != 1}
-    prev_plan = np.array([[0.1, 0.1, 0.0, 0.0], [-0.1, 0.1, 0.0, 0.0], [0.1, -0.1, 0.0, 0.0]])
-    values = []
-    for scale in (1.0, 50.0):
-        base = make_scenario().weights
-        w = {"mu": base.mu, "lambda": base.lambda_, "sigma": base.sigma}
-        w[weight] *= scale
-        ctrl = solo_controller(weights__mu=w["mu"], weights__lambda=w["lambda"], weights__sigma=w["sigma"])
-        ctrl.plan = prev_plan.copy()
-        dec = ctrl.decide(0, q_own, prev_plan[0], news_for(ctrl, leader, others))
-        assert dec.success
-        values.append(measure(dec.plan, prev_plan))
-    assert values[1] < values[0] - 1e-3
-
-
-def test_fallback_on_infeasible_problem() -> None:
-    """Another vehicle on top of this one makes (21) infeasible: the agent applies the next
-    element of its previous plan, clipped to box and rate, and counts the fallback."""
-    ctrl = solo_controller()
-    q_own = np.array([0.0, 0.0, 10.0, 0.0])
-    prev_plan = np.array([[0.5, 0.0, 0.0, 0.0], [2.0, 0.3, 0.0, 0.01], [0.6, 0.0, 0.0, 0.0]])
-    ctrl.plan = prev_plan.copy()
-    u_applied = prev_plan[0]
-    news = news_for(ctrl, [10.0, -10.0, 10.0, 0.0], {3: [0.5, 0.0, 10.0, 0.0], 4: FAR[4], 5: FAR[5]})
-    dec = ctrl.decide(0, q_own, u_applied, news)
-    assert not dec.success and dec.fallback
-    assert ctrl.stats.failures == 1 and ctrl.stats.fallbacks == 1
-    expected = clip_to_limits(prev_plan[1], u_applied, ctrl.u_max, ctrl.du_max)
-    np.testing.assert_allclose(dec.u, expected)
-    np.testing.assert_allclose(dec.u, [0.75, 0.25, 0.0, 0.005])
-    np.testing.assert_allclose(dec.plan, fallback_plan(prev_plan, u_applied, ctrl.u_max, ctrl.du_max))
-
-
 def test_horizon_collision_option_builds_constraints_per_step() -> None:
     sc = make_scenario(options__collision="horizon")
     prob = build_problem(sc, 4)
@@ -234,16 +111,3 @@ def test_horizon_collision_option_builds_constraints_per_step() -> None:
     for l in range(4):
         dist2 = np.sum(par["others_d"][l, :2] ** 2)
         np.testing.assert_allclose(g[15 + 3 * l : 18 + 3 * l], dist2 - r**2, rtol=1e-12)
-
-
-def test_failed_sqp_is_rescued_by_ipopt_and_counted() -> None:
-    """One SQP iteration cannot converge from rest on this problem: the Ipopt retry solves it,
-    the decision says so, and the counters show it (no failure, no fallback)."""
-    ctrl = solo_controller(solver__max_iter=1)
-    q_own = np.array([0.0, 0.0, 10.0, 0.0])
-    others = {k: v for k, v in FAR.items() if k != 1}
-    dec = ctrl.decide(0, q_own, np.zeros(4), news_for(ctrl, [30.0, -10.0, 10.0, 0.0], others))
-    assert dec.rescued and dec.success and not dec.fallback
-    assert ctrl.stats.rescues == 1 and ctrl.stats.failures == 0 and ctrl.stats.fallbacks == 0
-    assert ctrl.stats.statuses.get("rescue:Solve_Succeeded") == 1
-    assert np.all(np.abs(dec.plan) <= ctrl.u_max + 1e-12)  # clipped to the box, if it had to be

@@ -1,78 +1,34 @@
-"""Whole single-process flights: the paper's case study and one nobody tuned for."""
+"""Generated grid formations (``ndmpc make-scenario``): valid for any N, shallow trees."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from ndmpc.cli import main
-from ndmpc.record import FlightRecord
-from ndmpc.simulate import simulate
-
-from .conftest import CONFIGS, make_scenario
+from ndmpc.config import load_scenario, parse_scenario
+from ndmpc.scenarios import grid_scenario
 
 
-def fly(name: str, out: Path, *extra: str) -> dict:
-    assert main(["simulate", str(CONFIGS / f"{name}.yaml"), "--out", str(out), "--quiet", *extra]) == 0
-    return json.loads((out / "metrics.json").read_text())
+def depth(sc, vid: int) -> int:
+    d = 0
+    while vid != 0:
+        vid = sc.vehicle(vid).leader
+        d += 1
+    return d
 
 
-def common_checks(m: dict) -> None:
-    assert m["violations"] == {"box": 0, "rate": 0}
-    assert m["min_separation_m"] >= 0.75
-    assert m["solver"]["failures"] < 0.01 * m["solver"]["solves"]
+@pytest.mark.parametrize("n", [1, 2, 5, 7, 20, 50, 100])
+def test_grid_is_a_valid_shallow_tree(n: int) -> None:
+    sc = parse_scenario(grid_scenario(n, seed=3))  # refuses cycles, missing leaders, close starts
+    assert len(sc.vehicles) == n and sc.ids == list(range(1, n + 1))
+    assert max(depth(sc, v) for v in sc.ids) <= min(n, 4)
 
 
-@pytest.mark.slow
-def test_paper_scenario(tmp_path: Path) -> None:
-    m = fly("paper", tmp_path)
-    common_checks(m)
-    assert m["steps"] == 350 and m["vehicles"] == 5
-    assert m["leader_heading_change_deg"] >= 90
-    for vid, e in m["final_error"].items():
-        assert e["position_m"] <= 0.3 and e["yaw_rad"] <= 0.3, (vid, e)
-    for name in ("fig3.png", "fig4.png", "trajectories.npz"):
-        assert (tmp_path / name).stat().st_size > 1000
-    rec = FlightRecord.load(tmp_path / "trajectories.npz")
-    assert rec.q.shape == (351, 6, 4) and rec.plans.shape == (350, 6, 3, 4)
-    with np.load(tmp_path / "trajectories.npz") as z:
-        assert z["d"].shape == (351, 5, 4)
-
-
-@pytest.mark.slow
-def test_paper_scenario_leader_effort(tmp_path: Path) -> None:
-    sc = make_scenario(options__effort_reference="leader")
-    cfg = tmp_path / "leader.yaml"
-    cfg.write_text(json.dumps(sc.model_dump(by_alias=True)))  # JSON is YAML
-    assert main(["simulate", str(cfg), "--out", str(tmp_path), "--quiet"]) == 0
-    m = json.loads((tmp_path / "metrics.json").read_text())
-    common_checks(m)
-    for vid, e in m["final_error"].items():
-        assert e["position_m"] <= 0.15 and e["yaw_rad"] <= 0.15, (vid, e)
-
-
-@pytest.mark.slow
-def test_untuned_tree_of_seven(tmp_path: Path) -> None:
-    m = fly("tree7", tmp_path)
-    common_checks(m)
-    assert m["vehicles"] == 7
-    for vid, e in m["final_error"].items():
-        assert e["position_m"] < max(0.1, e["initial_position_m"] / 10), (vid, e)
-
-
-def test_same_config_same_trajectories() -> None:
-    sc = make_scenario(steps=25)
-    a, b = simulate(sc), simulate(sc)
-    np.testing.assert_array_equal(a.q, b.q)
-    np.testing.assert_array_equal(a.plans, b.plans)
-
-
-def test_interrupted_flight_keeps_what_ran() -> None:
-    sc = make_scenario(steps=30)
-    calls = iter(range(100))
-    rec = simulate(sc, should_stop=lambda: next(calls) >= 12)
-    assert rec.steps == 12 and rec.q.shape[0] == 13
-    assert np.all(np.isfinite(rec.q)) and np.all(np.isfinite(rec.u))
+def test_make_scenario_cli_writes_a_loadable_file(tmp_path: Path) -> None:
+    out = tmp_path / "g12.yaml"
+    assert main(["make-scenario", "12", "--out", str(out), "--steps", "40", "--seed", "5"]) == 0
+    sc = load_scenario(out)
+    assert sc.steps == 40 and len(sc.vehicles) == 12 and sc.seed == 5
+    assert grid_scenario(12, steps=40, seed=5) == grid_scenario(12, steps=40, seed=5)  # seeded

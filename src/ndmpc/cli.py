@@ -1,63 +1,37 @@
-"""The ``ndmpc`` command line: one sub-command per process or task.
+"""The ``ndmpc`` command line: one sub-command per process or task, one parser.
 
 ``ndmpc simulate CONFIG --out DIR`` flies the whole formation in one process (the reference);
-the distributed processes (``agent``, ``leader``, ``supervisor``, ``router``, ``fly``) and
-``replay`` are registered by :mod:`ndmpc.distributed_cli`.
+``ndmpc fly CONFIG --out DIR`` the distributed flight, every role its own process; ``agent``,
+``leader``, ``supervisor`` and ``router`` are those processes, for flights across hosts. Every
+flag that a container sets by environment takes its default from :mod:`ndmpc.env`. Errors a
+user can cause (:class:`ndmpc.errors.UserError`) end with one message and exit code 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 from pathlib import Path
 
-from ndmpc.config import ConfigError, Scenario, load_scenario
+from ndmpc import __version__, env
+from ndmpc.bus.keys import check_run_id
+from ndmpc.bus.session import SessionOptions
+from ndmpc.config import Scenario, load_scenario
+from ndmpc.errors import UserError
 
 
-def _add_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("config", type=Path, help="scenario YAML file (see configs/)")
-
-
+# -- the commands -----------------------------------------------------------------------------
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from ndmpc.outputs import write_artefacts
-    from ndmpc.simulate import run_simulation
+    from ndmpc.flight.local import run_simulation
+    from ndmpc.output.artefacts import write_artefacts
+    from ndmpc.output.metrics import summary
 
     scenario = load_scenario(args.config)
     record, wall, network = run_simulation(scenario, show_progress=sys.stderr.isatty() and not args.quiet)
     metrics = write_artefacts(record, scenario, args.out, wall_s=wall, extra={"network": network})
     print(summary(metrics, args.out))
     return 0
-
-
-def summary(metrics: dict, out: Path) -> str:
-    """A few lines a person reads after a flight."""
-    s = metrics["solver"]
-    worst_pos = max(v["position_m"] for v in metrics["final_error"].values())
-    worst_yaw = max(v["yaw_rad"] for v in metrics["final_error"].values())
-    return (
-        f"{metrics['scenario']}: {metrics['steps']} samples, {metrics['vehicles']} vehicles, "
-        f"{metrics['wall_s']:.1f} s\n"
-        f"  final error (last 100 samples, worst follower): {worst_pos:.3f} m, {worst_yaw:.3f} rad\n"
-        f"  min separation {metrics['min_separation_m']:.2f} m; violations box {metrics['violations']['box']}, "
-        f"rate {metrics['violations']['rate']}\n"
-        f"  solves {s['solves']}, failures {s['failures']}, fallbacks {s['fallbacks']}, "
-        f"deadline misses {s['deadline_misses']}, rescued {s['sqp_rescued_by_ipopt']}; "
-        f"solve ms p50 {s['solve_ms']['p50']:.3f} p99 {s['solve_ms']['p99']:.3f}\n"
-        + _faults_line(metrics)
-        + f"  artefacts in {out}/"
-    )
-
-
-def _faults_line(metrics: dict) -> str:
-    """One line on the network's faults and the agents' fault modes, when there were any."""
-    f, net = metrics.get("faults", {}), metrics.get("network", {})
-    modes = f.get("samples_in_mode", {})
-    if not (f.get("switches") or f.get("lost_samples") or net.get("lost") or net.get("cut")):
-        return ""
-    return (f"  faults: {f['switches']} mode switches (agent-samples in predict {modes['predict']}, hold "
-            f"{modes['hold']}, reparent {modes['reparent']}), {f['lost_samples']} agent-samples lost, "
-            f"{f['rejoins']} rejoins; network lost {net.get('lost', 0)}, cut {net.get('cut', 0)} of "
-            f"{net.get('sent', 0)} messages\n")
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -71,8 +45,8 @@ def cmd_warm(args: argparse.Namespace) -> int:
     """Compile (or find in the cache) the solvers every agent of each config will load."""
     import time
 
+    from ndmpc.control.codegen import cache_dir
     from ndmpc.control.controller import AgentController
-    from ndmpc.control.problem import cache_dir
 
     for path in args.config:
         scenario = load_scenario(path)
@@ -95,12 +69,120 @@ def cmd_make_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ndmpc", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+def cmd_agent(args: argparse.Namespace) -> int:
+    from ndmpc.flight.agent import run
 
+    return run(load_scenario(args.config), args.id, session_options(args), run_id=args.run_id)
+
+
+def cmd_leader(args: argparse.Namespace) -> int:
+    from ndmpc.flight.leader import run
+
+    return run(load_scenario(args.config), session_options(args), run_id=args.run_id)
+
+
+def cmd_supervisor(args: argparse.Namespace) -> int:
+    from ndmpc.flight.supervisor import SupervisorOptions, run
+
+    options = SupervisorOptions(out=args.out, run_id=args.run_id, startup_timeout_s=args.startup_timeout,
+                                rerun_connect=args.rerun_connect, spawn_viewer=args.spawn, record=not args.no_rerun,
+                                pace_ms=args.pace_ms)
+    return run(load_scenario(args.config), session_options(args), options)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from ndmpc.bus.router import run
+
+    return run(session_options(args), run_id=args.run_id, exit_with_supervisor=args.exit_with_supervisor)
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from ndmpc.flight.launcher import fly
+
+    scenario = load_scenario(args.config)
+    return fly(scenario, args.config, args.out, run_id=args.run_id, rerun_connect=args.rerun_connect,
+               spawn_viewer=args.spawn, no_rerun=args.no_rerun, pace_ms=args.pace_ms)
+
+
+def cmd_secure_config(args: argparse.Namespace) -> int:
+    from ndmpc.bus.secure import write_secure_configs
+
+    written = write_secure_configs(load_scenario(args.config), args.out, run_id=args.run_id,
+                                   router_host=args.router_host, port=args.port, hosts=args.host or None,
+                                   install_dir=args.install_dir)
+    print(f"ndmpc secure-config: {len(written)} files in {args.out}/ for run {args.run_id!r}\n"
+          f"  router:  ndmpc router --zenoh-config {args.out}/router.json5 --run-id {args.run_id}\n"
+          f"  agent i: ndmpc agent --config CONFIG --id i --zenoh-config {args.out}/agent<i>.json5 --run-id {args.run_id}\n"
+          f"  (and leader.json5, supervisor.json5 likewise; users.txt and ca.key stay secret)")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Open a recording in the viewer (``rerun`` CLI from the rerun-sdk wheel)."""
+    if not args.recording.exists():
+        raise UserError(f"replay: {args.recording} does not exist")
+    cmd = [sys.executable, "-m", "rerun", str(args.recording)]
+    if args.web:
+        cmd += ["--web-viewer", "--web-viewer-port", str(args.port)]
+    return subprocess.call(cmd)
+
+
+# -- flags shared by several commands ---------------------------------------------------------
+def run_id_arg(text: str) -> str:
+    """argparse type for a run id."""
+    try:
+        return check_run_id(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
+    """``--mode``, ``--connect``, ``--listen``, ``--zenoh-config``, ``--no-multicast-scouting``,
+    ``--run-id``, ``--connect-timeout``; each defaults from its ``NDMPC_*`` variable."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--mode", choices=["peer", "client", "router"], default=env.text("ZENOH_MODE", "client"),
+                   help="zenoh mode (env NDMPC_ZENOH_MODE; default client)")
+    g.add_argument("--connect", action="append", default=env.listing("ZENOH_CONNECT"),
+                   help="endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable; env NDMPC_ZENOH_CONNECT, comma-separated)")
+    g.add_argument("--listen", action="append", default=env.listing("ZENOH_LISTEN"),
+                   help="endpoint to listen on (repeatable; env NDMPC_ZENOH_LISTEN)")
+    g.add_argument("--zenoh-config", default=env.text("ZENOH_CONFIG"),
+                   help="a JSON5 zenoh config file, applied first (env NDMPC_ZENOH_CONFIG)")
+    g.add_argument("--no-multicast-scouting", action="store_true", default=env.flag("NO_MULTICAST"),
+                   help="disable multicast discovery (env NDMPC_NO_MULTICAST=1)")
+    g.add_argument("--run-id", type=run_id_arg, default=env.text("RUN_ID", "default"),
+                   help="flights with different run ids never mix (env NDMPC_RUN_ID)")
+    g.add_argument("--connect-timeout", type=float, default=float(env.text("CONNECT_TIMEOUT", "30")),
+                   help="seconds to keep retrying to reach a router")
+
+
+def session_options(args: argparse.Namespace) -> SessionOptions:
+    """The zenoh flags of ``args`` as the bus takes them."""
+    return SessionOptions(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
+                          config_file=args.zenoh_config, multicast_scouting=not args.no_multicast_scouting,
+                          connect_timeout_s=args.connect_timeout)
+
+
+def _rerun_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rerun-connect", metavar="URL", default=env.text("RERUN_CONNECT"),
+                   help="also stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy "
+                   "(env NDMPC_RERUN_CONNECT)")
+    p.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer and stream to it")
+    p.add_argument("--no-rerun", action="store_true", help="write no flight.rrd (benchmarks)")
+    p.add_argument("--pace-ms", type=float, default=float(env.text("PACE_MS", "0")),
+                   help="each sample lasts at least this many milliseconds of wall time, e.g. 1000 for "
+                   "the paper's Ts in real time (env NDMPC_PACE_MS; default 0: as fast as the agents)")
+
+
+def _config_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=env.text("CONFIG"), required=env.text("CONFIG") is None,
+                   help="scenario YAML (env NDMPC_CONFIG)")
+
+
+# -- the parser -------------------------------------------------------------------------------
+def _local_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="fly the whole formation in one process (the reference)")
-    _add_config(p)
+    p.add_argument("config", type=Path, help="scenario YAML file (see configs/)")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_simulate)
@@ -117,12 +199,69 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_make_scenario)
 
     p = sub.add_parser("check", help="validate a scenario file")
-    _add_config(p)
+    p.add_argument("config", type=Path, help="scenario YAML file (see configs/)")
     p.set_defaults(func=cmd_check)
 
-    from ndmpc.distributed_cli import register
+    p = sub.add_parser("replay", help="open a flight.rrd in the Rerun viewer")
+    p.add_argument("recording", type=Path)
+    p.add_argument("--web", action="store_true", help="serve the web viewer instead of the native one")
+    p.add_argument("--port", type=int, default=9090, help="web viewer port")
+    p.set_defaults(func=cmd_replay)
 
-    register(sub)
+
+def _process_commands(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("agent", help="one vehicle's agent process")
+    _config_option(p)
+    p.add_argument("--id", type=int, default=int(env.text("ID")) if env.text("ID") else None,
+                   required=env.text("ID") is None, help="vehicle id (env NDMPC_ID)")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("leader", help="the virtual leader V0's process")
+    _config_option(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_leader)
+
+    p = sub.add_parser("supervisor", help="ground truth, clock, network emulation and recording")
+    _config_option(p)
+    p.add_argument("--out", type=Path, default=env.text("OUT"), required=env.text("OUT") is None,
+                   help="output folder (env NDMPC_OUT)")
+    p.add_argument("--startup-timeout", type=float, default=float(env.text("STARTUP_TIMEOUT", "60")),
+                   help="seconds to wait for every agent and the leader to appear")
+    _rerun_args(p)
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_supervisor)
+
+    p = sub.add_parser("router", help="a Zenoh router (pure Python)")
+    p.add_argument("--exit-with-supervisor", action="store_true", default=env.flag("ROUTER_EXIT_WITH_SUPERVISOR"),
+                   help="exit when the run's supervisor leaves (one flight per router, as in compose)")
+    add_zenoh_args(p)
+    p.set_defaults(func=cmd_router)
+
+    p = sub.add_parser("fly", help="the distributed flight: every role its own OS process")
+    p.add_argument("config", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--run-id", type=run_id_arg, help="default: <scenario name>-<random>")
+    _rerun_args(p)
+    p.set_defaults(func=cmd_fly)
+
+    p = sub.add_parser("secure-config", help="TLS, passwords and access control for a flight across hosts")
+    p.add_argument("config", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="folder for certificates and zenoh configs")
+    p.add_argument("--run-id", type=run_id_arg, required=True, help="the run the access rules are for")
+    p.add_argument("--router-host", default="localhost", help="name or address the processes connect to")
+    p.add_argument("--host", action="append", help="more names/addresses for the router certificate (repeatable)")
+    p.add_argument("--port", type=int, default=7447)
+    p.add_argument("--install-dir", type=Path, help="where the folder will be on the hosts (default: --out)")
+    p.set_defaults(func=cmd_secure_config)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ndmpc", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"ndmpc {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _local_commands(sub)
+    _process_commands(sub)
     return parser
 
 
@@ -131,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ConfigError as err:
+    except UserError as err:
         print(f"ndmpc: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

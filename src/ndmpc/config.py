@@ -20,11 +20,13 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from ndmpc.errors import UserError
+
 Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
 VIRTUAL_LEADER_ID = 0
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A scenario file that cannot be flown; the message names the key and the problem."""
 
 
@@ -217,20 +219,29 @@ class Scenario(_Strict):
     leader: Leader
     vehicles: list[Vehicle] = Field(min_length=1)
 
+    # Each rule is a validator of its own, run in this order (the first broken rule is reported).
     @model_validator(mode="after")
-    def _graph_and_starts(self) -> Scenario:
-        ids = [v.id for v in self.vehicles]
+    def _unique_ids(self) -> Scenario:
         seen: set[int] = set()
-        for i in ids:
-            if i in seen:
-                raise ValueError(f"vehicles: duplicate id {i}")
-            seen.add(i)
-        leader_of = {v.id: v.leader for v in self.vehicles}
+        for v in self.vehicles:
+            if v.id in seen:
+                raise ValueError(f"vehicles: duplicate id {v.id}")
+            seen.add(v.id)
+        return self
+
+    @model_validator(mode="after")
+    def _leaders_exist(self) -> Scenario:
+        ids = set(self.ids)
         for v in self.vehicles:
             if v.leader == v.id:
                 raise ValueError(f"vehicles: vehicle {v.id} follows itself")
-            if v.leader != VIRTUAL_LEADER_ID and v.leader not in leader_of:
+            if v.leader != VIRTUAL_LEADER_ID and v.leader not in ids:
                 raise ValueError(f"vehicles: vehicle {v.id} follows {v.leader}, which does not exist")
+        return self
+
+    @model_validator(mode="after")
+    def _leader_tree(self) -> Scenario:
+        leader_of = {v.id: v.leader for v in self.vehicles}
         for v in self.vehicles:
             path = [v.id]
             node = v.leader
@@ -240,6 +251,10 @@ class Scenario(_Strict):
                     raise ValueError(f"vehicles: leader cycle {cycle} (the graph must be a tree rooted at V0)")
                 path.append(node)
                 node = leader_of[node]
+        return self
+
+    @model_validator(mode="after")
+    def _starts_apart(self) -> Scenario:
         radius = self.collision_radius_m
         for a in range(len(self.vehicles)):
             for b in range(a + 1, len(self.vehicles)):
@@ -250,7 +265,11 @@ class Scenario(_Strict):
                         f"vehicles: start of {va.id} and {vb.id} are {dist:.3f} m apart horizontally, "
                         f"inside the collision radius {radius:.3f} m (d_safe + sqrt(2) * v_bar)"
                     )
-        known = {VIRTUAL_LEADER_ID, *ids}
+        return self
+
+    @model_validator(mode="after")
+    def _network_names_vehicles(self) -> Scenario:
+        known = {VIRTUAL_LEADER_ID, *self.ids}
         for n, o in enumerate(self.network.links):
             for end in ("sender", "receiver"):
                 if getattr(o, end) != "*" and getattr(o, end) not in known:
@@ -259,9 +278,17 @@ class Scenario(_Strict):
             for v in [*c.vehicles, *(x for link in c.links for x in link)]:
                 if v not in known:
                     raise ValueError(f"network.cuts.{n}: no vehicle {v}")
+        return self
+
+    @model_validator(mode="after")
+    def _fault_ages_ordered(self) -> Scenario:
         ages = self.fault_ages
         if not ages[0] <= ages[1] <= ages[2]:
             raise ValueError(f"faults: need fresh_age <= hold_age <= reparent_age, got {ages}")
+        return self
+
+    @model_validator(mode="after")
+    def _reference_flyable(self) -> Scenario:
         if self.leader.reference[-1].until_step < self.steps:
             raise ValueError(
                 f"leader.reference: the last segment ends at {self.leader.reference[-1].until_step}, "

@@ -14,7 +14,10 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from ndmpc.control.information import Broadcast
+from ndmpc.control import diagnostics
+from ndmpc.control.diagnostics import Diagnostics
+from ndmpc.control.policy import MODES
+from ndmpc.formation.information import Broadcast
 
 SCHEMA = 2  # 2: one tick per vehicle carrying its deliveries; diagnostics as an array
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
@@ -86,35 +89,31 @@ def _unpack(payload: bytes) -> Any:
 
 @dataclass(frozen=True)
 class StateMessage:
-    """A vehicle's broadcast of sample k with its solver outcome (for the supervisor's record).
-
-    ``solve_ms`` etc. are diagnostics; only ``broadcast`` is delivered to other vehicles.
-    """
+    """A vehicle's broadcast of sample k with its solver's diagnostics (for the supervisor's
+    record; only ``broadcast`` is delivered to other vehicles) and ``step_ms``, the process's
+    time from its tick to this message [ms]."""
 
     broadcast: Broadcast
-    solve_ms: float = float("nan")
-    success: bool = True
-    rescued: bool = False
-    fallback: bool = False
-    iterations: int = 0
-    mode: int = 0  # fault mode (ndmpc.control.policy.MODES)
-    followed: int = -1  # the vehicle followed at k (-1: V0's own message)
-    leader_age: int = -1  # age of the freshest data from the own leader [samples]
-    step_ms: float = float("nan")  # the process's time from its tick to this message [ms]
+    diagnostics: Diagnostics = Diagnostics()
+    step_ms: float = float("nan")
 
 
-# the diagnostics of a state message, in the order of its "diag" array (compact: no key names)
-DIAGNOSTICS = ("solve_ms", "success", "rescued", "fallback", "iterations", "mode", "followed", "leader_age",
-               "step_ms")
-_DIAG_TYPES = (float, bool, bool, bool, int, int, int, int, float)
+def _typed(kind: type, value: Any) -> bool:
+    if kind is bool:
+        return isinstance(value, bool)
+    if kind is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, float | int) and not isinstance(value, bool)
 
 
 def encode_state(run: str, msg: StateMessage) -> bytes:
-    b = msg.broadcast
+    """The ``diag`` array holds the :class:`Diagnostics` fields in order, then ``step_ms``
+    (compact: no key names)."""
+    b, d = msg.broadcast, msg.diagnostics
+    diag = [diagnostics.TYPES[name](getattr(d, name)) for name in diagnostics.FIELDS] + [float(msg.step_ms)]
     return msgpack.packb({
         "v": SCHEMA, "t": "state", "run": run, "id": int(b.vehicle), "k": int(b.k),
-        "q": _f64(b.q), "plan": _f64(b.plan),
-        "diag": [kind(getattr(msg, name)) for name, kind in zip(DIAGNOSTICS, _DIAG_TYPES, strict=True)],
+        "q": _f64(b.q), "plan": _f64(b.plan), "diag": diag,
     })
 
 
@@ -128,18 +127,17 @@ def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None =
     q = _array(d.get("q"), (4,), "q")
     plan = _array(d.get("plan"), (horizon, 4), "plan")
     diag = d.get("diag")
-    if not isinstance(diag, list) or len(diag) != len(DIAGNOSTICS):
-        raise BadMessage(f"diagnostics: expected a list of {len(DIAGNOSTICS)} ({', '.join(DIAGNOSTICS)})")
-    for name, kind, value in zip(DIAGNOSTICS, _DIAG_TYPES, diag, strict=True):
-        ok = isinstance(value, bool) if kind is bool else (
-            isinstance(value, int) and not isinstance(value, bool) if kind is int else
-            isinstance(value, float | int) and not isinstance(value, bool))
-        if not ok:
+    names = (*diagnostics.FIELDS, "step_ms")
+    if not isinstance(diag, list) or len(diag) != len(names):
+        raise BadMessage(f"diagnostics: expected a list of {len(names)} ({', '.join(names)})")
+    for name, value in zip(names, diag, strict=True):
+        kind = diagnostics.TYPES.get(name, float)
+        if not _typed(kind, value):
             raise BadMessage(f"diagnostics: {name} is not a {kind.__name__}")
-    diagnostics = dict(zip(DIAGNOSTICS, diag, strict=True))
-    if not 0 <= diagnostics["mode"] < 4:
-        raise BadMessage(f"diagnostics: fault mode {diagnostics['mode']} unknown")
-    return StateMessage(Broadcast(d["id"], k, q, plan), **diagnostics)
+    values = dict(zip(diagnostics.FIELDS, diag, strict=False))
+    if not 0 <= values["mode"] < len(MODES):
+        raise BadMessage(f"diagnostics: fault mode {values['mode']} unknown")
+    return StateMessage(Broadcast(d["id"], k, q, plan), Diagnostics(**values), step_ms=diag[-1])
 
 
 def broadcast_entry(b: Broadcast) -> list:

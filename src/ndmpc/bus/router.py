@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import signal
 import sys
@@ -11,39 +11,47 @@ import threading
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.session import free_tcp_port, open_session
+from ndmpc.bus.session import SessionOptions, free_tcp_port, open_session
 
 READY = "ndmpc router listening on"
+DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
 
 
-def run(args: argparse.Namespace) -> int:
-    args.mode = "router"
-    endpoints = list(args.listen)
-    if not endpoints and args.zenoh_config:  # a config file's own listeners (ndmpc secure-config)
-        endpoints = json.loads(zenoh.Config.from_file(args.zenoh_config).get_json("listen/endpoints") or "[]")
-    endpoints = endpoints or ["tcp/0.0.0.0:7447"]
+def resolve_listeners(options: SessionOptions) -> list[str]:
+    """The endpoints to listen on: the options', else the config file's own listeners (``ndmpc
+    secure-config``), else :data:`DEFAULT_LISTEN`; a ``tcp``/``tls`` port 0 is replaced by a free
+    port, since zenoh 1.10 does not report the port it picks for ``:0``."""
+    endpoints = list(options.listen)
+    if not endpoints and options.config_file:
+        endpoints = json.loads(zenoh.Config.from_file(options.config_file).get_json("listen/endpoints") or "[]")
     resolved = []
-    for ep in endpoints:
-        # zenoh 1.10 does not report the port it picked for :0, so pick one here
+    for ep in endpoints or [DEFAULT_LISTEN]:
         proto, _, address = ep.partition("/")
         if proto in ("tcp", "tls") and address.endswith(":0"):
             host = address.rsplit(":", 1)[0]
             ep = f"{proto}/{host}:{free_tcp_port(host if host != '0.0.0.0' else '127.0.0.1')}"
         resolved.append(ep)
-    args.listen = resolved
+    return resolved
+
+
+def run(options: SessionOptions, *, run_id: str, exit_with_supervisor: bool = False) -> int:
+    """Route until SIGTERM/SIGINT (or, with ``exit_with_supervisor``, until the run's supervisor
+    came and went: one flight per router, as in compose). Prints :data:`READY` and the
+    endpoints once listening."""
+    listen = resolve_listeners(options)
+    options = dataclasses.replace(options, mode="router", listen=tuple(listen))
     done = threading.Event()
     for s in (signal.SIGTERM, signal.SIGINT):
         signal.signal(s, lambda *_: done.set())
-    with open_session(args) as session:
+    with open_session(options) as session:
         watch = None
-        if args.exit_with_supervisor:
-            # one flight per router (compose): leave once the run's supervisor came and went
+        if exit_with_supervisor:
             def on_supervisor(sample: zenoh.Sample) -> None:
                 if sample.kind == zenoh.SampleKind.DELETE:
                     done.set()
 
-            watch = session.liveliness().declare_subscriber(keys.alive(args.run_id, "supervisor", 0), on_supervisor)
-        print(f"{READY} {' '.join(resolved)} (zid {session.zid()})", flush=True)
+            watch = session.liveliness().declare_subscriber(keys.alive(run_id, "supervisor", 0), on_supervisor)
+        print(f"{READY} {' '.join(listen)} (zid {session.zid()})", flush=True)
         done.wait()
         if watch is not None:
             watch.undeclare()

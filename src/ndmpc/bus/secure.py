@@ -33,6 +33,7 @@ from pathlib import Path
 
 from ndmpc.bus import keys
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.errors import UserError
 
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
@@ -46,7 +47,7 @@ def _certificates(out: Path, hosts: list[str]) -> None:
         from cryptography.hazmat.primitives.asymmetric import ec
         from cryptography.x509.oid import NameOID
     except ImportError:
-        raise SystemExit("ndmpc secure-config needs the 'cryptography' package: pip install 'ndmpc[secure]'") from None
+        raise UserError("ndmpc secure-config needs the 'cryptography' package: pip install 'ndmpc[secure]'") from None
 
     now = datetime.datetime.now(datetime.UTC)
     valid = {"not_valid_before": now - datetime.timedelta(minutes=5),

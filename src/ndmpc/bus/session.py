@@ -1,80 +1,87 @@
-"""Zenoh session set-up shared by every process: the usual connection flags, and the
-environment variables containers use (``NDMPC_ZENOH_CONNECT`` ...).
+"""Zenoh sessions for every process: what to connect to (:class:`SessionOptions`), opening with
+retries, the lock-step publishers, and liveliness queries.
 
-This is the only module family that imports zenoh.
+With :mod:`ndmpc.bus.router` this is the only module family that imports zenoh. The command
+line fills :class:`SessionOptions` from its flags (``--mode``, ``--connect``...); nothing here
+reads argparse or the environment.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
+import re
 import socket
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import zenoh
 
-from ndmpc.bus.keys import check_run_id
+from ndmpc.errors import UserError
+
+_ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/.+")
 
 
-def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
-    """``--mode``, ``--connect``, ``--listen``, ``--zenoh-config``, ``--no-multicast-scouting``,
-    ``--run-id``; each defaults from its ``NDMPC_*`` environment variable."""
-    env = os.environ.get
-    g = parser.add_argument_group("zenoh")
-    g.add_argument("--mode", choices=["peer", "client", "router"], default=env("NDMPC_ZENOH_MODE", "client"),
-                   help="zenoh mode (env NDMPC_ZENOH_MODE; default client)")
-    g.add_argument("--connect", action="append", default=_env_list("NDMPC_ZENOH_CONNECT"),
-                   help="endpoint to connect to, e.g. tcp/10.0.0.1:7447 (repeatable; env NDMPC_ZENOH_CONNECT, comma-separated)")
-    g.add_argument("--listen", action="append", default=_env_list("NDMPC_ZENOH_LISTEN"),
-                   help="endpoint to listen on (repeatable; env NDMPC_ZENOH_LISTEN)")
-    g.add_argument("--zenoh-config", default=env("NDMPC_ZENOH_CONFIG"),
-                   help="a JSON5 zenoh config file, applied first (env NDMPC_ZENOH_CONFIG)")
-    g.add_argument("--no-multicast-scouting", action="store_true",
-                   default=env("NDMPC_NO_MULTICAST", "") not in ("", "0"),
-                   help="disable multicast discovery (env NDMPC_NO_MULTICAST=1)")
-    g.add_argument("--run-id", type=run_id_arg, default=env("NDMPC_RUN_ID", "default"),
-                   help="flights with different run ids never mix (env NDMPC_RUN_ID)")
-    g.add_argument("--connect-timeout", type=float, default=float(env("NDMPC_CONNECT_TIMEOUT", "30")),
-                   help="seconds to keep retrying to reach a router")
+class RouterUnreachable(UserError, ConnectionError):
+    """No zenoh router answered within the connect timeout."""
 
 
-def run_id_arg(text: str) -> str:
-    """argparse type for a run id."""
-    try:
-        return check_run_id(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from None
+def check_endpoint(endpoint: str) -> str:
+    """A zenoh endpoint names its protocol (``tcp/10.0.0.1:7447``); refuse anything else."""
+    if not _ENDPOINT.match(endpoint):
+        hint = f"tcp/{endpoint}" if "/" not in endpoint else "tcp/HOST:PORT"
+        raise UserError(f"endpoint {endpoint!r} needs a protocol, e.g. {hint}")
+    return endpoint
 
 
-def _env_list(name: str) -> list[str]:
-    raw = os.environ.get(name, "")
-    return [s.strip() for s in raw.split(",") if s.strip()]
+@dataclass(frozen=True)
+class SessionOptions:
+    """How a process reaches the flight's Zenoh network.
+
+    Attributes
+    ----------
+    mode : ``client`` (through a router), ``peer`` or ``router``.
+    connect, listen : endpoints such as ``tcp/10.0.0.1:7447`` (each names its protocol).
+    config_file : a JSON5 zenoh config applied first (TLS, credentials: ``ndmpc secure-config``).
+    multicast_scouting : discover peers by multicast (off for flights across hosts and in tests).
+    connect_timeout_s : how long to keep retrying while no router answers [s].
+    """
+
+    mode: str = "client"
+    connect: tuple[str, ...] = ()
+    listen: tuple[str, ...] = ()
+    config_file: str | None = None
+    multicast_scouting: bool = True
+    connect_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        for ep in (*self.connect, *self.listen):
+            check_endpoint(ep)
+
+    def zenoh_config(self) -> zenoh.Config:
+        config = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        config.insert_json5("mode", json.dumps(self.mode))
+        if self.connect:
+            config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        if self.listen:
+            config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        if not self.multicast_scouting:
+            config.insert_json5("scouting/multicast/enabled", "false")
+        return config
 
 
-def make_config(args: argparse.Namespace) -> zenoh.Config:
-    config = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
-    config.insert_json5("mode", json.dumps(args.mode))
-    if args.connect:
-        config.insert_json5("connect/endpoints", json.dumps(list(args.connect)))
-    if args.listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(args.listen)))
-    if args.no_multicast_scouting:
-        config.insert_json5("scouting/multicast/enabled", "false")
-    return config
-
-
-def open_session(args: argparse.Namespace) -> zenoh.Session:
+def open_session(options: SessionOptions) -> zenoh.Session:
     """Open a session, retrying while no router answers (client mode fails at open)."""
-    deadline = time.monotonic() + args.connect_timeout
+    deadline = time.monotonic() + options.connect_timeout_s
     while True:
         try:
-            return zenoh.open(make_config(args))
+            return zenoh.open(options.zenoh_config())
         except zenoh.ZError as err:
             if time.monotonic() >= deadline:
-                where = ", ".join(args.connect) or "(scouting)"
-                raise ConnectionError(f"no zenoh router reachable at {where} after {args.connect_timeout:.0f} s: {err}") from None
+                where = ", ".join(options.connect) or "(scouting)"
+                raise RouterUnreachable(
+                    f"no zenoh router reachable at {where} after {options.connect_timeout_s:.0f} s ({err}); "
+                    f"start one (ndmpc router) or pass its endpoint with --connect") from None
             time.sleep(0.2)
 
 

@@ -12,17 +12,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.control.information import Broadcast
-from ndmpc.control.policy import (
-    MODES,
-    FaultPolicy,
-    LeaderChoice,
-    predict_aged,
-    predict_aged_many,
-)
+from ndmpc.control.compiled_sqp import CompiledSqp
+from ndmpc.control.diagnostics import Diagnostics
+from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice
 from ndmpc.control.problem import LocalProblem, build_problem
-from ndmpc.control.solver import CompiledSqp, NlpSolver
-from ndmpc.model import displacement, formation_update
+from ndmpc.control.solver import LocalSolver, NlpSolver, SolveResult
+from ndmpc.formation.information import Broadcast, predict_aged, predict_aged_many
+from ndmpc.model import clip_to_limits, displacement, fallback_plan, formation_update
 
 
 @dataclass(frozen=True)
@@ -33,27 +29,18 @@ class Decision:
     ----------
     u : (4,) input to apply over sample k [normalised; body frame].
     plan : (p, 4) the plan it publishes, ``plan[0] == u``.
-    solve_ms : wall time of the NLP solve [ms].
-    success : the solver reported success.
-    rescued : the fast SQP solve failed and the Ipopt retry succeeded.
-    fallback : the input is the previous plan's next element (the solve failed).
-    iterations : solver iterations.
     cost : objective value of the returned iterate.
     status : the solver's status text.
-    rescued : the fast SQP solve failed and the Ipopt retry succeeded.
     choice : whom the agent followed and in which fault mode (:mod:`ndmpc.control.policy`).
+    diagnostics : what the record and the wire keep of it (:class:`Diagnostics`).
     """
 
     u: np.ndarray
     plan: np.ndarray
-    solve_ms: float
-    success: bool
-    fallback: bool
-    iterations: int
     cost: float
     status: str
-    rescued: bool
     choice: LeaderChoice
+    diagnostics: Diagnostics
 
 
 @dataclass
@@ -67,37 +54,6 @@ class ControllerStats:
     statuses: dict[str, int] = field(default_factory=dict)
     modes: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MODES, 0))  # samples in each
     switches: int = 0  # changes of fault mode or of the vehicle followed
-
-
-def clip_to_limits(u: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> np.ndarray:
-    """Clip ``u`` (4,) to the box ``|u| <= u_max`` and the rate ``|u - u_applied| <= du_max``.
-
-    The box is applied last; the two sets always intersect, since ``u_applied`` is in the box.
-    """
-    return np.clip(np.clip(u, u_applied - du_max, u_applied + du_max), -u_max, u_max)
-
-
-def fallback_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> np.ndarray:
-    """SPEC 3's safe input: the previous plan shifted by one, each element clipped to the limits.
-
-    Beyond the end of the previous plan the vehicle brakes to a hover (a zero input, reached
-    within the rate limits): after p fallbacks in a row nothing tells where it should go.
-
-    Parameters
-    ----------
-    previous_plan : (p, 4) the plan of k-1 (``u[k-1..k+p-2|k-1]``).
-    u_applied : (4,) the input applied at k-1.
-
-    Returns
-    -------
-    (p, 4) the new plan; its first element is the input to apply at k.
-    """
-    shifted = np.vstack([previous_plan[1:], np.zeros_like(previous_plan[-1:])])
-    out = np.empty_like(shifted)
-    prev = u_applied
-    for h in range(shifted.shape[0]):
-        prev = out[h] = clip_to_limits(shifted[h], prev, u_max, du_max)
-    return out
 
 
 def auxiliary_warm_start(
@@ -172,12 +128,13 @@ class AgentController:
         self.problem = problem or build_problem(scenario, len(self.others))
         cfg = scenario.solver
         if cfg.method == "sqp" and cfg.jit:  # the fast path: the whole solver compiled
-            self.solver: NlpSolver | CompiledSqp = CompiledSqp(self.problem, cfg.max_iter)
+            self.solver: LocalSolver = CompiledSqp(self.problem, cfg.max_iter)
         else:
             self.solver = NlpSolver(self.problem, cfg.method, cfg.max_iter, jit=cfg.jit)
-        # The fast SQP path is not globally robust on this problem (it fails on some samples
-        # of the paper flight); a failed SQP solve is retried once with Ipopt from the same
-        # warm start before falling back. Both are counted.
+        # SQP is not globally robust on this problem: the fast path fails on 2 of the paper
+        # flight's 1750 problems (its iteration limit, where the optimum sits on the kink of
+        # (25d)'s max(0, |e| - d)^2), 4 of tree7's 2100, 15 of faults.yaml's. A failed SQP solve
+        # is retried once with Ipopt from the same warm start before falling back; both counted.
         self.rescue = NlpSolver(self.problem, "ipopt", 200, jit=cfg.jit) if cfg.method == "sqp" else None
         self.u_max = scenario.u_max
         self.du_max = scenario.du_max
@@ -227,14 +184,32 @@ class AgentController:
         """Solve the local problem of sample k and return the input to apply (never raises on
         a failed solve: it falls back to the previous plan, and counts it)."""
         u_applied = np.asarray(u_applied, dtype=float)
+        choice = self._choose(k, news)
+        params = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news, choice)
+        x0 = self._warm_start(params, choice)
+        t0 = time.perf_counter()
+        res, rescued = self._solve(params, x0)
+        solve_ms = (time.perf_counter() - t0) * 1e3
+        self.stats.solves += 1
+        self.stats.solve_ms.append(solve_ms)
+        plan = self._accept(res, u_applied) if res.success else self._fall_back(u_applied)
+        self.plan = plan
+        diag = Diagnostics(solve_ms=solve_ms, success=res.success, rescued=rescued, fallback=not res.success,
+                           iterations=res.iterations, mode=choice.mode, followed=choice.leader, leader_age=choice.age)
+        return Decision(plan[0].copy(), plan, res.f, res.status, choice, diag)
+
+    def _choose(self, k: int, news: dict[int, Broadcast]) -> LeaderChoice:
+        """The fault policy's choice of sample k, counted (mode, and switches of mode or leader)."""
         choice = self.policy.choose(k, news)
         self.stats.modes[MODES[choice.mode]] += 1
         if self._last_choice is not None and self._last_choice != (choice.mode, choice.leader):
             self.stats.switches += 1
         self._last_choice = (choice.mode, choice.leader)
-        params = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news, choice)
+        return choice
+
+    def _warm_start(self, params: np.ndarray, choice: LeaderChoice) -> np.ndarray:
+        """The previous solution shifted by one sample, with (a, s) re-initialised for it."""
         p = self.horizon
-        # warm start: the previous solution shifted by one sample
         x0 = self._x.copy()
         plan0 = x0[: 4 * p].reshape(p, 4)
         plan0 = np.vstack([plan0[1:], plan0[-1:]])
@@ -248,38 +223,44 @@ class AgentController:
             self.scenario.safety.d_contraction_m,
             self.scenario.safety.s_max,
         )
-        t0 = time.perf_counter()
+        return x0
+
+    def _solve(self, params: np.ndarray, x0: np.ndarray) -> tuple[SolveResult, bool]:
+        """The solve, and the Ipopt retry where the SQP solve failed; returns the result and
+        whether the retry rescued it (statuses counted by text)."""
         res = self.solver.solve(params, x0, self._lam_x, self._lam_g)
         self.stats.statuses[res.status] = self.stats.statuses.get(res.status, 0) + 1
-        rescued = False
-        if not res.success and self.rescue is not None:
-            res = self.rescue.solve(params, x0)
-            rescued = res.success
-            self.stats.rescues += int(rescued)
-            key = f"rescue:{res.status}"
-            self.stats.statuses[key] = self.stats.statuses.get(key, 0) + 1
-        solve_ms = (time.perf_counter() - t0) * 1e3
-        self.stats.solves += 1
-        self.stats.solve_ms.append(solve_ms)
-        if res.success:
-            plan = res.x[: 4 * p].reshape(p, 4).copy()
-            # numerical clean-up: a successful SQP solve meets the limits to 1e-9 (its primal
-            # test), an Ipopt retry to its own tolerance; clipping makes the applied inputs
-            # exact, and a clip larger than 1e-9 is counted (stats.clipped)
-            prev = u_applied
-            raw = plan.copy()
-            for h in range(p):
-                prev = plan[h] = clip_to_limits(plan[h], prev, self.u_max, self.du_max)
-            self.stats.clipped += int(np.max(np.abs(plan - raw)) > 1e-9)
-            self._x, self._lam_x, self._lam_g = res.x, res.lam_x, res.lam_g
-            fallback = False
-        else:
-            self.stats.failures += 1
-            self.stats.fallbacks += 1
-            plan = fallback_plan(self.plan, u_applied, self.u_max, self.du_max)
-            self._x = np.concatenate([plan.ravel(), self._x[4 * p :]])
-            self._lam_x = self._lam_g = None  # the multipliers of a failed solve mislead
-            fallback = True
-        self.plan = plan
-        return Decision(plan[0].copy(), plan, solve_ms, res.success, fallback, res.iterations, res.f, res.status, rescued,
-                        choice)
+        if res.success or self.rescue is None:
+            return res, False
+        res = self.rescue.solve(params, x0)
+        self.stats.rescues += int(res.success)
+        key = f"rescue:{res.status}"
+        self.stats.statuses[key] = self.stats.statuses.get(key, 0) + 1
+        return res, res.success
+
+    def _accept(self, res: SolveResult, u_applied: np.ndarray) -> np.ndarray:
+        """A successful solve's plan, clipped to the limits, kept as the next warm start.
+
+        Numerical clean-up: a successful SQP solve meets the limits to 1e-9 (its primal test), an
+        Ipopt retry to its own tolerance; clipping makes the applied inputs exact, and a clip
+        larger than 1e-9 is counted (``stats.clipped``).
+        """
+        p = self.horizon
+        plan = res.x[: 4 * p].reshape(p, 4).copy()
+        prev = u_applied
+        raw = plan.copy()
+        for h in range(p):
+            prev = plan[h] = clip_to_limits(plan[h], prev, self.u_max, self.du_max)
+        self.stats.clipped += int(np.max(np.abs(plan - raw)) > 1e-9)
+        self._x, self._lam_x, self._lam_g = res.x, res.lam_x, res.lam_g
+        return plan
+
+    def _fall_back(self, u_applied: np.ndarray) -> np.ndarray:
+        """SPEC 3's fallback after a failed solve (:func:`ndmpc.model.fallback_plan`), counted."""
+        p = self.horizon
+        self.stats.failures += 1
+        self.stats.fallbacks += 1
+        plan = fallback_plan(self.plan, u_applied, self.u_max, self.du_max)
+        self._x = np.concatenate([plan.ravel(), self._x[4 * p :]])
+        self._lam_x = self._lam_g = None  # the multipliers of a failed solve mislead
+        return plan

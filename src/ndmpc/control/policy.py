@@ -26,9 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
-from ndmpc.control.information import Broadcast, predict
-from ndmpc.model import rotate_body_to_earth, step
+from ndmpc.config import Scenario
+from ndmpc.formation.information import Broadcast
+from ndmpc.formation.topology import ancestors
+from ndmpc.model import rotate_body_to_earth
 
 MODES = ("nominal", "predict", "hold", "reparent")
 NOMINAL, PREDICT, HOLD, REPARENT = range(4)
@@ -51,50 +52,6 @@ def compose_offsets(d_ji: np.ndarray, d_lj: np.ndarray) -> np.ndarray:
     """
     d_ji = np.asarray(d_ji, dtype=float)
     return d_ji + rotate_body_to_earth(d_ji[3], np.asarray(d_lj, dtype=float))
-
-
-def predict_aged(message: Broadcast, k: int, horizon: int, hold_age: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`~ndmpc.control.information.predict`, except that data older than ``hold_age``
-    is taken to describe a vehicle that stopped at ``stamp + hold_age``.
-
-    Returns
-    -------
-    q : (4,) [earth frame], future : (horizon, 4) [sender's body frame]
-    """
-    if k - message.k <= hold_age:
-        return predict(message, k, horizon)
-    q, _ = predict(message, message.k + hold_age, horizon)
-    return q, np.zeros((horizon, 4))
-
-
-def predict_aged_many(
-    messages: list[Broadcast], k: int, horizon: int, hold_age: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`predict_aged` of several vehicles at once (their plans of one length), in array
-    operations: an agent predicts every other vehicle each sample, so this is the part of its
-    work that grows with N.
-
-    Returns
-    -------
-    q : (n, 4) [earth frame], future : (n, horizon, 4) [each sender's body frame]
-    """
-    n = len(messages)
-    plans = np.array([m.plan for m in messages], dtype=float)  # (n, P, 4)
-    q = np.array([m.q for m in messages], dtype=float)
-    ages = k - np.array([m.k for m in messages])
-    if np.any(ages < 0):
-        late = messages[int(np.argmin(ages))]
-        raise ValueError(f"message of vehicle {late.vehicle} is stamped {late.k}, after k = {k}")
-    last = plans.shape[1] - 1
-    held = ages > hold_age
-    rolled = np.where(held, hold_age, ages)  # samples each configuration is rolled forward
-    for m in range(int(rolled.max(initial=0))):
-        moving = np.flatnonzero(rolled > m)
-        q[moving] = step(q[moving], plans[moving, min(m, last)])
-    index = np.minimum(ages[:, None] + np.arange(horizon)[None, :], last)  # (n, horizon)
-    future = plans[np.arange(n)[:, None], index]
-    future[held] = 0.0
-    return q, future
 
 
 @dataclass(frozen=True)
@@ -128,10 +85,10 @@ class FaultPolicy:
         self.d_des = np.asarray(me.offset, dtype=float)
         # the ancestors above the leader, nearest first, with the offset each would have
         self.ancestors: list[tuple[int, np.ndarray]] = []
-        node, offset = me.leader, self.d_des
-        while node != VIRTUAL_LEADER_ID:
-            offset = compose_offsets(offset, spec[node].offset)
-            node = spec[node].leader
+        chain = ancestors(scenario, vehicle_id)  # leader first, V0 last
+        offset = self.d_des
+        for below, node in zip(chain, chain[1:]):
+            offset = compose_offsets(offset, spec[below].offset)
             self.ancestors.append((node, offset))
 
     def choose(self, k: int, news: dict[int, Broadcast]) -> LeaderChoice:

@@ -25,9 +25,7 @@ Constraints ``g`` in order: rate (p x 4, linear), contraction (p), collision (n 
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -171,66 +169,17 @@ def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
     a = ca.SX.sym("a", 4)
     s = ca.SX.sym("s", 4)
     x = ca.vertcat(ca.reshape(U, -1, 1), a, s)
-
-    names_sizes = [
-        ("d0", 4),
-        ("d_des", 4),
-        ("u_leader", 4 * p_h),
-        ("u_applied", 4),
-        ("u_prev_plan", 4 * (p_h - 1)),
-        ("others_d", 4 * n_others),
-        ("others_active", n_others),
-    ]
-    if opts.collision == "horizon":
-        names_sizes.append(("others_u", 4 * p_h * n_others))
-    slices: dict[str, slice] = {}
-    offset = 0
-    for name, size in names_sizes:
-        slices[name] = slice(offset, offset + size)
-        offset += size
-    P = ca.SX.sym("P", offset)
+    slices = parameter_slices(shape)
+    P = ca.SX.sym("P", max(sl.stop for sl in slices.values()))
 
     def par(name: str) -> ca.SX:
         return P[slices[name]]
 
-    d0 = par("d0")
-    d_des = par("d_des")
-    u_lead = ca.reshape(par("u_leader"), 4, p_h)  # row-major (p, 4) packed -> column h
-    u_applied = par("u_applied")
     u_prev_plan = ca.reshape(par("u_prev_plan"), 4, p_h - 1) if p_h > 1 else None
-    others_d = ca.reshape(par("others_d"), 4, n_others) if n_others else None
-    active = par("others_active")
-
-    f, g_rate, g_contr = agent_terms(scenario, U, a, s, d0, d_des, u_lead, u_applied, u_prev_plan)
-    g_coll = []
-
-    if n_others:
-        if opts.collision == "one_step":
-            # (21): |M (A d_li + B u_i)| = |d_li_xy - u_i_xy| >= d_safe + sqrt(2) v_bar
-            r = scenario.collision_radius_m
-            for l in range(n_others):
-                rel = others_d[0:2, l] - U[0:2, 0]
-                g_coll.append(active[l] * (ca.sumsqr(rel) - r**2))
-        else:
-            # every step of the horizon, in i's frame at k, using l's published plan
-            r = scenario.safety.d_safe_m + opts.horizon_margin_m
-            others_u = ca.reshape(par("others_u"), 4, p_h * n_others)
-            own_pos = ca.SX.zeros(2)
-            own_psi = 0
-            own_track = []
-            for h in range(p_h):
-                own_pos = own_pos + _rot2(own_psi, U[0:2, h])
-                own_psi = own_psi + U[3, h]
-                own_track.append(own_pos)
-            for l in range(n_others):
-                pos = others_d[0:2, l]
-                psi = others_d[3, l]
-                for h in range(p_h):
-                    u_l = others_u[:, l * p_h + h]
-                    pos = pos + _rot2(psi, u_l[0:2])
-                    psi = psi + u_l[3]
-                    g_coll.append(active[l] * (ca.sumsqr(pos - own_track[h]) - r**2))
-
+    f, g_rate, g_contr = agent_terms(scenario, U, a, s, par("d0"), par("d_des"),
+                                     ca.reshape(par("u_leader"), 4, p_h),  # row-major (p, 4) -> column h
+                                     par("u_applied"), u_prev_plan)
+    g_coll = collision_rows(scenario, shape, U, par) if n_others else []
     g = ca.vertcat(*g_rate, *g_contr, *g_coll)
     u_max = scenario.u_max
     du_max = scenario.du_max
@@ -241,14 +190,60 @@ def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
     return LocalProblem(scenario, shape, x, P, f, g, lbx, ubx, lbg, ubg, slices)
 
 
+def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
+    """Where each parameter of the module docstring's table sits in the parameter vector."""
+    p_h, n = shape.horizon, shape.n_others
+    names_sizes = [("d0", 4), ("d_des", 4), ("u_leader", 4 * p_h), ("u_applied", 4), ("u_prev_plan", 4 * (p_h - 1)),
+                   ("others_d", 4 * n), ("others_active", n)]
+    if shape.collision == "horizon":
+        names_sizes.append(("others_u", 4 * p_h * n))
+    slices: dict[str, slice] = {}
+    offset = 0
+    for name, size in names_sizes:
+        slices[name] = slice(offset, offset + size)
+        offset += size
+    return slices
+
+
+def collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par) -> list[ca.SX]:
+    """The collision constraints (each ``>= 0``), against every other vehicle l:
+
+    - ``one_step`` (21): ``|M (A d_li + B u_i)|^2 = |d_li_xy - u_i_xy|^2 >= (d_safe + sqrt(2) v_bar)^2``;
+    - ``horizon``: at every step of the horizon, in i's frame at k, l's position predicted by its
+      published plan against i's own, ``>= (d_safe + horizon_margin_m)^2``.
+
+    A row is multiplied by l's ``others_active`` flag (0: l unknown, the row is void).
+    """
+    n, p_h = shape.n_others, shape.horizon
+    others_d = ca.reshape(par("others_d"), 4, n)
+    active = par("others_active")
+    rows = []
+    if shape.collision == "one_step":
+        r = scenario.collision_radius_m
+        for l in range(n):
+            rel = others_d[0:2, l] - U[0:2, 0]
+            rows.append(active[l] * (ca.sumsqr(rel) - r**2))
+        return rows
+    r = scenario.safety.d_safe_m + scenario.options.horizon_margin_m
+    others_u = ca.reshape(par("others_u"), 4, p_h * n)
+    own_pos = ca.SX.zeros(2)
+    own_psi = 0
+    own_track = []
+    for h in range(p_h):
+        own_pos = own_pos + _rot2(own_psi, U[0:2, h])
+        own_psi = own_psi + U[3, h]
+        own_track.append(own_pos)
+    for l in range(n):
+        pos = others_d[0:2, l]
+        psi = others_d[3, l]
+        for h in range(p_h):
+            u_l = others_u[:, l * p_h + h]
+            pos = pos + _rot2(psi, u_l[0:2])
+            psi = psi + u_l[3]
+            rows.append(active[l] * (ca.sumsqr(pos - own_track[h]) - r**2))
+    return rows
+
+
 def _rot2(psi: ca.SX, v: ca.SX) -> ca.SX:
     c, s = ca.cos(psi), ca.sin(psi)
     return ca.vertcat(c * v[0] - s * v[1], s * v[0] + c * v[1])
-
-
-def cache_dir() -> Path:
-    """Where compiled solvers are kept: ``$NDMPC_CACHE`` or ``~/.cache/ndmpc``."""
-    root = os.environ.get("NDMPC_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "ndmpc")
-    path = Path(root)
-    path.mkdir(parents=True, exist_ok=True)
-    return path

@@ -1,4 +1,5 @@
-"""Kinematics (14), displacement (16) and the exact formation vector model (17)-(18)."""
+"""Kinematics (14), displacement (16), the exact formation vector model (17)-(18), and the
+vehicles' limits."""
 
 from ndmpc.model.kinematics import (
     displacement,
@@ -10,9 +11,12 @@ from ndmpc.model.kinematics import (
     step,
     wrap_angle,
 )
+from ndmpc.model.limits import clip_to_limits, fallback_plan
 
 __all__ = [
+    "clip_to_limits",
     "displacement",
+    "fallback_plan",
     "formation_update",
     "horizontal_separations",
     "rollout",

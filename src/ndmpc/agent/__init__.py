@@ -1,1 +1,0 @@
-"""The agent process: one vehicle's local ND-MPC over the bus."""

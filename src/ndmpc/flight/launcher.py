@@ -1,0 +1,159 @@
+"""``ndmpc fly``: the distributed flight on this machine, one OS process per role.
+
+Starts a router, V0's leader process, one agent per vehicle and the supervisor, each a
+separate ``ndmpc`` process connected to the router over TCP on loopback; waits for the
+supervisor to finish and for everyone to exit. SIGINT/SIGTERM stops the supervisor first
+(it finalises the recording and metrics), then the rest. No process outlives ``fly``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from ndmpc.bus.router import READY
+from ndmpc.config import Scenario
+
+GRACE_S = 20.0
+
+
+def _spawn(argv: list[str], log: Path, *, pipe: bool = False) -> subprocess.Popen:
+    """``ndmpc ARGV`` in its own process group (stopped as a whole), output to ``log`` (or to
+    a pipe, for the router's ready line)."""
+    with open(log, "wb") as sink:
+        return subprocess.Popen([sys.executable, "-m", "ndmpc", *argv],
+                                stdout=subprocess.PIPE if pipe else sink, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+
+
+def _drain(pipe, log: Path) -> None:
+    """Copy what the router still prints into its log, so its pipe never fills up."""
+    with open(log, "ab") as sink:
+        for line in pipe:
+            sink.write(line)
+
+
+def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = GRACE_S) -> None:
+    if proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, sig)
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=5)
+    except ProcessLookupError:
+        pass
+
+
+def _start_router(logs: Path) -> tuple[subprocess.Popen, str]:
+    """A router on a free loopback port; returns it and its endpoint (from its ready line)."""
+    router = _spawn(["router", "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"], logs / "router.log",
+                    pipe=True)
+    line = router.stdout.readline().decode()
+    if READY not in line:
+        _stop(router)
+        raise RuntimeError(f"the router did not start: {line!r}")
+    (logs / "router.log").write_text(line)
+    threading.Thread(target=_drain, args=(router.stdout, logs / "router.log"), daemon=True).start()
+    return router, line.split(READY, 1)[1].split()[0]
+
+
+def _supervisor_argv(config: Path, out: Path, common: list[str], *, startup_timeout: float, rerun_connect: str | None,
+                     spawn_viewer: bool, no_rerun: bool, pace_ms: float) -> list[str]:
+    argv = ["supervisor", "--config", str(config), "--out", str(out), *common, "--startup-timeout", str(startup_timeout)]
+    if rerun_connect:
+        argv += ["--rerun-connect", rerun_connect]
+    if spawn_viewer:
+        argv.append("--spawn")
+    if no_rerun:
+        argv.append("--no-rerun")
+    if pace_ms > 0:
+        argv += ["--pace-ms", str(pace_ms)]
+    return argv
+
+
+def _wait_for_supervisor(supervisor: subprocess.Popen, stopping: dict) -> int:
+    """Wait for the supervisor; on a signal to ``fly``, stop it first (it finalises the record)
+    and kill it if it does not stop within :data:`GRACE_S`."""
+    forwarded = None
+    while supervisor.poll() is None:
+        if stopping["sig"] is not None and forwarded is None:
+            os.killpg(supervisor.pid, signal.SIGTERM)
+            forwarded = time.monotonic()
+        if forwarded is not None and time.monotonic() - forwarded > GRACE_S:
+            print(f"ndmpc fly: the supervisor did not stop within {GRACE_S:.0f} s; killed", file=sys.stderr)
+            os.killpg(supervisor.pid, signal.SIGKILL)
+            forwarded = float("inf")
+        time.sleep(0.05)
+    return supervisor.returncode
+
+
+def _add_launch_figures(out: Path, t_launch: float, processes: int) -> None:
+    """``distributed.launch_to_first_sample_s`` and ``processes`` in the flight's metrics."""
+    metrics_path = out / "metrics.json"
+    if metrics_path.exists():
+        m = json.loads(metrics_path.read_text())
+        dist = m.get("distributed", {})
+        dist["launch_to_first_sample_s"] = dist.get("first_tick_unix", float("nan")) - t_launch
+        dist["processes"] = processes
+        m["distributed"] = dist
+        metrics_path.write_text(json.dumps(m, indent=2) + "\n")
+
+
+def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = None, rerun_connect: str | None = None,
+        spawn_viewer: bool = False, no_rerun: bool = False, startup_timeout: float = 60.0, pace_ms: float = 0.0) -> int:
+    """Fly ``config`` with every role its own process; returns the supervisor's exit code
+    (130 when ``fly`` itself was stopped by SIGINT/SIGTERM)."""
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    run = run_id or f"{scenario.name}-{secrets.token_hex(4)}"
+    t_launch = time.time()
+    procs: list[subprocess.Popen] = []
+    stopping = {"sig": None}
+
+    def on_signal(signum, _frame) -> None:
+        stopping["sig"] = signum
+
+    # kept for the rest of the process: a signal that comes after the flight (while the summary
+    # prints) must not kill ``fly`` with a signal's exit code when the flight itself is complete
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, on_signal)
+    try:
+        router, endpoint = _start_router(logs)
+        procs.append(router)
+        common = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run]
+        cfg = str(config)
+        procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log"))
+        for vid in scenario.ids:
+            procs.append(_spawn(["agent", "--config", cfg, "--id", str(vid), *common], logs / f"agent_{vid}.log"))
+        argv = _supervisor_argv(config, out, common, startup_timeout=startup_timeout, rerun_connect=rerun_connect,
+                                spawn_viewer=spawn_viewer, no_rerun=no_rerun, pace_ms=pace_ms)
+        supervisor = _spawn(argv, logs / "supervisor.log")
+        procs.append(supervisor)
+        rc = _wait_for_supervisor(supervisor, stopping)
+        # leader and agents leave on the supervisor's stop message; one that died before it
+        # could send one (killed during start-up) leaves them waiting: then do not wait long
+        grace = GRACE_S if rc >= 0 and stopping["sig"] is None else 2.0
+        deadline = time.monotonic() + grace
+        for p in procs[1:-1]:
+            try:
+                p.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _stop(p)
+    finally:
+        for p in reversed(procs):
+            _stop(p)
+    print((logs / "supervisor.log").read_text(errors="replace").strip())
+    _add_launch_figures(out, t_launch, len(procs))
+    if stopping["sig"] is not None and rc <= 0:  # a clean stop, or killed before it could handle the signal
+        return 130
+    return 128 - rc if rc < 0 else rc  # killed by a signal: shell style

@@ -1,0 +1,138 @@
+"""What an agent knows at sample k, and how it predicts the present from delayed data (SPEC 4).
+
+Every vehicle (V0 included) broadcasts, once per sample, its absolute configuration and its
+predicted control sequence, stamped with the sample k they belong to. A message stamped k_m
+that arrives at k is ``age = k - k_m`` samples old: the receiver rolls the configuration
+forward with the first ``age`` plan elements and uses the remaining elements as the sender's
+future inputs, holding the last element beyond the end of the plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.model import step
+
+
+@dataclass(frozen=True)
+class Broadcast:
+    """One vehicle's message of sample ``k``.
+
+    Attributes
+    ----------
+    vehicle : sender id (0 is V0).
+    k : the sample the content belongs to.
+    q : (4,) [m, m, m, rad; earth frame] configuration at k.
+    plan : (p, 4) [normalised; sender's body frame] ``u[k..k+p-1|k]``.
+    """
+
+    vehicle: int
+    k: int
+    q: np.ndarray
+    plan: np.ndarray
+
+
+def plan_element(plan: np.ndarray, index: int) -> np.ndarray:
+    """``plan[index]``, holding the last element beyond the end of the plan."""
+    return plan[min(index, plan.shape[0] - 1)]
+
+
+def predict(message: Broadcast, k: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
+    """Predict the sender's configuration at ``k`` and its inputs over ``k..k+horizon-1``.
+
+    Returns
+    -------
+    q : (4,) [earth frame]
+    future : (horizon, 4) [sender's body frame]
+    """
+    age = k - message.k
+    if age < 0:
+        raise ValueError(f"message of vehicle {message.vehicle} is stamped {message.k}, after k = {k}")
+    q = np.asarray(message.q, dtype=float)
+    for m in range(age):
+        q = step(q, plan_element(message.plan, m))
+    future = np.stack([plan_element(message.plan, age + h) for h in range(horizon)])
+    return q, future
+
+
+def prior_broadcast(vehicle: int, q0: np.ndarray, horizon: int) -> Broadcast:
+    """What everyone knows before any message has arrived: the vehicle at rest at its start.
+
+    Vehicles start at rest at the configurations of the scenario, which every agent reads;
+    with a zero plan it predicts exactly ``q0`` at every k. It is stamped -1, the sample before
+    the flight: older than any real message, and only as old at k as the first message
+    could be (so its age does not make the fault policy act before anything could arrive).
+    """
+    return Broadcast(vehicle, -1, np.asarray(q0, dtype=float), np.zeros((horizon, 4)))
+
+
+def priors(scenario: Scenario, sources: list[int]) -> dict[int, Broadcast]:
+    """:func:`prior_broadcast` of each source: everyone at rest at its start."""
+    starts = {VIRTUAL_LEADER_ID: scenario.leader.start, **{v.id: v.start for v in scenario.vehicles}}
+    return {s: prior_broadcast(s, np.asarray(starts[s]), scenario.horizon) for s in sources}
+
+
+def predict_aged(message: Broadcast, k: int, horizon: int, hold_age: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict`, except that data older than ``hold_age`` is taken to describe a vehicle
+    that stopped at ``stamp + hold_age`` (the fault policy's *hold*, :mod:`ndmpc.control.policy`).
+
+    Returns
+    -------
+    q : (4,) [earth frame], future : (horizon, 4) [sender's body frame]
+    """
+    if k - message.k <= hold_age:
+        return predict(message, k, horizon)
+    q, _ = predict(message, message.k + hold_age, horizon)
+    return q, np.zeros((horizon, 4))
+
+
+def predict_aged_many(
+    messages: list[Broadcast], k: int, horizon: int, hold_age: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`predict_aged` of several vehicles at once (their plans of one length), in array
+    operations: an agent predicts every other vehicle each sample, so this is the part of its
+    work that grows with N.
+
+    Returns
+    -------
+    q : (n, 4) [earth frame], future : (n, horizon, 4) [each sender's body frame]
+    """
+    n = len(messages)
+    plans = np.array([m.plan for m in messages], dtype=float)  # (n, P, 4)
+    q = np.array([m.q for m in messages], dtype=float)
+    ages = k - np.array([m.k for m in messages])
+    if np.any(ages < 0):
+        late = messages[int(np.argmin(ages))]
+        raise ValueError(f"message of vehicle {late.vehicle} is stamped {late.k}, after k = {k}")
+    last = plans.shape[1] - 1
+    held = ages > hold_age
+    rolled = np.where(held, hold_age, ages)  # samples each configuration is rolled forward
+    for m in range(int(rolled.max(initial=0))):
+        moving = np.flatnonzero(rolled > m)
+        q[moving] = step(q[moving], plans[moving, min(m, last)])
+    index = np.minimum(ages[:, None] + np.arange(horizon)[None, :], last)  # (n, horizon)
+    future = plans[np.arange(n)[:, None], index]
+    future[held] = 0.0
+    return q, future
+
+
+class Inbox:
+    """The freshest broadcast received from each vehicle an agent listens to.
+
+    Starts with :func:`prior_broadcast` of each, so an agent always has something to predict
+    from; a message older than what it holds is ignored.
+    """
+
+    def __init__(self, priors: dict[int, Broadcast]) -> None:
+        self.news: dict[int, Broadcast] = dict(priors)
+
+    def receive(self, message: Broadcast) -> bool:
+        """Keep ``message`` if it is fresher than what is held; return whether it was kept."""
+        held = self.news.get(message.vehicle)
+        if held is not None and held.k >= message.k:
+            return False
+        self.news[message.vehicle] = message
+        return True

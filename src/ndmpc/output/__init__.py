@@ -1,0 +1,1 @@
+"""What a flight leaves behind: its record, metrics, figures and Rerun recording."""

@@ -1,0 +1,137 @@
+"""The figures of a flight (``metrics.json``) and the few lines a person reads after it."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ndmpc.config import Scenario
+from ndmpc.control.policy import MODES
+from ndmpc.model import horizontal_separations, wrap_angle
+from ndmpc.output.record import FlightRecord
+
+FINAL_WINDOW = 100  # samples over which final errors are taken
+VIOLATION_TOL = 1e-9
+
+
+def percentiles(values: np.ndarray) -> dict[str, float]:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan")}
+    return {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)), "max": float(v.max())}
+
+
+def count_violations(u: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> dict[str, int]:
+    """Box and rate violations above 1e-9 in applied inputs ``u`` (K, N, 4) (counted per
+    component; the rate of sample 0 is taken against rest)."""
+    box = int(np.sum(np.abs(u) > u_max + VIOLATION_TOL))
+    prev = np.concatenate([np.zeros_like(u[:1]), u[:-1]])
+    rate = int(np.sum(np.abs(u - prev) > du_max + VIOLATION_TOL))
+    return {"box": box, "rate": rate}
+
+
+def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) -> dict[str, Any]:
+    """The figures of ``metrics.json`` (see the README for each key)."""
+    K = record.steps
+    q = record.q[: K + 1]
+    sep = np.array([horizontal_separations(q[k, 1:]).min() for k in range(K + 1)]) if q.shape[1] > 2 else np.full(K + 1, np.inf)
+    d = record.d
+    e = d - record.d_des[None]
+    e[..., 3] = wrap_angle(e[..., 3])
+    window = slice(max(0, K + 1 - FINAL_WINDOW), K + 1)
+    e0 = np.linalg.norm(e[0, :, :3], axis=-1)
+    final = {}
+    for n, vid in enumerate(record.ids[1:]):
+        final[str(int(vid))] = {
+            "leader": int(record.leaders[n + 1]),
+            "position_m": float(np.max(np.linalg.norm(e[window, n, :3], axis=-1))),
+            "yaw_rad": float(np.max(np.abs(e[window, n, 3]))),
+            "initial_position_m": float(e0[n]),
+        }
+    u_veh = record.u[:, 1:, :]
+    psi0 = q[:, 0, 3]
+    return {
+        "scenario": scenario.name,
+        "steps": int(K),
+        "vehicles": int(len(record.ids) - 1),
+        "min_separation_m": float(np.min(sep)) if sep.size else float("inf"),
+        "min_separation_step": int(np.argmin(sep)) if sep.size else -1,
+        "final_error": final,
+        "violations": count_violations(u_veh, scenario.u_max, scenario.du_max),
+        "solver": {
+            "method": scenario.solver.method,
+            "solves": int(np.isfinite(record.solve_ms).sum()),
+            "failures": int((~record.success & np.isfinite(record.solve_ms)).sum()),
+            "sqp_rescued_by_ipopt": int(record.rescued.sum()),
+            "fallbacks": int(record.fallback.sum()),
+            "deadline_misses": int(record.deadline_miss.sum()),
+            "solve_ms": percentiles(record.solve_ms),
+        },
+        "faults": fault_metrics(record),
+        "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
+        "wall_s": float(wall_s),
+    }
+
+
+def fault_metrics(record: FlightRecord) -> dict[str, Any]:
+    """Fault modes and switches per agent, re-parented and lost samples (``metrics.json``:
+    ``faults``). A switch is a change of mode or of the vehicle followed between two samples
+    the agent flew."""
+    out: dict[str, Any] = {"switches": 0, "samples_in_mode": dict.fromkeys(MODES, 0), "lost_samples": 0,
+                           "rejoins": 0, "agents": {}}
+    for n, vid in enumerate(record.ids[1:]):
+        mode, followed, lost = record.mode[:, n], record.followed[:, n], record.lost[:, n]
+        flown = mode >= 0
+        key = np.stack([mode, followed], axis=1)[flown]
+        switches = int(np.sum(np.any(key[1:] != key[:-1], axis=1))) if key.shape[0] > 1 else 0
+        rejoins = int(np.sum(lost[:-1] & ~lost[1:]))
+        agent = {"switches": switches, "lost_samples": int(lost.sum()), "rejoins": rejoins,
+                 "max_leader_age": int(record.leader_age[:, n].max(initial=-1)),
+                 "followed": sorted({int(f) for f in followed[flown]}),
+                 "samples_in_mode": {m: int(np.sum(mode == c)) for c, m in enumerate(MODES)}}
+        out["agents"][str(int(vid))] = agent
+        out["switches"] += switches
+        out["lost_samples"] += agent["lost_samples"]
+        out["rejoins"] += rejoins
+        for m in MODES:
+            out["samples_in_mode"][m] += agent["samples_in_mode"][m]
+    return out
+
+
+def write_metrics(metrics: dict[str, Any], path: str | Path) -> None:
+    Path(path).write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+
+
+def summary(metrics: dict, out: Path) -> str:
+    """A few lines a person reads after a flight."""
+    s = metrics["solver"]
+    worst_pos = max(v["position_m"] for v in metrics["final_error"].values())
+    worst_yaw = max(v["yaw_rad"] for v in metrics["final_error"].values())
+    return (
+        f"{metrics['scenario']}: {metrics['steps']} samples, {metrics['vehicles']} vehicles, "
+        f"{metrics['wall_s']:.1f} s\n"
+        f"  final error (last 100 samples, worst follower): {worst_pos:.3f} m, {worst_yaw:.3f} rad\n"
+        f"  min separation {metrics['min_separation_m']:.2f} m; violations box {metrics['violations']['box']}, "
+        f"rate {metrics['violations']['rate']}\n"
+        f"  solves {s['solves']}, failures {s['failures']}, fallbacks {s['fallbacks']}, "
+        f"deadline misses {s['deadline_misses']}, rescued {s['sqp_rescued_by_ipopt']}; "
+        f"solve ms p50 {s['solve_ms']['p50']:.3f} p99 {s['solve_ms']['p99']:.3f}\n"
+        + _faults_line(metrics)
+        + f"  artefacts in {out}/"
+    )
+
+
+def _faults_line(metrics: dict) -> str:
+    """One line on the network's faults and the agents' fault modes, when there were any."""
+    f, net = metrics.get("faults", {}), metrics.get("network", {})
+    modes = f.get("samples_in_mode", {})
+    if not (f.get("switches") or f.get("lost_samples") or net.get("lost") or net.get("cut")):
+        return ""
+    return (f"  faults: {f['switches']} mode switches (agent-samples in predict {modes['predict']}, hold "
+            f"{modes['hold']}, reparent {modes['reparent']}), {f['lost_samples']} agent-samples lost, "
+            f"{f['rejoins']} rejoins; network lost {net.get('lost', 0)}, cut {net.get('cut', 0)} of "
+            f"{net.get('sent', 0)} messages\n")

@@ -1,0 +1,214 @@
+"""The distributed flight with real OS processes, a real Zenoh router and real recordings:
+every distributed run must equal the single-process reference."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from ndmpc.bus.endpoint import serve
+from ndmpc.bus.session import free_tcp_port, open_session
+from ndmpc.flight.leader import leader_step
+from ndmpc.flight.local import simulate
+from ndmpc.flight.supervisor import Supervisor
+from ndmpc.output.record import FlightRecord
+
+from ..helpers import CONFIGS, assert_same_flight, make_scenario
+from .procs import (
+    common_flags,
+    leftover,
+    pair_config,
+    processes,
+    router,
+    rrd_verify,
+    session_options,
+    spawn_pair_flight,
+    wait_for_line,
+)
+
+SOLO = CONFIGS / "solo.yaml"
+
+
+def test_agent_against_leader(tmp_path: Path) -> None:
+    """Two processes, ``ndmpc leader`` and ``ndmpc agent``, clocked by a supervisor in the test."""
+    sc = make_scenario("solo")
+    run = f"t-al-{os.getpid()}"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("leader", "leader", "--config", str(SOLO), *common_flags(ep, run))
+        procs.spawn("agent", "agent", "--config", str(SOLO), "--id", "1", *common_flags(ep, run))
+        with open_session(session_options(ep)) as session:
+            sup = Supervisor(sc, session, run)
+            sup.open(startup_timeout_s=60)
+            assert sup.fly() == sc.steps
+            sup.close("done")
+        assert procs.wait("agent", 30) == 0 and procs.wait("leader", 30) == 0
+        assert '"samples": 60' in procs.log("agent")
+    assert sup.bad_messages == 0 and sup.late_messages == 0
+    assert_same_flight(sup.record, simulate(sc))
+
+
+def test_supervisor_and_agent(tmp_path: Path) -> None:
+    """Two processes, ``ndmpc supervisor`` and ``ndmpc agent``; V0 is served from the test."""
+    sc = make_scenario("solo")
+    run = f"t-sa-{os.getpid()}"
+    out = tmp_path / "out"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("supervisor", "supervisor", "--config", str(SOLO), "--out", str(out), *common_flags(ep, run))
+        procs.spawn("agent", "agent", "--config", str(SOLO), "--id", "1", *common_flags(ep, run))
+        with open_session(session_options(ep)) as session:
+            leader = threading.Thread(target=serve, kwargs=dict(
+                session=session, run=run, vid=0, role="leader", horizon=sc.horizon, step=leader_step(sc),
+                idle_timeout_s=60))
+            leader.start()
+            assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
+            leader.join(timeout=30)
+            assert not leader.is_alive()
+        assert procs.wait("agent", 30) == 0
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["steps"] == 60 and m["distributed"]["stop_reason"] == "done"
+    assert m["distributed"]["bad_messages"] == 0
+    check = rrd_verify(out / "flight.rrd")
+    assert check.returncode == 0, check.stdout + check.stderr
+    schema = str(RrdReader(str(out / "flight.rrd")).store().schema())
+    for entity in ("/world/vehicles", "/world/headings", "/world/trails/V1", "/world/links", "/world/plans/V1",
+                   "/world/reference", "/displacement/x/V1", "/displacement/psi/V1_desired",
+                   "/solver/solve_ms/V1", "/network/message_age/V1", "/summary"):
+        assert f"Entity path: {entity}\n" in schema, entity
+    assert "timeline:step" in schema and "timeline:time" in schema
+    replay_serves_web_viewer(out / "flight.rrd", tmp_path)
+
+
+def replay_serves_web_viewer(rrd: Path, tmp_path: Path) -> None:
+    """``ndmpc replay --web`` serves the recording to a browser."""
+    port = free_tcp_port()
+    with processes(tmp_path) as procs:
+        procs.spawn("replay", "replay", str(rrd), "--web", "--port", str(port))
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as page:
+                    assert page.status == 200 and b"<html" in page.read().lower()
+                    break
+            except (urllib.error.URLError, ConnectionError):
+                assert time.monotonic() < deadline, procs.log("replay")
+                time.sleep(0.2)
+
+
+def test_startup_names_who_never_appeared(tmp_path: Path) -> None:
+    run = f"t-miss-{os.getpid()}"
+    with router() as ep, processes(tmp_path) as procs:
+        procs.spawn("leader", "leader", "--config", str(SOLO), *common_flags(ep, run))
+        procs.spawn("supervisor", "supervisor", "--config", str(SOLO), "--out", str(tmp_path / "o"),
+                    "--startup-timeout", "3", *common_flags(ep, run))
+        assert procs.wait("supervisor", 60) == 3
+        log = procs.log("supervisor")
+        assert "never appeared" in log and "agent 1" in log and "leader" not in log.split("never appeared")[1]
+
+
+@pytest.mark.slow
+def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
+    """``ndmpc fly`` (8 OS processes) gives the single-process trajectories, to 1e-9."""
+    run = f"t-fly-{os.getpid()}"
+    out = tmp_path / "fly"
+    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out),
+                          "--run-id", run], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert leftover(run) == []
+    ref = simulate(make_scenario("paper"))
+    rec = FlightRecord.load(out / "trajectories.npz")
+    assert_same_flight(rec, ref)
+    m = json.loads((out / "metrics.json").read_text())
+    d = m["distributed"]
+    assert d["samples_flown"] == 350 and d["processes"] == 8
+    assert d["bad_messages"] == 0 and d["late_messages"] == 0 and m["solver"]["deadline_misses"] == 0
+    assert d["bytes_sent_per_vehicle_sample"] < 2 * d["payload_bytes_per_broadcast"]
+    check = rrd_verify(out / "flight.rrd")
+    assert check.returncode == 0, check.stdout + check.stderr
+    for name in ("fig3.png", "fig4.png"):
+        assert (out / name).stat().st_size > 1000
+
+
+def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:
+    """SIGTERM on ``fly`` mid-flight: no orphans, a verified recording, metrics of what ran."""
+    run = f"t-term-{os.getpid()}"
+    out = tmp_path / "fly"
+    proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out),
+                             "--run-id", run], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    rrd = out / "flight.rrd"
+    wait_for_line(out / "logs" / "supervisor.log", "sample 50/", proc=proc)
+    proc.send_signal(signal.SIGTERM)
+    try:
+        rc = proc.wait(timeout=90)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert rc == 130, proc.stdout.read().decode()
+    assert leftover(run) == []
+    m = json.loads((out / "metrics.json").read_text())
+    flown = m["distributed"]["samples_flown"]
+    assert 0 < flown < 350 and m["steps"] == flown
+    assert m["distributed"]["stop_reason"] == "SIGTERM"
+    rec = FlightRecord.load(out / "trajectories.npz")
+    assert rec.q.shape[0] == flown + 1 and np.all(np.isfinite(rec.q))
+    check = rrd_verify(rrd)
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
+    """With ``faults.on_agent_loss: end``, SIGTERM on one agent mid-flight: the supervisor
+    notices (liveliness), ends the flight, finalises metrics and recording; everyone else exits."""
+    cfg = pair_config(tmp_path, 5000, faults={"on_agent_loss": "end"})  # long enough to be cut mid-flight
+    run = f"t-left-{os.getpid()}"
+    out = tmp_path / "out"
+    with router() as ep, processes(tmp_path) as procs:
+        agent2 = spawn_pair_flight(procs, ep, run, cfg, out)
+        wait_for_line(tmp_path / "supervisor.log", "sample 100/")
+        os.killpg(agent2.pid, signal.SIGTERM)
+        assert procs.wait("supervisor", 60) == 4, procs.log("supervisor")
+        assert procs.wait("agent1", 30) == 0 and procs.wait("leader", 30) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["distributed"]["stop_reason"] == "agent 2 left"
+    assert 100 <= m["distributed"]["samples_flown"] < 5000 and m["steps"] == m["distributed"]["samples_flown"]
+    check = rrd_verify(out / "flight.rrd")
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
+    """An agent frozen (SIGSTOP) for half a second misses its deadlines: the supervisor applies
+    the next element of its last plan, counts every miss, and the flight goes on within the
+    limits once the agent is back (SIGCONT) and has skipped the ticks it slept through."""
+    cfg = pair_config(tmp_path, 300, solver={"deadline_ms": 100})
+    run = f"t-miss-{os.getpid()}"
+    out = tmp_path / "out"
+    with router() as ep, processes(tmp_path) as procs:
+        agent2 = spawn_pair_flight(procs, ep, run, cfg, out)
+        wait_for_line(tmp_path / "supervisor.log", "sample 100/")
+        os.killpg(agent2.pid, signal.SIGSTOP)
+        time.sleep(0.5)  # the fault being injected: half a second without agent 2
+        os.killpg(agent2.pid, signal.SIGCONT)
+        assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
+        assert procs.wait("agent2", 30) == 0
+        agent2_log = json.loads(procs.log("agent2").strip().splitlines()[-1])
+    m = json.loads((out / "metrics.json").read_text())
+    rec = FlightRecord.load(out / "trajectories.npz")
+    misses = rec.deadline_miss[:, 1]
+    assert misses.sum() >= 3 and not rec.deadline_miss[:, 0].any()
+    assert m["solver"]["deadline_misses"] == int(misses.sum())
+    assert np.all(rec.fallback[misses, 1])
+    # back from the freeze, the agent solves only the newest waiting sample (no late states)
+    assert agent2_log["skipped_ticks"] >= 1, agent2_log
+    assert m["violations"] == {"box": 0, "rate": 0} and m["min_separation_m"] >= 0.75
+    assert m["distributed"]["samples_flown"] == 300

@@ -1,0 +1,129 @@
+"""Bad input: thousands of malformed messages on the run's keys during a real flight are all
+rejected and counted, none is fatal, and the trajectories equal a clean run's. Malformed
+configs get a message, never a traceback."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import zenoh
+
+from ndmpc.bus import keys
+from ndmpc.bus.messages import SCHEMA, encode_tick
+from ndmpc.bus.session import open_session
+from ndmpc.config import parse_scenario
+from ndmpc.flight.local import simulate
+from ndmpc.output.record import FlightRecord
+
+from ..helpers import assert_same_flight
+from .procs import (
+    pair_config,
+    processes,
+    router,
+    session_options,
+    spawn_pair_flight,
+    wait_for_line,
+)
+
+
+def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> bytes:
+    """One message of ``kind`` (state, tick) that a receiver must refuse."""
+    f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
+    good = {"state": {"q": f64(4), "plan": f64(12), "diag": [0.1, True, False, False, 3, 0, 1, 1, 0.1]},
+            "tick": {"q": f64(4), "u": f64(4), "msgs": [[1, 0, f64(4), f64(12)]]}}[kind]
+    base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), **good}
+    choice = rng.randrange(15)
+    if choice == 0:
+        return bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))  # garbage
+    if choice == 1:
+        return msgpack.packb([1, 2, 3])
+    d = dict(base)
+    if choice == 2:
+        d["v"] = SCHEMA + rng.randrange(1, 5)
+    elif choice == 3:
+        d["run"] = run + "-other"
+    elif choice == 4:
+        d["t"] = "stop" if kind != "stop" else "state"
+    elif choice == 5:
+        d["id"] = vid + 7  # not the key's vehicle
+    elif choice == 6:
+        arr = "plan" if kind == "state" else "u"
+        d[arr] = f64(12 if arr == "plan" else 4, float("nan"))
+    elif choice == 7:
+        d["q"] = f64(3)  # wrong shape
+    elif choice == 8:
+        d["q"] = f64(4, 1e12)
+    elif choice == 9:
+        d["k"] = rng.choice([-3, steps + 5, 2**62])
+    elif choice == 10:
+        d["k"] = "seven"
+    elif choice == 11:
+        if kind == "state":
+            d["diag"] = ["slow", True, False, False, 3, 0, 1, 1, 0.1]
+        else:
+            d["u"] = [0.0, 0.0, 0.0, 0.0]
+    elif kind == "state":
+        d["diag"] = rng.choice([[0.1, True, False, False, 3, 9, 1, 1, 0.1], [0.1], None, "diag"])
+    elif choice == 12:
+        d["msgs"] = [[1, d["k"] + 3, f64(4), f64(12)]]  # a broadcast stamped in the future
+    elif choice == 13:
+        d["msgs"] = [[1, 0, f64(4, float("inf")), f64(12)]]
+    else:
+        d["msgs"] = [[1, 0, f64(3), f64(12)]]
+    return msgpack.packb(d)
+
+
+def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
+    steps = 1200
+    cfg = pair_config(tmp_path, steps)
+    run = f"t-fuzz-{os.getpid()}"
+    out = tmp_path / "out"
+    rng = random.Random(7)
+    sent = {"state": 0, "tick1": 0, "tick2": 0, "tick0": 0}
+    with router() as ep, processes(tmp_path) as procs:
+        spawn_pair_flight(procs, ep, run, cfg, out)
+        wait_for_line(tmp_path / "supervisor.log", "sample 50/")
+        with open_session(session_options(ep)) as session:
+            pubs = {
+                "state": [session.declare_publisher(keys.state(run, v), congestion_control=zenoh.CongestionControl.BLOCK)
+                          for v in (1, 2)],
+                "tick0": session.declare_publisher(keys.tick(run, 0), congestion_control=zenoh.CongestionControl.BLOCK),
+                "tick1": session.declare_publisher(keys.tick(run, 1), congestion_control=zenoh.CongestionControl.BLOCK),
+                "tick2": session.declare_publisher(keys.tick(run, 2), congestion_control=zenoh.CongestionControl.BLOCK),
+            }
+            for i in range(3000):
+                target = rng.choice(list(sent))
+                if target == "state":
+                    v = rng.choice((1, 2))
+                    pubs["state"][v - 1].put(malformed(rng, run, "state", v, steps))
+                else:
+                    pubs[target].put(malformed(rng, run, "tick", int(target[-1]), steps))
+                sent[target] += 1
+                if i % 100 == 0:
+                    time.sleep(0.005)  # spread over the flight
+            # well-formed ticks of a sample already flown (a replay): ignored and counted
+            stale = encode_tick(run, 1, 0, np.zeros(4), np.zeros(4))
+            for _ in range(20):
+                pubs["tick1"].put(stale)
+            assert "sample 1200/" not in (tmp_path / "supervisor.log").read_text(), "fuzzing outlasted the flight"
+            for p in [*pubs["state"], pubs["tick0"], pubs["tick1"], pubs["tick2"]]:
+                p.undeclare()
+        assert procs.wait("supervisor", 300) == 0, procs.log("supervisor")[-3000:]
+        for name in ("agent1", "agent2", "leader"):
+            assert procs.wait(name, 60) == 0, procs.log(name)[-3000:]
+        logs = {name: json.loads(procs.log(name).strip().splitlines()[-1]) for name in ("agent1", "agent2", "leader")}
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["distributed"]["bad_messages"] == sent["state"], m["distributed"]["bad_reasons"]
+    assert logs["agent1"]["bad_messages"] == sent["tick1"]
+    assert logs["agent1"]["stale_ticks"] == 20 and logs["agent2"]["stale_ticks"] == 0
+    assert logs["agent2"]["bad_messages"] == sent["tick2"]
+    assert logs["leader"]["bad_messages"] == sent["tick0"]
+    assert m["solver"]["deadline_misses"] == 0
+    sc = parse_scenario(__import__("yaml").safe_load(Path(cfg).read_text()))
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))

@@ -1,0 +1,160 @@
+"""Separate hosts: each process in its own network namespace with its own address, reaching
+the others only through the router across veth links. Needs root (skipped without it), and
+iproute2's ``ip`` and iputils' ``ping`` (a failure, not a skip, when they are missing)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+from ndmpc.flight.local import simulate
+from ndmpc.output.record import FlightRecord
+
+from ..helpers import CONFIGS, assert_same_flight, make_scenario, require_program
+from .procs import processes, rrd_verify, wait_for_line
+
+pytestmark = [
+    pytest.mark.netns,
+    pytest.mark.skipif(os.geteuid() != 0, reason="network namespaces need root"),
+]
+
+
+@pytest.fixture(autouse=True)
+def _programs() -> None:
+    require_program("ip")
+    require_program("ping")
+
+
+def sh(*cmd: str) -> None:
+    subprocess.run(cmd, check=True, capture_output=True, timeout=30)
+
+
+@contextmanager
+def star_network(tag: str, hosts: list[str]) -> Iterator[dict[str, tuple[str, str]]]:
+    """A router namespace joined by one veth link to each host namespace.
+
+    Yields ``{host: (namespace, router address as seen from that host)}``; the router's
+    namespace is ``hosts``' key ``"router"``. Link i uses 10.199.i.0/24 (a test-only range,
+    in namespaces this test makes and deletes).
+    """
+    router_ns = f"{tag}-router"
+    made = [router_ns]
+    out: dict[str, tuple[str, str]] = {"router": (router_ns, "")}
+    try:
+        sh("ip", "netns", "add", router_ns)
+        sh("ip", "-n", router_ns, "link", "set", "lo", "up")
+        for i, host in enumerate(hosts, start=1):
+            ns = f"{tag}-{host}"
+            sh("ip", "netns", "add", ns)
+            made.append(ns)
+            a, b = f"{tag[-6:]}r{i}", f"{tag[-6:]}h{i}"
+            sh("ip", "link", "add", a, "type", "veth", "peer", "name", b)
+            sh("ip", "link", "set", a, "netns", router_ns)
+            sh("ip", "link", "set", b, "netns", ns)
+            sh("ip", "-n", router_ns, "addr", "add", f"10.199.{i}.1/24", "dev", a)
+            sh("ip", "-n", ns, "addr", "add", f"10.199.{i}.2/24", "dev", b)
+            sh("ip", "-n", router_ns, "link", "set", a, "up")
+            sh("ip", "-n", ns, "link", "set", b, "up")
+            sh("ip", "-n", ns, "link", "set", "lo", "up")
+            out[host] = (ns, f"10.199.{i}.1")
+        yield out
+    finally:
+        for ns in made:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
+
+
+def in_ns(net: dict[str, tuple[str, str]], host: str) -> list[str]:
+    """The command prefix that runs a process on ``host`` (in its namespace)."""
+    return ["ip", "netns", "exec", net[host][0]]
+
+
+def spawn_namespaced_flight(procs, net: dict[str, tuple[str, str]], run: str, cfg: str, out: Path,
+                            ids: list[int], *supervisor_args: str):
+    """Router, V0 (host ``leader``), one agent per id (host ``a<id>``) and the supervisor (host
+    ``sup``), each in its own namespace, reaching the router across its veth; returns the
+    supervisor's process."""
+    def flags(host: str) -> list[str]:
+        return ["--mode", "client", "--connect", f"tcp/{net[host][1]}:7447", "--no-multicast-scouting",
+                "--run-id", run]
+
+    procs.spawn("router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
+                prefix=in_ns(net, "router"))
+    procs.spawn("leader", "leader", "--config", cfg, *flags("leader"), prefix=in_ns(net, "leader"))
+    for v in ids:
+        procs.spawn(f"agent{v}", "agent", "--config", cfg, "--id", str(v), *flags(f"a{v}"),
+                    prefix=in_ns(net, f"a{v}"))
+    return procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *flags("sup"),
+                       *supervisor_args, prefix=in_ns(net, "sup"))
+
+
+@pytest.mark.slow
+def test_paper_flight_across_namespaces(tmp_path: Path) -> None:
+    sc = make_scenario("paper")
+    cfg = str(CONFIGS / "paper.yaml")
+    tag = f"nd{os.getpid() % 100000}"
+    run = f"t-ns-{os.getpid()}"
+    hosts = ["leader", *[f"a{v}" for v in sc.ids], "sup"]
+    out = tmp_path / "out"
+    with star_network(tag, hosts) as net, processes(tmp_path) as procs:
+        spawn_namespaced_flight(procs, net, run, cfg, out, sc.ids)
+        assert procs.wait("supervisor", 600) == 0, procs.log("supervisor")
+        for v in sc.ids:
+            assert procs.wait(f"agent{v}", 30) == 0
+        # the hosts really are apart: a host has no route to another host's address (ping is
+        # there: the fixture requires it, and the probe of the router below answers)
+        a2_address = net["a2"][1].rsplit(".", 1)[0] + ".2"
+        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "1", a2_address], capture_output=True,
+                               text=True)
+        assert probe.returncode != 0 and "Network is unreachable" in probe.stderr, probe
+        router_probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "2", net["a1"][1]], capture_output=True)
+        assert router_probe.returncode == 0, router_probe
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
+    check = rrd_verify(out / "flight.rrd")
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
+@pytest.mark.slow
+def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
+    """Agent 3's host loses its link to the router (the veth is set down) for about 20
+    samples: its vehicle flies out its last plan and hovers (deadline misses), V4 sees V3's
+    data age and re-parents to V2; when the link is back, agent 3 catches up on the newest
+    tick, everyone returns to nominal, and nothing collides or violates a limit."""
+    import json
+    import time
+
+    import yaml
+
+    data = yaml.safe_load((CONFIGS / "paper.yaml").read_text())
+    data["solver"]["deadline_ms"] = 100  # a sample without agent 3 lasts 0.1 s, not Ts
+    cfg = tmp_path / "paper_cut.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    tag = f"nc{os.getpid() % 100000}"
+    run = f"t-nscut-{os.getpid()}"
+    hosts = ["leader", *[f"a{v}" for v in (1, 2, 3, 4, 5)], "sup"]
+    out = tmp_path / "out"
+    with star_network(tag, hosts) as net, processes(tmp_path) as procs:
+        sup = spawn_namespaced_flight(procs, net, run, str(cfg), out, [1, 2, 3, 4, 5], "--pace-ms", "50")
+        wait_for_line(tmp_path / "supervisor.log", "sample 100/", proc=sup)
+        link = f"{tag[-6:]}r{hosts.index('a3') + 1}"  # the router's end of a3's veth
+        sh("ip", "-n", net["router"][0], "link", "set", link, "down")
+        time.sleep(2.0)  # about 20 samples of 0.1 s
+        sh("ip", "-n", net["router"][0], "link", "set", link, "up")
+        assert procs.wait("supervisor", 300) == 0, procs.log("supervisor")[-3000:]
+        assert procs.wait("agent3", 30) == 0
+        agent3 = json.loads(procs.log("agent3").strip().splitlines()[-1])
+    m = json.loads((out / "metrics.json").read_text())
+    rec = FlightRecord.load(out / "trajectories.npz")
+    misses = rec.deadline_miss[:, 2]
+    assert misses.sum() >= 15 and not rec.deadline_miss[:, [0, 1, 3, 4]].any()
+    assert m["faults"]["lost_samples"] == 0  # shorter than the zenoh lease: never lost
+    v4 = m["faults"]["agents"]["4"]
+    assert v4["switches"] >= 2 and v4["samples_in_mode"]["reparent"] > 0 and 2 in v4["followed"], v4
+    assert rec.mode[-1].tolist() == [0] * 5 and rec.followed[-1, 3] == 3
+    assert agent3["skipped_ticks"] + m["distributed"]["late_messages"] >= 1, agent3
+    assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
+    assert m["distributed"]["stop_reason"] == "done"
