@@ -27,7 +27,8 @@ from .procs import rrd_verify
 
 pytestmark = pytest.mark.docker
 
-TIMING_KEYS = {"wall_s", "solve_ms", "distributed"}
+# what differs between two runs of one flight: timings, and whether a recording was made
+RUN_KEYS = {"wall_s", "solve_ms", "distributed", "recording"}
 
 
 def compose_command() -> list[str]:
@@ -51,7 +52,7 @@ def prepare() -> str:
 
 
 def strip_timing(metrics: dict) -> dict:
-    out = {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
+    out = {k: v for k, v in metrics.items() if k not in RUN_KEYS}
     out["solver"] = {k: v for k, v in metrics["solver"].items() if k != "solve_ms"}
     return out
 
