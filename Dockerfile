@@ -1,38 +1,49 @@
 # The ndmpc image: every role (router, leader, agent, supervisor, viewer) runs from it.
 #
-#   docker build -t ndmpc:local .                       # from PyPI, on python:3.11-slim
-#   docker build --build-arg BASE=my-base -t ndmpc:local .
+#   docker build -t ndmpc:local .                                  # from PyPI, on the pinned base
+#   docker build --build-arg BASE=my-base --build-arg UID=$(id -u) -t ndmpc:local .
 #
 # Offline (what the tests do): put the project's wheel and all its dependencies' wheels in
-# docker/wheels/ (pip wheel . -w docker/wheels) and the build installs only from there.
-# The local problem is compiled to C at build time (gcc), so agents start with a warm cache.
-ARG BASE=python:3.11-slim
-FROM ${BASE}
+# docker/wheels/ (scripts/docker-prepare does) and the build installs only from there.
+# Two stages: the wheels and the build's leftovers stay in the first; the image holds the
+# virtual environment and the compiled solvers of the bundled scenarios (agents start warm).
+# Plain Dockerfile syntax: it builds with the classic builder and with BuildKit alike.
+ARG BASE=python:3.11.11-slim-bookworm
 
-ENV PYTHONUNBUFFERED=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    NDMPC_CACHE=/opt/ndmpc-cache \
-    PATH=/opt/venv/bin:$PATH
-
-# a C compiler for the solver's generated code (present in the offline base already)
+FROM ${BASE} AS build
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 NDMPC_CACHE=/opt/ndmpc-cache PATH=/opt/venv/bin:$PATH
+# a C compiler for the solver's generated code (the offline base has it already)
 RUN command -v gcc >/dev/null || (apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*)
-
 COPY docker/wheels/ /wheels/
-COPY pyproject.toml README.md /src/
+COPY pyproject.toml README.md LICENSE /src/
 COPY src /src/src
 RUN python3 -m venv /opt/venv \
  && if ls /wheels/ndmpc-*.whl >/dev/null 2>&1; then \
-        pip install --no-index --find-links /wheels ndmpc; \
+        pip install --no-cache-dir --no-index --find-links /wheels ndmpc; \
     else \
-        pip install /src; \
+        pip install --no-cache-dir /src; \
     fi \
- && rm -rf /wheels /root/.cache/pip
+ && ndmpc warm paper pair solo tree7 faults \
+ && chmod -R a+rwX /opt/ndmpc-cache
 
-WORKDIR /app
-COPY configs /app/configs
-RUN ndmpc warm configs/*.yaml
-
-# runs/ is where the supervisor writes (mount it); the config comes from NDMPC_CONFIG
-ENV NDMPC_CONFIG=/app/configs/paper.yaml
+FROM ${BASE}
+ARG UID=1000
+ARG GID=1000
+ENV PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    NDMPC_CACHE=/opt/ndmpc-cache \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    PATH=/opt/venv/bin:$PATH
+# gcc at run time too: a scenario of another shape than the bundled ones is compiled on start
+RUN command -v gcc >/dev/null || (apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && rm -rf /var/lib/apt/lists/*) \
+ && groupadd --gid "$GID" ndmpc && useradd --uid "$UID" --gid "$GID" --create-home --shell /bin/sh ndmpc
+COPY --from=build /opt/venv /opt/venv
+COPY --from=build /opt/ndmpc-cache /opt/ndmpc-cache
+USER ndmpc
+WORKDIR /home/ndmpc
+# runs/ is where the supervisor writes (mount it); the config comes from NDMPC_CONFIG (a path,
+# or the name of a bundled scenario)
+ENV NDMPC_CONFIG=paper
 ENTRYPOINT ["ndmpc"]

@@ -351,14 +351,15 @@ class Scenario(_Strict):
 
 
 def _format_errors(err: ValidationError) -> str:
-    lines = []
+    """Every problem of a validation, ``key: problem``, on one line (``; `` between them)."""
+    problems = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
             msg = "unknown key (typo?)"
-        lines.append(f"  {loc}: {msg}")
-    return "\n".join(lines)
+        problems.append(f"{loc}: {msg}")
+    return "; ".join(problems)
 
 
 def parse_scenario(data: object, *, source: str = "config") -> Scenario:
@@ -368,12 +369,34 @@ def parse_scenario(data: object, *, source: str = "config") -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(f"{source} is not a valid scenario:\n{_format_errors(err)}") from None
+        raise ConfigError(f"{source} is not a valid scenario: {_format_errors(err)}") from None
+
+
+BUNDLED = Path(__file__).resolve().parent / "configs"  # shipped with the package
+
+
+def bundled_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package (``paper``, ``suite/chain10``...)."""
+    return sorted(str(p.relative_to(BUNDLED).with_suffix("")) for p in BUNDLED.rglob("*.yaml"))
+
+
+def resolve_config(path: str | Path) -> Path:
+    """A scenario file: ``path`` itself when it exists, else the bundled scenario of that name
+    (``paper`` or ``paper.yaml`` is ``ndmpc/configs/paper.yaml``); refuse anything else by name."""
+    path = Path(path)
+    if path.exists() or path.is_absolute():
+        return path
+    for candidate in (BUNDLED / path, BUNDLED / path.with_suffix(".yaml")):
+        if candidate.is_file():
+            return candidate
+    raise ConfigError(f"{path}: no such file, and no bundled scenario of that name "
+                      f"(bundled: {', '.join(bundled_scenarios())})")
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a YAML scenario file; raise :class:`ConfigError` naming the problem."""
-    path = Path(path)
+    """Read and validate a YAML scenario file (or a bundled scenario by name,
+    :func:`resolve_config`); raise :class:`ConfigError` naming the problem."""
+    path = resolve_config(path)
     try:
         text = path.read_text()
     except OSError as err:

@@ -64,10 +64,16 @@ def test_compose_up_flies_the_paper(tmp_path: Path) -> None:
     assert compose, "no docker compose (v2) or docker-compose (v1)"
     project = f"ndmpct{os.getpid()}"
     run = f"compose-{os.getpid()}"
-    env = dict(os.environ, NDMPC_BASE_IMAGE=base, NDMPC_RUN_ID=run, NDMPC_IMAGE=f"ndmpc:{project}")
+    # the containers run as a user of their own (not root), writing into a folder that user owns
+    uid = 4242
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    os.chown(runs, uid, uid)
+    env = dict(os.environ, NDMPC_BASE_IMAGE=base, NDMPC_RUN_ID=run, NDMPC_IMAGE=f"ndmpc:{project}",
+               NDMPC_UID=str(uid), NDMPC_GID=str(uid), NDMPC_RUNS_DIR=str(runs))
     files = ["-f", str(ROOT / "docker-compose.yml"), "-f", str(ROOT / "tests" / "docker" / "internal.yml")]
     cmd = [*compose, *files, "-p", project]
-    out = ROOT / "runs" / run
+    out = runs / run
     try:
         t0 = time.monotonic()
         build = subprocess.run([*cmd, "build"], env=env, capture_output=True, text=True, timeout=1800, cwd=ROOT)
@@ -77,7 +83,12 @@ def test_compose_up_flies_the_paper(tmp_path: Path) -> None:
                             text=True, timeout=900, cwd=ROOT)
         t_up = time.monotonic() - t0 - t_build
         assert up.returncode == 0, up.stdout[-5000:] + up.stderr[-3000:]
-        print(f"compose: build {t_build:.0f} s, up {t_up:.0f} s")
+        size = subprocess.run(["docker", "image", "inspect", "-f", "{{.Size}}", f"ndmpc:{project}"],
+                              capture_output=True, text=True).stdout.strip()
+        print(f"compose: build {t_build:.0f} s, up {t_up:.0f} s, image {int(size) / 2**20:.0f} MiB")
+        assert {p.stat().st_uid for p in [out, *out.rglob("*")]} == {uid}  # every file is the user's
+        config = subprocess.run([*cmd, "config"], env=env, capture_output=True, text=True, cwd=ROOT).stdout
+        assert "condition: service_healthy" in config and "restart: on-failure" in config
         metrics = json.loads((out / "metrics.json").read_text())
         assert metrics["distributed"]["samples_flown"] == 350 and metrics["distributed"]["stop_reason"] == "done"
         check = rrd_verify(out / "flight.rrd")
@@ -94,7 +105,6 @@ def test_compose_up_flies_the_paper(tmp_path: Path) -> None:
     finally:
         down = subprocess.run([*cmd, "down", "--rmi", "all", "--remove-orphans"], env=env, capture_output=True,
                               text=True, timeout=300, cwd=ROOT)
-        shutil.rmtree(out, ignore_errors=True)
     assert down.returncode == 0, down.stderr
     left = subprocess.run(["docker", "ps", "-a", "--filter", f"label=com.docker.compose.project={project}", "-q"],
                           capture_output=True, text=True)

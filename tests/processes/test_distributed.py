@@ -25,7 +25,7 @@ from ndmpc.flight.local import simulate
 from ndmpc.flight.supervisor import Supervisor
 from ndmpc.output.record import FlightRecord
 
-from ..helpers import CONFIGS, assert_same_flight, make_scenario
+from ..helpers import CONFIGS, assert_same_flight, make_scenario, require_program
 from .procs import (
     common_flags,
     leftover,
@@ -92,19 +92,37 @@ def test_supervisor_and_agent(tmp_path: Path) -> None:
 
 
 def replay_serves_web_viewer(rrd: Path, tmp_path: Path) -> None:
-    """``ndmpc replay --web`` serves the recording to a browser."""
-    port = free_tcp_port()
+    """``ndmpc replay --web``: the port it names redirects to the viewer's URL that loads the
+    recording (its gRPC server named in ``?url=``), the viewer page is there, everything is on
+    127.0.0.1 only, and SIGTERM ends it together with its viewer."""
+    port, grpc = free_tcp_port(), free_tcp_port()
     with processes(tmp_path) as procs:
-        procs.spawn("replay", "replay", str(rrd), "--web", "--port", str(port))
+        replay = procs.spawn("replay", "replay", str(rrd), "--web", "--port", str(port), "--grpc-port", str(grpc),
+                             "--no-browser")
         deadline = time.monotonic() + 60
         while True:
             try:
                 with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as page:
                     assert page.status == 200 and b"<html" in page.read().lower()
+                    url = page.geturl()  # where the redirect led
                     break
             except (urllib.error.URLError, ConnectionError):
                 assert time.monotonic() < deadline, procs.log("replay")
                 time.sleep(0.2)
+        assert f"?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy" in url, url
+        assert url in procs.log("replay")  # printed for the user
+        listening = subprocess.run([require_program("ss"), "-Hltn"], capture_output=True, text=True).stdout
+        for line in listening.splitlines():
+            if f":{port} " in line or f":{grpc} " in line:
+                assert "127.0.0.1:" in line, line  # not 0.0.0.0
+        viewer = [line for line in leftover(str(rrd)) if "rerun" in line and "-m ndmpc" not in line]
+        assert viewer, "the viewer process was not found"
+        replay.send_signal(signal.SIGTERM)  # to replay alone: it hands the signal to its viewer
+        assert replay.wait(timeout=20) in (0, 128 + signal.SIGTERM)
+        wait_gone = time.monotonic() + 10
+        while [line for line in leftover(str(rrd)) if "rerun" in line] and time.monotonic() < wait_gone:
+            time.sleep(0.2)
+        assert not [line for line in leftover(str(rrd)) if "rerun" in line], "the viewer outlived replay"
 
 
 def test_startup_names_who_never_appeared(tmp_path: Path) -> None:
@@ -212,3 +230,26 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
     assert agent2_log["skipped_ticks"] >= 1, agent2_log
     assert m["violations"] == {"box": 0, "rate": 0} and m["min_separation_m"] >= 0.75
     assert m["distributed"]["samples_flown"] == 300
+
+
+def test_fly_streams_progress_while_it_flies(tmp_path: Path) -> None:
+    """Not on a terminal, ``fly`` prints the run id and the router's endpoint at once, then a
+    line every ``--progress-every`` samples as they are flown (not at the end)."""
+    proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", "pair", "--out", str(tmp_path / "out"),
+                             "--pace-ms", "40", "--progress-every", "20", "--no-rerun"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        first = proc.stdout.readline()
+        assert first.startswith("ndmpc fly: run pair-") and "router tcp/127.0.0.1:" in first, first
+        seen = []
+        for line in proc.stdout:
+            if "ndmpc supervisor: sample " in line:
+                seen.append((line.split("sample ")[1].strip(), proc.poll() is None))
+        assert proc.wait(timeout=60) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert [s for s, _ in seen] == ["20/80", "40/80", "60/80", "80/80"], seen
+    assert all(running for _, running in seen[:3])  # printed while the flight was still going
+    log = (tmp_path / "out" / "logs" / "supervisor.log").read_text()
+    assert "sample 40/80" in log and "sample 41/80" not in log  # the log keeps the same lines

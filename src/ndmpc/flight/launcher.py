@@ -1,9 +1,11 @@
 """``ndmpc fly``: the distributed flight on this machine, one OS process per role.
 
 Starts a router, V0's leader process, one agent per vehicle and the supervisor, each a
-separate ``ndmpc`` process connected to the router over TCP on loopback; waits for the
-supervisor to finish and for everyone to exit. SIGINT/SIGTERM stops the supervisor first
-(it finalises the recording and metrics), then the rest. No process outlives ``fly``.
+separate ``ndmpc`` process connected to the router over TCP on loopback; streams the
+supervisor's progress (a bar on a terminal, a line every ``progress_every`` samples
+otherwise) and its messages while it flies; waits for the supervisor to finish and for
+everyone to exit. SIGINT/SIGTERM stops the supervisor first (it finalises the recording and
+metrics), then the rest. No process outlives ``fly``.
 """
 
 from __future__ import annotations
@@ -16,24 +18,51 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 from ndmpc.bus.router import READY
 from ndmpc.config import Scenario
+from ndmpc.flight.supervisor import PROGRESS
 
 GRACE_S = 20.0
 
 
+@dataclass(frozen=True)
+class FlyOptions:
+    """What ``ndmpc fly`` is told besides the scenario and where to write.
+
+    Attributes
+    ----------
+    run_id : the run's id (default ``<scenario name>-<random>``).
+    rerun_connect, spawn_viewer, record : as the supervisor's (:class:`~ndmpc.flight.supervisor.SupervisorOptions`).
+    startup_timeout_s : how long the supervisor waits for its peers [s].
+    pace_ms : each sample lasts at least this long [ms].
+    progress_every : samples between progress lines when stdout is not a terminal.
+    bar : draw a progress bar (default: when stderr is a terminal).
+    """
+
+    run_id: str | None = None
+    rerun_connect: str | None = None
+    spawn_viewer: bool = False
+    record: bool = True
+    startup_timeout_s: float = 60.0
+    pace_ms: float = 0.0
+    progress_every: int = 50
+    bar: bool | None = None
+
+
 def _spawn(argv: list[str], log: Path, *, pipe: bool = False) -> subprocess.Popen:
     """``ndmpc ARGV`` in its own process group (stopped as a whole), output to ``log`` (or to
-    a pipe, for the router's ready line)."""
+    a pipe, read by this process)."""
     with open(log, "wb") as sink:
         return subprocess.Popen([sys.executable, "-m", "ndmpc", *argv],
                                 stdout=subprocess.PIPE if pipe else sink, stderr=subprocess.STDOUT,
                                 start_new_session=True)
 
 
-def _drain(pipe, log: Path) -> None:
+def _drain(pipe: IO[bytes], log: Path) -> None:
     """Copy what the router still prints into its log, so its pipe never fills up."""
     with open(log, "ab") as sink:
         for line in pipe:
@@ -53,6 +82,57 @@ def _stop(proc: subprocess.Popen, sig: int = signal.SIGTERM, timeout: float = GR
         pass
 
 
+class _Progress:
+    """The supervisor's output, read line by line: progress lines (one a sample) drive a bar
+    or every ``every``-th of them is printed; every other line is printed at once; all but
+    the in-between progress lines go to the supervisor's log."""
+
+    def __init__(self, pipe: IO[bytes], log: Path, *, steps: int, every: int, bar: bool) -> None:
+        self.steps, self.every = steps, max(1, every)
+        self._bar = None
+        if bar:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=steps, unit="sample", desc="fly", file=sys.stderr)
+        self._thread = threading.Thread(target=self._read, args=(pipe, log), daemon=True)
+        self._thread.start()
+
+    def _read(self, pipe: IO[bytes], log: Path) -> None:
+        with open(log, "ab") as sink:
+            for raw in pipe:
+                line = raw.decode(errors="replace").rstrip("\n")
+                done = _progress_of(line)
+                if done is not None:
+                    if self._bar is not None:
+                        self._bar.n = done
+                        self._bar.refresh()
+                    if done % self.every and done != self.steps:
+                        continue
+                    if self._bar is None:
+                        print(line, flush=True)
+                elif self._bar is not None:
+                    self._bar.write(line)
+                else:
+                    print(line, flush=True)
+                sink.write(raw)
+                sink.flush()
+
+    def close(self) -> None:
+        self._thread.join(timeout=10)
+        if self._bar is not None:
+            self._bar.close()
+
+
+def _progress_of(line: str) -> int | None:
+    """The samples flown, from a supervisor progress line; None for any other line."""
+    if not line.startswith(PROGRESS):
+        return None
+    try:
+        return int(line[len(PROGRESS):].split("/", 1)[0])
+    except ValueError:
+        return None
+
+
 def _start_router(logs: Path) -> tuple[subprocess.Popen, str]:
     """A router on a free loopback port; returns it and its endpoint (from its ready line)."""
     router = _spawn(["router", "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"], logs / "router.log",
@@ -66,17 +146,17 @@ def _start_router(logs: Path) -> tuple[subprocess.Popen, str]:
     return router, line.split(READY, 1)[1].split()[0]
 
 
-def _supervisor_argv(config: Path, out: Path, common: list[str], *, startup_timeout: float, rerun_connect: str | None,
-                     spawn_viewer: bool, no_rerun: bool, pace_ms: float) -> list[str]:
-    argv = ["supervisor", "--config", str(config), "--out", str(out), *common, "--startup-timeout", str(startup_timeout)]
-    if rerun_connect:
-        argv += ["--rerun-connect", rerun_connect]
-    if spawn_viewer:
+def _supervisor_argv(config: Path, out: Path, common: list[str], options: FlyOptions) -> list[str]:
+    argv = ["supervisor", "--config", str(config), "--out", str(out), *common,
+            "--startup-timeout", str(options.startup_timeout_s), "--progress-every", "1"]
+    if options.rerun_connect:
+        argv += ["--rerun-connect", options.rerun_connect]
+    if options.spawn_viewer:
         argv.append("--spawn")
-    if no_rerun:
+    if not options.record:
         argv.append("--no-rerun")
-    if pace_ms > 0:
-        argv += ["--pace-ms", str(pace_ms)]
+    if options.pace_ms > 0:
+        argv += ["--pace-ms", str(options.pace_ms)]
     return argv
 
 
@@ -108,17 +188,17 @@ def _add_launch_figures(out: Path, t_launch: float, processes: int) -> None:
         metrics_path.write_text(json.dumps(m, indent=2) + "\n")
 
 
-def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = None, rerun_connect: str | None = None,
-        spawn_viewer: bool = False, no_rerun: bool = False, startup_timeout: float = 60.0, pace_ms: float = 0.0) -> int:
+def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOptions()) -> int:
     """Fly ``config`` with every role its own process; returns the supervisor's exit code
     (130 when ``fly`` itself was stopped by SIGINT/SIGTERM)."""
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    run = run_id or f"{scenario.name}-{secrets.token_hex(4)}"
+    run = options.run_id or f"{scenario.name}-{secrets.token_hex(4)}"
     t_launch = time.time()
     procs: list[subprocess.Popen] = []
     stopping = {"sig": None}
+    progress = None
 
     def on_signal(signum, _frame) -> None:
         stopping["sig"] = signum
@@ -130,15 +210,18 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
     try:
         router, endpoint = _start_router(logs)
         procs.append(router)
+        print(f"ndmpc fly: run {run}, router {endpoint}, {len(scenario.vehicles)} agents, V0 and the supervisor; "
+              f"logs in {logs}/", flush=True)
         common = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run]
         cfg = str(config)
         procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log"))
         for vid in scenario.ids:
             procs.append(_spawn(["agent", "--config", cfg, "--id", str(vid), *common], logs / f"agent_{vid}.log"))
-        argv = _supervisor_argv(config, out, common, startup_timeout=startup_timeout, rerun_connect=rerun_connect,
-                                spawn_viewer=spawn_viewer, no_rerun=no_rerun, pace_ms=pace_ms)
-        supervisor = _spawn(argv, logs / "supervisor.log")
+        supervisor = _spawn(_supervisor_argv(config, out, common, options), logs / "supervisor.log", pipe=True)
         procs.append(supervisor)
+        bar = sys.stderr.isatty() if options.bar is None else options.bar
+        progress = _Progress(supervisor.stdout, logs / "supervisor.log", steps=scenario.steps,
+                             every=options.progress_every, bar=bar)
         rc = _wait_for_supervisor(supervisor, stopping)
         # leader and agents leave on the supervisor's stop message; one that died before it
         # could send one (killed during start-up) leaves them waiting: then do not wait long
@@ -152,7 +235,8 @@ def fly(scenario: Scenario, config: Path, out: Path, *, run_id: str | None = Non
     finally:
         for p in reversed(procs):
             _stop(p)
-    print((logs / "supervisor.log").read_text(errors="replace").strip())
+        if progress is not None:
+            progress.close()
     _add_launch_figures(out, t_launch, len(procs))
     if stopping["sig"] is not None and rc <= 0:  # a clean stop, or killed before it could handle the signal
         return 130

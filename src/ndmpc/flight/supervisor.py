@@ -57,7 +57,8 @@ from ndmpc.output.record import FlightRecord
 from ndmpc.plant.network import Network
 from ndmpc.plant.world import World
 
-PROGRESS_EVERY = 50  # samples between progress lines on stdout
+PROGRESS_EVERY = 50  # samples between progress lines on stdout, by default
+PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndmpc fly parses it)
 
 
 class StartupError(RuntimeError):
@@ -68,8 +69,9 @@ class Supervisor:
     """One flight's supervisor over an open zenoh session."""
 
     def __init__(self, scenario: Scenario, session: zenoh.Session, run: str, *, recorder=None,
-                 pace_s: float = 0.0, stop: threading.Event | None = None) -> None:
+                 pace_s: float = 0.0, stop: threading.Event | None = None, progress_every: int = PROGRESS_EVERY) -> None:
         self.sc = scenario
+        self.progress_every = max(1, progress_every)
         self.pace_s = pace_s  # each sample lasts at least this long (0: as fast as the agents)
         self.session = session
         self.run = run
@@ -213,8 +215,8 @@ class Supervisor:
             self._apply(k, got)
             if self.recorder is not None:
                 self.recorder.sample(k, self.record)
-            if (k + 1) % PROGRESS_EVERY == 0:
-                print(f"ndmpc supervisor: sample {k + 1}/{self.sc.steps}", flush=True)
+            if (k + 1) % self.progress_every == 0:
+                print(f"{PROGRESS}{k + 1}/{self.sc.steps}", flush=True)
         return self.sc.steps
 
     def _send_ticks(self, k: int) -> set[int]:
@@ -312,6 +314,7 @@ class SupervisorOptions:
     spawn_viewer : spawn a native viewer and stream to it.
     record : write ``flight.rrd`` (off for benchmarks).
     pace_ms : each sample lasts at least this long [ms] (0: as fast as the agents).
+    progress_every : samples between progress lines on stdout.
     """
 
     out: Path
@@ -321,6 +324,7 @@ class SupervisorOptions:
     spawn_viewer: bool = False
     record: bool = True
     pace_ms: float = 0.0
+    progress_every: int = PROGRESS_EVERY
 
 
 def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions) -> int:
@@ -349,7 +353,8 @@ def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions)
             return exit_code(signalled[0])
         recorder = Recorder(scenario, out / "flight.rrd", run_id=options.run_id, connect=options.rerun_connect,
                             spawn=options.spawn_viewer, enabled=options.record)
-        sup = Supervisor(scenario, zs, options.run_id, recorder=recorder, pace_s=options.pace_ms / 1e3, stop=stop)
+        sup = Supervisor(scenario, zs, options.run_id, recorder=recorder, pace_s=options.pace_ms / 1e3, stop=stop,
+                         progress_every=options.progress_every)
         reason = "aborted"
         try:
             t0 = time.monotonic()
