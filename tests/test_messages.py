@@ -16,7 +16,7 @@ from ndmpc.bus.messages import (
     encode_state,
     encode_tick,
 )
-from ndmpc.control.diagnostics import Diagnostics
+from ndmpc.control.diagnostics import FIELDS, Diagnostics
 from ndmpc.formation.information import Broadcast
 
 RUN = "r1"
@@ -60,11 +60,12 @@ def test_state_carries_the_fault_mode() -> None:
     back = decode_state(encode_state(RUN, msg), run=RUN, horizon=3).diagnostics
     assert (back.mode, back.followed, back.leader_age) == (3, 1, 9)
     diag = msgpack.unpackb(encode_state(RUN, msg))["diag"]
+    mode, iterations = FIELDS.index("mode"), FIELDS.index("iterations")
     with pytest.raises(BadMessage, match="fault mode"):
-        decode_state(tamper(diag=[*diag[:5], 7, *diag[6:]]), run=RUN, horizon=3)
+        decode_state(tamper(diag=[*diag[:mode], 7, *diag[mode + 1:]]), run=RUN, horizon=3)
     with pytest.raises(BadMessage, match="iterations is not a int"):
-        decode_state(tamper(diag=[*diag[:4], 2.5, *diag[5:]]), run=RUN, horizon=3)
-    with pytest.raises(BadMessage, match="expected a list of 9"):
+        decode_state(tamper(diag=[*diag[:iterations], 2.5, *diag[iterations + 1:]]), run=RUN, horizon=3)
+    with pytest.raises(BadMessage, match=f"expected a list of {len(FIELDS) + 1}"):
         decode_state(tamper(diag=diag[:3]), run=RUN, horizon=3)
 
 

@@ -136,28 +136,58 @@ class Faults(_Strict):
     - ``age <= fresh_age``: nominal (SPEC 4's prediction);
     - ``fresh_age < age <= hold_age``: *predict*, the leader keeps its last predicted motion;
     - ``age > hold_age``: *hold*, the leader is taken to stop where that prediction put it at
-      ``hold_age``;
+      ``hold_age`` (default ``fresh_age + p``; ``fresh_age + 3 p`` with the robust formulation,
+      whose collision margins grow with the age instead: a lost message or two must not make a
+      follower brake);
     - ``age > reparent_age``: *reparent*, follow the nearest ancestor whose data is fresh, at the
       composed offset; back to the own leader as soon as its data is fresh again.
     """
 
     fresh_age: int | None = Field(None, ge=1, description="None: the largest tau + jitter of the network")
-    hold_age: int | None = Field(None, ge=1, description="None: fresh_age + horizon")
+    hold_age: int | None = Field(None, ge=1, description="None: fresh_age + horizon (robust: + 3 horizon)")
     reparent_age: int | None = Field(None, ge=1, description="None: hold_age + horizon")
     reparent: bool = True
     on_agent_loss: Literal["continue", "end"] = Field(
         "continue", description="distributed flight: when an agent or V0's process disappears, fly on "
         "(its vehicle finishes its last plan and hovers) or end the flight")
+    dead_agents: list[int] = Field(
+        default_factory=list, description="vehicles whose agent never runs (both flights): they hover "
+        "where they start, send nothing, and the others must keep clear of them")
 
 
 class Options(_Strict):
-    """Options beyond the paper; the defaults are the paper's formulation."""
+    """How the local problem is formulated (SPEC 3, 7).
 
-    effort_reference: Literal["own", "leader"] = "own"
-    collision: Literal["one_step", "horizon"] = "one_step"
+    ``formulation: robust`` (the default) is SPEC 7's: collision avoidance over the whole horizon
+    against the others' published plans, with a margin that grows with the age of what is known,
+    (25d) relaxed by an exact penalty, a recovery solve that restores separation when even that
+    is infeasible, and a braking last resort checked against the others. ``paper`` is the
+    paper's (25) as SPEC 3 writes it, with its one-step radius (``collision: one_step``, or the
+    horizon-long option ``collision: horizon``) and SPEC 3's fallback; ``configs/paper.yaml``
+    asks for it.
+    """
+
+    formulation: Literal["paper", "robust"] = "robust"
+    effort_reference: Literal["own", "leader"] | None = Field(
+        None, description="penalise u_i (own, the paper's) or u_i - Tinv(d_psi) u_j (leader: no lag "
+        "behind a moving leader); None: own with the paper's formulation, leader with the robust one")
+    collision: Literal["one_step", "horizon"] = Field(
+        "one_step", description="the paper formulation's collision constraint (robust: always the horizon's)")
     horizon_margin_m: float = Field(
-        1.0, ge=0, description="extra radius over d_safe for the horizon-long collision option"
-    )
+        1.0, ge=0, description="extra radius over d_safe for the horizon-long collision constraints")
+    collision_slots: int = Field(
+        12, ge=1, le=64, description="robust: the most vehicles an agent's local problem avoids at once "
+        "(the nearest of its collision set; more are dropped and counted)")
+    root_weight: float = Field(
+        0.5, ge=0, description="robust: weight of the formation term against V0 (the offsets composed up "
+        "the tree), relative to the one against the leader: keeps transients from growing down a chain")
+    passing_bias_m: float = Field(
+        1.0, ge=0, description="robust: vehicles closing on each other head-on shift the other's predicted "
+        "path this far to their left, so both pass on the right (no symmetric deadlock)")
+    uncertainty_cap_m: float = Field(
+        2.0, ge=0, description="robust: the most the collision margin grows for what is not known (a "
+        "plan held past its end) [m]; the worst case grows faster than a formation's spacing can absorb "
+        "when the delay far exceeds the horizon (ndmpc check says when the cap binds)")
 
 
 class Solver(_Strict):
@@ -263,7 +293,7 @@ class Scenario(_Strict):
                 if dist <= radius:
                     raise ValueError(
                         f"vehicles: start of {va.id} and {vb.id} are {dist:.3f} m apart horizontally, "
-                        f"inside the collision radius {radius:.3f} m (d_safe + sqrt(2) * v_bar)"
+                        f"inside the collision radius {radius:.3f} m of the {self.options.formulation} formulation"
                     )
         return self
 
@@ -278,6 +308,13 @@ class Scenario(_Strict):
             for v in [*c.vehicles, *(x for link in c.links for x in link)]:
                 if v not in known:
                     raise ValueError(f"network.cuts.{n}: no vehicle {v}")
+        return self
+
+    @model_validator(mode="after")
+    def _dead_agents_exist(self) -> Scenario:
+        for vid in self.faults.dead_agents:
+            if vid not in self.ids:
+                raise ValueError(f"faults.dead_agents: no vehicle {vid}")
         return self
 
     @model_validator(mode="after")
@@ -322,8 +359,44 @@ class Scenario(_Strict):
 
     @property
     def collision_radius_m(self) -> float:
-        """Right-hand side of (21): ``d_safe + sqrt(2) * v_bar`` [m]."""
+        """The collision radius of the formulation [m]: the paper's (21), ``d_safe + sqrt(2) *
+        v_bar``; the robust one's, ``d_safe + horizon_margin_m`` (its margins for what is not
+        known come on top, sample by sample)."""
+        if self.robust:
+            return self.safety.d_safe_m + self.options.horizon_margin_m
         return self.safety.d_safe_m + math.sqrt(2.0) * self.v_bar
+
+    @property
+    def collision_reach_m(self) -> float:
+        """Who is near (SPEC 8): vehicle l is in an agent's collision set while their last known
+        horizontal distance is under this [m]: the collision radius plus what both can travel
+        within the horizon and the worst delay at their top speed."""
+        return self.collision_radius_m + 2.0 * self.speed_xy * (self.horizon + self.worst_delay)
+
+    @property
+    def speed_xy(self) -> float:
+        """Top horizontal speed [m per sample]: ``|u_max_xy|``."""
+        return float(np.hypot(*self.u_max[:2]))
+
+    @property
+    def robust(self) -> bool:
+        """The robust formulation of SPEC 7 (``options.formulation: robust``)."""
+        return self.options.formulation == "robust"
+
+    @property
+    def effort_reference(self) -> str:
+        """``options.effort_reference`` resolved: ``own`` for the paper's formulation, ``leader``
+        for the robust one, unless the config says."""
+        if self.options.effort_reference is not None:
+            return self.options.effort_reference
+        return "leader" if self.robust else "own"
+
+    @property
+    def problem_others(self) -> int:
+        """How many other vehicles one local problem has room for: all of them with the paper's
+        formulation, at most ``options.collision_slots`` with the robust one."""
+        n = len(self.vehicles) - 1
+        return min(n, self.options.collision_slots) if self.robust else n
 
     @property
     def worst_delay(self) -> int:
@@ -339,7 +412,7 @@ class Scenario(_Strict):
         """``(fresh_age, hold_age, reparent_age)`` [samples], defaults resolved (see Faults)."""
         f = self.faults
         fresh = f.fresh_age if f.fresh_age is not None else self.worst_delay
-        hold = f.hold_age if f.hold_age is not None else fresh + self.horizon
+        hold = f.hold_age if f.hold_age is not None else fresh + (3 if self.robust else 1) * self.horizon
         reparent = f.reparent_age if f.reparent_age is not None else hold + self.horizon
         return fresh, hold, reparent
 

@@ -9,7 +9,11 @@ brought neighbours inside the collision radius, after which (21) is infeasible a
 fallback, which ignores collisions, let vehicles collide (seen with 14 m and 20 m spacing). Starts are the target positions perturbed by a seeded draw of at most
 2 m horizontally (so every pair starts outside the 7.82 m collision radius), 3 m vertically
 and 0.2 rad in yaw. V0 flies straight, turns by 0.005 rad/s for the middle third, and flies
-straight again.
+straight again, ramping its speed and yaw rate at a tenth of the vehicles' limits.
+
+The suite's scenarios (:func:`suite_scenarios`, shipped in ``configs/suite/``) are built here
+too: long chains, a binary tree, grids, vehicles that must cross, two groups head-on, a dead
+agent in the path, and the paper's V over delays, jitter and losses.
 """
 
 from __future__ import annotations
@@ -23,6 +27,25 @@ from ndmpc.config import parse_scenario
 SPACING_M = 20.0
 WIDTH = 5
 CENTRE = WIDTH // 2
+
+
+# the paper's vehicles, weights and safety distances (configs/paper.yaml), shared by every
+# generated scenario
+PAPER_LIMITS = {"v_max": [2.5, 2.5, 2.5, 0.075], "a_max": [0.25, 0.25, 0.25, 0.005]}
+PAPER_WEIGHTS = {"rho": [10, 10, 10, 200], "nu": 0.5, "mu": 0.5, "sigma": 1.0, "lambda": 0.4}
+PAPER_SAFETY = {"d_safe_m": 0.75, "d_contraction_m": 0.5}
+# V0 cruises, turns left by 0.01 rad/s for 200 s (115 degrees), cruises again (the paper's)
+PAPER_REFERENCE = [{"until_step": 60, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
+                   {"until_step": 260, "speed_mps": 1.0, "yaw_rate_rps": 0.01},
+                   {"until_step": 1000, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
+
+
+def _base(name: str, *, steps: int, seed: int, reference: list[dict], vehicles: list[dict],
+          **sections: Any) -> dict[str, Any]:
+    """A scenario mapping with the paper's vehicles (limits, weights, safety, Ts = 1 s, p = 3)."""
+    return {"name": name, "sample_time_s": 1.0, "steps": steps, "horizon": 3, "seed": seed,
+            "limits": PAPER_LIMITS, "weights": PAPER_WEIGHTS, "safety": PAPER_SAFETY, **sections,
+            "leader": {"start": [0.0, 0.0, 10.0, 0.0], "reference": reference}, "vehicles": vehicles}
 
 
 def _grid(n: int) -> list[tuple[int, int]]:
@@ -54,24 +77,160 @@ def grid_scenario(n: int, *, steps: int = 150, seed: int = 0, name: str | None =
                  float(jitter[3])]
         vehicles.append({"id": vid, "leader": leader, "offset": [float(x) for x in offset], "start": start})
     third = max(1, steps // 3)
-    data = {
-        "name": name or f"grid{n}",
-        "sample_time_s": 1.0,
-        "steps": steps,
-        "horizon": 3,
-        "seed": seed,
-        "limits": {"v_max": [2.5, 2.5, 2.5, 0.075], "a_max": [0.25, 0.25, 0.25, 0.005]},
-        "weights": {"rho": [10, 10, 10, 200], "nu": 0.5, "mu": 0.5, "sigma": 1.0, "lambda": 0.4},
-        "safety": {"d_safe_m": 0.75, "d_contraction_m": 0.5},
-        "leader": {
-            "start": [0.0, 0.0, 10.0, 0.0],
-            "reference": [
-                {"until_step": third, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
-                {"until_step": 2 * third, "speed_mps": 1.0, "yaw_rate_rps": 0.005},
-                {"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
-            ],
-        },
-        "vehicles": vehicles,
-    }
+    reference = [{"until_step": third, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
+                 {"until_step": 2 * third, "speed_mps": 1.0, "yaw_rate_rps": 0.005},
+                 {"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
+    data = _base(name or f"grid{n}", steps=steps, seed=seed, reference=reference, vehicles=vehicles)
+    # the formation turns rigidly about V0: its last row, 20 m a row behind, accelerates sideways
+    # that many times V0's yaw acceleration; V0 ramps at a tenth of its limits so that 20 rows
+    # (N = 100) stay within a_max (the paper's ramp, half the limits, would ask 0.95 m/s^2)
+    data["leader"]["accel_fraction"] = 0.1
+    parse_scenario(data, source=data["name"])  # refuse here rather than at flight time
+    return data
+
+
+def _vehicles_at(targets: dict[int, tuple[float, float]], leaders: dict[int, int], starts: dict[int, list[float]],
+                 heights: dict[int, float] | None = None) -> list[dict[str, Any]]:
+    """Vehicles from their target places in V0's frame (x ahead, y left [m]) and their leaders:
+    each offset is the leader's place seen from the follower (followers fly with V0's heading),
+    V1's is zero. ``heights`` (m above V0) default to 0."""
+    heights = heights or {}
+    out = []
+    for vid in sorted(targets):
+        lead = leaders[vid]
+        if lead == 0:
+            offset = [0.0, 0.0, 0.0, 0.0]
+        else:
+            dx = targets[lead][0] - targets[vid][0]
+            dy = targets[lead][1] - targets[vid][1]
+            offset = [float(dx), float(dy), float(heights.get(lead, 0.0) - heights.get(vid, 0.0)), 0.0]
+        out.append({"id": vid, "leader": lead, "offset": offset, "start": [float(v) for v in starts[vid]]})
+    return out
+
+
+def _perturbed(rng: np.random.Generator, x: float, y: float, z: float = 10.0, size: float = 1.0) -> list[float]:
+    """A start near (x, y, z): at most ``size`` m off horizontally, 2 m vertically, 0.15 rad in yaw."""
+    j = rng.uniform(-1, 1, 4) * [size / np.sqrt(2), size / np.sqrt(2), 2.0, 0.15]
+    return [x + j[0], y + j[1], z + j[2], j[3]]
+
+
+def chain_scenario(n: int, *, spacing_m: float = 10.0, steps: int = 400, seed: int = 0) -> dict[str, Any]:
+    """A column of ``n``: V1 follows V0, Vi follows V(i-1) ``spacing_m`` behind it (a leader
+    chain as deep as the formation), on the paper's reference; starts a metre or two off."""
+    rng = np.random.default_rng(seed)
+    targets = {i: (-spacing_m * (i - 1), 0.0) for i in range(1, n + 1)}
+    starts = {i: _perturbed(rng, targets[i][0] - 3.0, targets[i][1], size=2.0) for i in targets}
+    vehicles = _vehicles_at(targets, {i: i - 1 for i in targets}, starts)
+    data = _base(f"chain{n}", steps=steps, seed=seed, reference=PAPER_REFERENCE, vehicles=vehicles)
+    # a rigid column turns about V0: its tail, spacing_m (n - 1) behind, accelerates sideways
+    # that many times V0's yaw acceleration; the paper's ramp (half the yaw rate limit a second)
+    # would ask 0.47 m/s^2 of a 20-vehicle tail, beyond a_max: V0 ramps at a tenth instead
+    data["leader"]["accel_fraction"] = 0.1
+    return _checked(data)
+
+
+def tree_scenario(depth: int = 3, *, spacing_m: float = 12.0, steps: int = 300, seed: int = 0) -> dict[str, Any]:
+    """A binary leader tree ``depth`` levels below V1 (2^(depth+1) - 1 vehicles) in an arrowhead:
+    each vehicle follows its parent, its children flying ``spacing_m`` behind, spread left and
+    right so that each level is ``spacing_m`` apart."""
+    rng = np.random.default_rng(seed)
+    targets, leaders = {1: (0.0, 0.0)}, {1: 0}
+    level = [1]
+    for d in range(1, depth + 1):
+        nxt = []
+        for j, parent in enumerate(level):
+            for side in (0, 1):
+                vid = len(targets) + 1
+                index = 2 * j + side  # 0 .. 2^d - 1 across the level
+                targets[vid] = (-spacing_m * d, spacing_m * (index - (2**d - 1) / 2))
+                leaders[vid] = parent
+                nxt.append(vid)
+        level = nxt
+    starts = {i: _perturbed(rng, targets[i][0] - 4.0, targets[i][1], size=2.0) for i in targets}
+    n = len(targets)
+    return _checked(_base(f"tree{n}", steps=steps, seed=seed, reference=PAPER_REFERENCE,
+                          vehicles=_vehicles_at(targets, leaders, starts)))
+
+
+def crossing_scenario(n: int = 6, *, width_m: float = 60.0, steps: int = 250, seed: int = 0) -> dict[str, Any]:
+    """``n`` vehicles abreast, each starting on the side where another must end: the targets
+    are the starts mirrored left to right, so every vehicle crosses the formation's centre
+    line (V1 in the middle of the row, the others following it)."""
+    rng = np.random.default_rng(seed)
+    ys = np.linspace(-width_m / 2, width_m / 2, n)
+    targets = {i + 1: (-10.0, float(ys[i])) for i in range(n)}
+    starts = {i + 1: _perturbed(rng, -10.0, float(-ys[i]), size=1.0) for i in range(n)}
+    leaders = {1: 0, **{i: 1 for i in range(2, n + 1)}}
+    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
+    return _checked(_base(f"crossing{n}", steps=steps, seed=seed, reference=reference,
+                          vehicles=_vehicles_at(targets, leaders, starts)))
+
+
+def head_on_scenario(per_group: int = 4, *, gap_m: float = 80.0, steps: int = 250, seed: int = 0) -> dict[str, Any]:
+    """Two groups that must pass through each other head-on: group A starts ``gap_m / 2`` ahead
+    of V0 and belongs ``gap_m / 2`` behind it, group B the other way round, in one lane (each a
+    line abreast, 12 m apart; V1 leads both from V0's place)."""
+    rng = np.random.default_rng(seed)
+    half = gap_m / 2
+    ys = 12.0 * (np.arange(per_group) - (per_group - 1) / 2)
+    targets, starts, leaders = {1: (0.0, 0.0)}, {1: _perturbed(rng, -2.0, 0.0)}, {1: 0}
+    for group, (start_x, target_x) in enumerate(((half, -half), (-half, half))):
+        for j, y in enumerate(ys):
+            vid = 2 + group * per_group + j
+            targets[vid] = (target_x, float(y))
+            starts[vid] = _perturbed(rng, start_x, float(y))
+            leaders[vid] = 1
+    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
+    return _checked(_base(f"headon{2 * per_group}", steps=steps, seed=seed, reference=reference,
+                          vehicles=_vehicles_at(targets, leaders, starts)))
+
+
+def dead_agent_scenario(*, steps: int = 300, seed: int = 0) -> dict[str, Any]:
+    """The paper's V, and a sixth vehicle whose agent is dead (``faults.dead_agents``): it hovers
+    80 m ahead of V0 in the formation's path, sends nothing, and the V must pass it by."""
+    rng = np.random.default_rng(seed)
+    targets = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0),
+               6: (-30.0, 0.0)}
+    leaders = {1: 0, 2: 1, 3: 1, 4: 2, 5: 3, 6: 1}
+    starts = {i: _perturbed(rng, targets[i][0] - 3.0, targets[i][1]) for i in targets if i != 6}
+    starts[6] = [80.0, -4.0, 10.0, 0.0]  # hovering across the path of V1 and V3
+    reference = [{"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
+    return _checked(_base("dead_agent", steps=steps, seed=seed, reference=reference,
+                          vehicles=_vehicles_at(targets, leaders, starts), faults={"dead_agents": [6]}))
+
+
+def network_scenario(name: str, network: dict[str, Any], *, steps: int = 450, seed: int = 0) -> dict[str, Any]:
+    """The paper's V (V1 leading, a tree of depth 2) flown over the given emulated network, on
+    the paper's reference, 190 samples past the end of its turn: after a maneuver of V0's a
+    follower hears of it a delay later, and the transient lasts about that long."""
+    rng = np.random.default_rng(seed)
+    targets = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0)}
+    leaders = {1: 0, 2: 1, 3: 1, 4: 2, 5: 3}
+    starts = {i: _perturbed(rng, targets[i][0] - 4.0, targets[i][1], size=3.0) for i in targets}
+    return _checked(_base(name, steps=steps, seed=seed, reference=PAPER_REFERENCE,
+                          vehicles=_vehicles_at(targets, leaders, starts), network=network))
+
+
+def suite_scenarios() -> dict[str, dict[str, Any]]:
+    """The robustness suite (``configs/suite/``, ``ndmpc suite``): file stem -> scenario."""
+    out: dict[str, dict[str, Any]] = {}
+    for n in (10, 20):
+        out[f"chain{n}"] = chain_scenario(n)
+    out["tree15"] = tree_scenario(3)
+    for n in (25, 50, 100):
+        out[f"grid{n}"] = grid_scenario(n, steps=360)  # the last 100 samples well after the turn (120-240)
+    out["crossing6"] = crossing_scenario(6)
+    out["headon8"] = head_on_scenario(4)
+    out["dead_agent"] = dead_agent_scenario()
+    for tau in range(1, 6):
+        out[f"tau{tau}"] = network_scenario(f"tau{tau}", {"tau": tau, "jitter": 1 if tau < 3 else 2})
+    for loss in (10, 20, 30):
+        out[f"loss{loss}"] = network_scenario(f"loss{loss}", {"tau": 1, "loss": loss / 100})
+    out["burst"] = network_scenario("burst", {"tau": 2, "jitter": 1, "loss": 0.05, "burst_enter": 0.05,
+                                              "burst_leave": 0.3})
+    return out
+
+
+def _checked(data: dict[str, Any]) -> dict[str, Any]:
     parse_scenario(data, source=data["name"])  # refuse here rather than at flight time
     return data

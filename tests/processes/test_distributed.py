@@ -205,17 +205,17 @@ def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
 
 
 def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
-    """An agent frozen (SIGSTOP) for half a second misses its deadlines: the supervisor applies
+    """An agent frozen (SIGSTOP) for 1.5 s misses its deadlines: the supervisor applies
     the next element of its last plan, counts every miss, and the flight goes on within the
     limits once the agent is back (SIGCONT) and has skipped the ticks it slept through."""
-    cfg = pair_config(tmp_path, 300, solver={"deadline_ms": 100})
+    cfg = pair_config(tmp_path, 300, solver={"deadline_ms": 250})
     run = f"t-miss-{os.getpid()}"
     out = tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
         agent2 = spawn_pair_flight(procs, ep, run, cfg, out)
         wait_for_line(tmp_path / "supervisor.log", "sample 100/")
         os.killpg(agent2.pid, signal.SIGSTOP)
-        time.sleep(0.5)  # the fault being injected: half a second without agent 2
+        time.sleep(1.5)  # the fault being injected: 1.5 s without agent 2 (deadlines of 0.25 s: slack for a loaded machine)
         os.killpg(agent2.pid, signal.SIGCONT)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
         assert procs.wait("agent2", 30) == 0

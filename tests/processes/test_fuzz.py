@@ -18,6 +18,7 @@ from ndmpc.bus import keys
 from ndmpc.bus.messages import SCHEMA, encode_tick
 from ndmpc.bus.session import open_session
 from ndmpc.config import parse_scenario
+from ndmpc.control.diagnostics import FIELDS, Diagnostics
 from ndmpc.flight.local import simulate
 from ndmpc.output.record import FlightRecord
 
@@ -31,11 +32,14 @@ from .procs import (
     wait_for_line,
 )
 
+# a valid state's diagnostics, in wire order: the fields of Diagnostics, then step_ms
+DIAG = [*(getattr(Diagnostics(solve_ms=0.1, iterations=3, followed=1, leader_age=1), f) for f in FIELDS), 0.1]
+
 
 def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> bytes:
     """One message of ``kind`` (state, tick) that a receiver must refuse."""
     f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
-    good = {"state": {"q": f64(4), "plan": f64(12), "diag": [0.1, True, False, False, 3, 0, 1, 1, 0.1]},
+    good = {"state": {"q": f64(4), "plan": f64(12), "diag": list(DIAG)},
             "tick": {"q": f64(4), "u": f64(4), "msgs": [[1, 0, f64(4), f64(12)]]}}[kind]
     base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), **good}
     choice = rng.randrange(15)
@@ -65,11 +69,12 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
         d["k"] = "seven"
     elif choice == 11:
         if kind == "state":
-            d["diag"] = ["slow", True, False, False, 3, 0, 1, 1, 0.1]
+            d["diag"] = ["slow", *d["diag"][1:]]
         else:
             d["u"] = [0.0, 0.0, 0.0, 0.0]
     elif kind == "state":
-        d["diag"] = rng.choice([[0.1, True, False, False, 3, 9, 1, 1, 0.1], [0.1], None, "diag"])
+        mode = FIELDS.index("mode")
+        d["diag"] = rng.choice([[*d["diag"][:mode], 9, *d["diag"][mode + 1:]], [0.1], None, "diag"])
     elif choice == 12:
         d["msgs"] = [[1, d["k"] + 3, f64(4), f64(12)]]  # a broadcast stamped in the future
     elif choice == 13:

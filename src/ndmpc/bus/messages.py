@@ -19,7 +19,7 @@ from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.policy import MODES
 from ndmpc.formation.information import Broadcast
 
-SCHEMA = 2  # 2: one tick per vehicle carrying its deliveries; diagnostics as an array
+SCHEMA = 3  # 3: the robust diagnostics (relaxed, recovery, last resort, collision set); 2: one tick per vehicle
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
 
 

@@ -36,9 +36,6 @@ faults:           # the agents' policy by the age of their leader's data (defaul
   fresh_age: 5    # = tau + jitter: older data is "predict" mode
   hold_age: 10    # fresh_age + p: older data means the leader is taken to have stopped
   reparent_age: 15
-options:
-  effort_reference: own  # the paper's mu |u|^2; "leader" removes the lag while moving
-  collision: one_step    # the paper's (21); "horizon" uses the others' published plans
 solver:
   method: sqp
   max_iter: 50

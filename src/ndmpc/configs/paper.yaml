@@ -25,6 +25,7 @@ safety:
 network:
   tau: 1
 options:
+  formulation: paper     # the paper's (25) (SPEC 3); every other scenario flies the robust one (SPEC 7)
   effort_reference: own  # the paper's mu |u|^2; "leader" removes the lag while moving
   collision: one_step    # the paper's (21); "horizon" uses the others' published plans
 solver:

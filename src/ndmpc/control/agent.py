@@ -14,8 +14,12 @@ from collections.abc import Iterable
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.control.controller import AgentController, Decision
-from ndmpc.control.problem import LocalProblem, build_problem
+from ndmpc.control.controller import (
+    AgentController,
+    Decision,
+    LocalProblems,
+    build_problems,
+)
 from ndmpc.formation.information import Broadcast, Inbox, priors
 from ndmpc.formation.topology import listens_to
 
@@ -25,12 +29,12 @@ class Agent:
 
     Parameters
     ----------
-    problem : a prebuilt local problem (the agents of one flight share one shape).
+    problems : prebuilt local problems (the agents of one flight share one shape).
     """
 
-    def __init__(self, scenario: Scenario, vehicle_id: int, *, problem: LocalProblem | None = None) -> None:
+    def __init__(self, scenario: Scenario, vehicle_id: int, *, problems: LocalProblems | None = None) -> None:
         self.id = vehicle_id
-        self.controller = AgentController(scenario, vehicle_id, problem=problem)  # builds / loads the solver
+        self.controller = AgentController(scenario, vehicle_id, problems=problems)  # builds / loads the solvers
         self.sources = listens_to(scenario, vehicle_id)
         self._listening = set(self.sources)
         self.inbox = Inbox(priors(scenario, self.sources))
@@ -46,6 +50,6 @@ class Agent:
 
 
 def make_agents(scenario: Scenario) -> dict[int, Agent]:
-    """One agent per vehicle, sharing one built problem (they have the same shape)."""
-    problem = build_problem(scenario, len(scenario.vehicles) - 1)
-    return {vid: Agent(scenario, vid, problem=problem) for vid in scenario.ids}
+    """One agent per vehicle, sharing the built problems (they have the same shape)."""
+    problems = build_problems(scenario)
+    return {vid: Agent(scenario, vid, problems=problems) for vid in scenario.ids}

@@ -11,14 +11,19 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ndmpc.config import Scenario
+from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.control.compiled_sqp import CompiledSqp
 from ndmpc.control.diagnostics import Diagnostics
+from ndmpc.control.last_resort import clearance, last_resort_plan
 from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice
 from ndmpc.control.problem import LocalProblem, build_problem
+from ndmpc.control.robust import OthersAhead, others_ahead
 from ndmpc.control.solver import LocalSolver, NlpSolver, SolveResult
 from ndmpc.formation.information import Broadcast, predict_aged, predict_aged_many
 from ndmpc.model import clip_to_limits, displacement, fallback_plan, formation_update
+
+SLACK_TOL = 1e-6  # a relaxation slack above this counts as active
+SLACK_START = 1e-3  # the recovery solve starts this far inside its relaxed collision rows
 
 
 @dataclass(frozen=True)
@@ -51,9 +56,42 @@ class ControllerStats:
     solve_ms: list[float] = field(default_factory=list)
     rescues: int = 0
     clipped: int = 0
+    relaxations: int = 0  # robust: (25d) relaxed
+    recoveries: int = 0  # robust: separation restored by the recovery solve
+    last_resorts: int = 0  # robust: every solve failed, the vehicle braked
+    dropped: int = 0  # robust: collision-set members left out for want of slots, summed over samples
     statuses: dict[str, int] = field(default_factory=dict)
     modes: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MODES, 0))  # samples in each
     switches: int = 0  # changes of fault mode or of the vehicle followed
+
+    def status(self, text: str) -> None:
+        self.statuses[text] = self.statuses.get(text, 0) + 1
+
+
+@dataclass(frozen=True)
+class LocalProblems:
+    """The problems one agent solves: the nominal one and, in the robust formulation, the
+    recovery one (agents of one flight share them: one shape)."""
+
+    nominal: LocalProblem
+    recovery: LocalProblem | None = None
+
+
+def build_problems(scenario: Scenario) -> LocalProblems:
+    """The scenario's local problems (:func:`build_problem`), with room for
+    :attr:`~ndmpc.config.Scenario.problem_others` others."""
+    n = scenario.problem_others
+    recovery = build_problem(scenario, n, stage="recovery") if scenario.robust else None
+    return LocalProblems(build_problem(scenario, n), recovery)
+
+
+def make_solver(problem: LocalProblem) -> LocalSolver:
+    """The configured solver for ``problem``: the compiled fast path (``sqp`` with ``jit``), or
+    CasADi's own."""
+    cfg = problem.scenario.solver
+    if cfg.method == "sqp" and cfg.jit:
+        return CompiledSqp(problem, cfg.max_iter)
+    return NlpSolver(problem, cfg.method, cfg.max_iter, jit=cfg.jit)
 
 
 def auxiliary_warm_start(
@@ -108,47 +146,57 @@ def auxiliary_warm_start(
 
 
 class AgentController:
-    """The ND-MPC agent of vehicle ``vehicle_id``.
+    """The ND-MPC agent of vehicle ``vehicle_id``, in the scenario's formulation.
+
+    Paper (SPEC 3): one solve, retried once with Ipopt where SQP fails, SPEC 3's fallback where
+    both fail. Robust (SPEC 7): the nominal solve (collision hard over the horizon, (25d) relaxed
+    by an exact penalty); where it fails, the recovery solve (collision relaxed too: restores
+    separation as fast as the limits allow; it also rescues a nominal solve that failed
+    numerically, when it keeps every separation), retried with Ipopt where SQP fails; where all
+    fail, the last resort (:mod:`ndmpc.control.last_resort`). Every kind is counted.
 
     Parameters
     ----------
     scenario : the validated scenario.
     vehicle_id : this vehicle.
-    problem : a prebuilt :class:`LocalProblem` (agents of one shape may share it).
+    problems : prebuilt problems (:func:`build_problems`; agents of one shape may share them).
     """
 
-    def __init__(self, scenario: Scenario, vehicle_id: int, *, problem: LocalProblem | None = None) -> None:
+    def __init__(self, scenario: Scenario, vehicle_id: int, *, problems: LocalProblems | None = None) -> None:
         self.scenario = scenario
         self.id = vehicle_id
+        self.robust = scenario.robust
         self.policy = FaultPolicy(scenario, vehicle_id)
         self.hold_age = scenario.fault_ages[1]
         self._last_choice: tuple[int, int] | None = None
         self.others = [v for v in scenario.ids if v != vehicle_id]
         self.horizon = scenario.horizon
-        self.problem = problem or build_problem(scenario, len(self.others))
+        self.problems = problems or build_problems(scenario)
+        self.problem = self.problems.nominal
+        self.solver = make_solver(self.problem)
         cfg = scenario.solver
-        if cfg.method == "sqp" and cfg.jit:  # the fast path: the whole solver compiled
-            self.solver: LocalSolver = CompiledSqp(self.problem, cfg.max_iter)
-        else:
-            self.solver = NlpSolver(self.problem, cfg.method, cfg.max_iter, jit=cfg.jit)
+        self.recovery = make_solver(self.problems.recovery) if self.problems.recovery is not None else None
         # SQP is not globally robust on this problem: the fast path fails on 2 of the paper
         # flight's 1750 problems (its iteration limit, where the optimum sits on the kink of
         # (25d)'s max(0, |e| - d)^2), 4 of tree7's 2100, 15 of faults.yaml's. A failed SQP solve
-        # is retried once with Ipopt from the same warm start before falling back; both counted.
-        self.rescue = NlpSolver(self.problem, "ipopt", 200, jit=cfg.jit) if cfg.method == "sqp" else None
+        # is retried once with Ipopt from the same warm start before falling back (robust: the
+        # recovery solve, which is always feasible, is the one retried); both counted.
+        retried = self.problems.recovery if self.robust else self.problem
+        self.rescue = NlpSolver(retried, "ipopt", 200, jit=cfg.jit) if cfg.method == "sqp" else None
         self.u_max = scenario.u_max
         self.du_max = scenario.du_max
         self.plan = np.zeros((self.horizon, 4))  # u[k-1..k+p-2|k-1]; at rest before k = 0
         self._x = np.zeros(self.problem.shape.n_x)
-        self._x[4 * self.horizon + 4 :] = scenario.safety.s_max  # s: slowest contraction
+        self._x[self.problem.shape.x_slices["s"]] = scenario.safety.s_max  # s: slowest contraction
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self.stats = ControllerStats()
 
     def parameters(
         self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast], choice: LeaderChoice
-    ) -> np.ndarray:
-        """The NLP parameters of sample k from this agent's information.
+    ) -> tuple[np.ndarray, OthersAhead | None]:
+        """The NLP parameters of sample k from this agent's information, and (robust) the view
+        of the others they were built from.
 
         Parameters
         ----------
@@ -160,6 +208,14 @@ class AgentController:
         """
         p = self.horizon
         q_lead, u_lead = predict_aged(news[choice.leader], k, p, self.hold_age)
+        common = dict(d0=displacement(q_lead, q_own), d_des=choice.d_des, u_leader=u_lead, u_applied=u_applied,
+                      u_prev_plan=self.plan[1:])
+        if self.robust:
+            ahead = others_ahead(self.scenario, self.problem.shape.n_others, k, q_own,
+                                 [news[vid] for vid in self.others if vid in news], self.hold_age,
+                                 own_velocity=u_applied[:2])
+            return self.problem.pack(**common, others_pos=ahead.pos, others_r=ahead.radius,
+                                     others_active=ahead.active, root=self._root(k, q_own, news, choice)), ahead
         others_d = np.zeros((len(self.others), 4))
         others_u = np.zeros((len(self.others), p, 4))
         active = np.zeros(len(self.others))
@@ -169,33 +225,50 @@ class AgentController:
             q_l, others_u[slots] = predict_aged_many([m for _, m in known], k, p, self.hold_age)
             others_d[slots] = displacement(q_l, q_own)
             active[slots] = 1.0
-        return self.problem.pack(
-            d0=displacement(q_lead, q_own),
-            d_des=choice.d_des,
-            u_leader=u_lead,
-            u_applied=u_applied,
-            u_prev_plan=self.plan[1:],
-            others_d=others_d,
-            others_active=active,
-            others_u=others_u,
-        )
+        return self.problem.pack(**common, others_d=others_d, others_active=active, others_u=others_u), None
+
+    def _root(self, k: int, q_own: np.ndarray, news: dict[int, Broadcast],
+              choice: LeaderChoice) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """The robust cost's term against V0 (``root_*`` parameters): V0's predicted displacement
+        and inputs, the composed offset, and whether the term is on (not when V0 is the vehicle
+        followed: that term is the leader's already)."""
+        q_root, u_root = predict_aged(news[VIRTUAL_LEADER_ID], k, self.horizon, self.hold_age)
+        on = 0.0 if choice.leader == VIRTUAL_LEADER_ID else 1.0
+        return displacement(q_root, q_own), self.policy.root_offset, u_root, on
 
     def decide(self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast]) -> Decision:
-        """Solve the local problem of sample k and return the input to apply (never raises on
-        a failed solve: it falls back to the previous plan, and counts it)."""
+        """Solve the local problem(s) of sample k and return the input to apply (never raises on
+        a failed solve: it falls back, and counts it)."""
         u_applied = np.asarray(u_applied, dtype=float)
         choice = self._choose(k, news)
-        params = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news, choice)
+        params, ahead = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news, choice)
         x0 = self._warm_start(params, choice)
         t0 = time.perf_counter()
-        res, rescued = self._solve(params, x0)
+        if self.robust:
+            res, rescued, recovery = self._solve_robust(params, x0, ahead)
+        else:
+            (res, rescued), recovery = self._solve(params, x0), False
         solve_ms = (time.perf_counter() - t0) * 1e3
         self.stats.solves += 1
         self.stats.solve_ms.append(solve_ms)
-        plan = self._accept(res, u_applied) if res.success else self._fall_back(u_applied)
+        relaxed = False
+        if res.success:
+            # the recovery problem's multipliers do not fit the nominal one's (Ipopt's do: kept)
+            plan = self._accept(res, u_applied, warm=not (self.robust and (rescued or recovery)))
+            relaxed = self.robust and float(np.max(res.x[self.problem.shape.x_slices["t"]])) > SLACK_TOL
+        elif self.robust:
+            plan = self._last_resort(u_applied, ahead)
+        else:
+            plan = self._fall_back(u_applied)
         self.plan = plan
+        self.stats.relaxations += int(relaxed)
+        self.stats.recoveries += int(recovery)
         diag = Diagnostics(solve_ms=solve_ms, success=res.success, rescued=rescued, fallback=not res.success,
+                           relaxed=relaxed, recovery=recovery, last_resort=self.robust and not res.success,
+                           neighbours=ahead.neighbours if ahead else 0, dropped=ahead.dropped if ahead else 0,
                            iterations=res.iterations, mode=choice.mode, followed=choice.leader, leader_age=choice.age)
+        if ahead is not None:
+            self.stats.dropped += ahead.dropped
         return Decision(plan[0].copy(), plan, res.f, res.status, choice, diag)
 
     def _choose(self, k: int, news: dict[int, Broadcast]) -> LeaderChoice:
@@ -208,14 +281,16 @@ class AgentController:
         return choice
 
     def _warm_start(self, params: np.ndarray, choice: LeaderChoice) -> np.ndarray:
-        """The previous solution shifted by one sample, with (a, s) re-initialised for it."""
+        """The previous solution shifted by one sample, with (a, s) re-initialised for it (and
+        the robust slack t at zero)."""
         p = self.horizon
+        xs = self.problem.shape.x_slices
         x0 = self._x.copy()
-        plan0 = x0[: 4 * p].reshape(p, 4)
+        plan0 = x0[xs["U"]].reshape(p, 4)
         plan0 = np.vstack([plan0[1:], plan0[-1:]])
-        x0[: 4 * p] = plan0.ravel()
+        x0[xs["U"]] = plan0.ravel()
         sl = self.problem.slices
-        x0[4 * p : 4 * p + 4], x0[4 * p + 4 :] = auxiliary_warm_start(
+        x0[xs["a"]], x0[xs["s"]] = auxiliary_warm_start(
             params[sl["d0"]],
             choice.d_des,
             plan0,
@@ -223,23 +298,50 @@ class AgentController:
             self.scenario.safety.d_contraction_m,
             self.scenario.safety.s_max,
         )
+        if "t" in xs:
+            x0[xs["t"]] = 0.0
         return x0
 
     def _solve(self, params: np.ndarray, x0: np.ndarray) -> tuple[SolveResult, bool]:
-        """The solve, and the Ipopt retry where the SQP solve failed; returns the result and
-        whether the retry rescued it (statuses counted by text)."""
+        """The paper's solve, and the Ipopt retry where the SQP solve failed; returns the result
+        and whether the retry rescued it (statuses counted by text)."""
         res = self.solver.solve(params, x0, self._lam_x, self._lam_g)
-        self.stats.statuses[res.status] = self.stats.statuses.get(res.status, 0) + 1
+        self.stats.status(res.status)
         if res.success or self.rescue is None:
             return res, False
         res = self.rescue.solve(params, x0)
         self.stats.rescues += int(res.success)
-        key = f"rescue:{res.status}"
-        self.stats.statuses[key] = self.stats.statuses.get(key, 0) + 1
+        self.stats.status(f"rescue:{res.status}")
         return res, res.success
 
-    def _accept(self, res: SolveResult, u_applied: np.ndarray) -> np.ndarray:
-        """A successful solve's plan, clipped to the limits, kept as the next warm start.
+    def _solve_robust(self, params: np.ndarray, x0: np.ndarray, ahead: OthersAhead) -> tuple[SolveResult, bool, bool]:
+        """The robust sequence (class docstring); returns the result, whether it is a rescue (a
+        retry that kept every separation) and whether it is a recovery (separation given up)."""
+        res = self.solver.solve(params, x0, self._lam_x, self._lam_g)
+        self.stats.status(res.status)
+        if res.success:
+            return res, False, False
+        p = self.horizon
+        # the recovery problem's start: the nominal start, sigma just large enough for it
+        gap = clearance(x0[: 4 * p].reshape(p, 4), ahead.pos, ahead.radius, ahead.active)
+        sigma0 = np.where(np.isfinite(gap), np.maximum(0.0, -gap), 0.0) + SLACK_START
+        xr = np.concatenate([x0, sigma0])
+        res = self.recovery.solve(params, xr)
+        self.stats.status(f"recovery:{res.status}")
+        ipopt = False
+        if not res.success and self.rescue is not None:
+            res = self.rescue.solve(params, xr)
+            ipopt = res.success
+            self.stats.status(f"rescue:{res.status}")
+        if not res.success:
+            return res, False, False
+        self.stats.rescues += int(ipopt)
+        recovery = float(np.max(res.x[self.problems.recovery.shape.x_slices["sigma"]])) > SLACK_TOL
+        return res, not recovery, recovery
+
+    def _accept(self, res: SolveResult, u_applied: np.ndarray, *, warm: bool = True) -> np.ndarray:
+        """A successful solve's plan, clipped to the limits, kept as the next warm start (its
+        multipliers too when ``warm``: they belong to the nominal problem).
 
         Numerical clean-up: a successful SQP solve meets the limits to 1e-9 (its primal test), an
         Ipopt retry to its own tolerance; clipping makes the applied inputs exact, and a clip
@@ -252,15 +354,30 @@ class AgentController:
         for h in range(p):
             prev = plan[h] = clip_to_limits(plan[h], prev, self.u_max, self.du_max)
         self.stats.clipped += int(np.max(np.abs(plan - raw)) > 1e-9)
-        self._x, self._lam_x, self._lam_g = res.x, res.lam_x, res.lam_g
+        self._x = res.x[: self.problem.shape.n_x].copy()
+        self._lam_x, self._lam_g = (res.lam_x, res.lam_g) if warm else (None, None)
         return plan
 
     def _fall_back(self, u_applied: np.ndarray) -> np.ndarray:
         """SPEC 3's fallback after a failed solve (:func:`ndmpc.model.fallback_plan`), counted."""
-        p = self.horizon
         self.stats.failures += 1
         self.stats.fallbacks += 1
-        plan = fallback_plan(self.plan, u_applied, self.u_max, self.du_max)
+        return self._replan(fallback_plan(self.plan, u_applied, self.u_max, self.du_max))
+
+    def _last_resort(self, u_applied: np.ndarray, ahead: OthersAhead) -> np.ndarray:
+        """The robust last resort (:func:`~ndmpc.control.last_resort.last_resort_plan`), counted."""
+        self.stats.failures += 1
+        self.stats.fallbacks += 1
+        self.stats.last_resorts += 1
+        name, plan = last_resort_plan(self.plan, u_applied, self.u_max, self.du_max, ahead.pos, ahead.radius,
+                                      ahead.active)
+        self.stats.status(f"last_resort:{name}")
+        return self._replan(plan)
+
+    def _replan(self, plan: np.ndarray) -> np.ndarray:
+        """A plan no solve produced becomes the next warm start; the multipliers of a failed
+        solve mislead, so they are dropped."""
+        p = self.horizon
         self._x = np.concatenate([plan.ravel(), self._x[4 * p :]])
-        self._lam_x = self._lam_g = None  # the multipliers of a failed solve mislead
+        self._lam_x = self._lam_g = None
         return plan

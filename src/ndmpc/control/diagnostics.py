@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
+
 
 def _diag(default: Any, dtype: str, unknown: Any) -> Any:
     return field(default=default, metadata={"dtype": dtype, "unknown": unknown})
@@ -25,8 +27,15 @@ class Diagnostics:
     ----------
     solve_ms : wall time of the local solve(s) [ms].
     success : the solver reported success.
-    rescued : the fast SQP solve failed and the Ipopt retry succeeded.
-    fallback : the input is the previous plan's next element (every solve failed).
+    rescued : the first solve failed and a retry succeeded (Ipopt; robust: also the elastic
+        recovery problem where it kept every separation).
+    fallback : no solve gave a usable plan: SPEC 3's fallback (paper), the last resort (robust).
+    relaxed : robust: (25d) was relaxed (its exact-penalty slack is active).
+    recovery : robust: collision avoidance could not be kept; the recovery solve restored
+        separation as fast as the limits allow.
+    last_resort : robust: every solve failed; the vehicle brakes on the clearest braking plan.
+    neighbours : robust: the vehicles in the collision set (SPEC 8) at k.
+    dropped : robust: collision-set members left out, beyond ``options.collision_slots``.
     iterations : solver iterations (-1 where the solver does not report them).
     mode : fault mode (:data:`ndmpc.control.policy.MODES` index; -1 in the record: not flown).
     followed : the vehicle followed at k (its leader unless re-parented; -1 for V0).
@@ -37,6 +46,11 @@ class Diagnostics:
     success: bool = _diag(True, "?", False)
     rescued: bool = _diag(False, "?", False)
     fallback: bool = _diag(False, "?", False)
+    relaxed: bool = _diag(False, "?", False)
+    recovery: bool = _diag(False, "?", False)
+    last_resort: bool = _diag(False, "?", False)
+    neighbours: int = _diag(0, "i4", -1)
+    dropped: int = _diag(0, "i4", 0)
     iterations: int = _diag(0, "i4", 0)
     mode: int = _diag(0, "i1", -1)
     followed: int = _diag(-1, "i4", None)  # unknown: the vehicle's own leader (set by the record)
@@ -47,3 +61,12 @@ FIELDS = tuple(f.name for f in fields(Diagnostics))
 TYPES: dict[str, type] = {f.name: {"float": float, "bool": bool, "int": int}[str(f.type)] for f in fields(Diagnostics)}
 DTYPES: dict[str, str] = {f.name: f.metadata["dtype"] for f in fields(Diagnostics)}
 UNKNOWN: dict[str, Any] = {f.name: f.metadata["unknown"] for f in fields(Diagnostics)}
+
+
+SOLVE_KINDS = ("nominal", "relaxed", "recovery", "last_resort")
+
+
+def solve_kind(relaxed: Any, recovery: Any, last_resort: Any) -> np.ndarray:
+    """The robust timeline's code of a solve (arrays or scalars): 0 nominal, 1 relaxed (25d),
+    2 recovery, 3 last resort (:data:`SOLVE_KINDS`)."""
+    return np.where(last_resort, 3, np.where(recovery, 2, np.where(relaxed, 1, 0)))

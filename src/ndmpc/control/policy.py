@@ -90,6 +90,8 @@ class FaultPolicy:
         for below, node in zip(chain, chain[1:]):
             offset = compose_offsets(offset, spec[below].offset)
             self.ancestors.append((node, offset))
+        # V0's place seen from this vehicle in the whole formation: the offsets composed up the tree
+        self.root_offset: np.ndarray = self.ancestors[-1][1] if self.ancestors else self.d_des
 
     def choose(self, k: int, news: dict[int, Broadcast]) -> LeaderChoice:
         age = k - news[self.leader].k

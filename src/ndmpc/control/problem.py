@@ -1,10 +1,8 @@
-"""The local problem (25) of one agent, built once as a parametric NLP.
+"""The local problem (25) of one agent, built once as a parametric NLP, in two formulations.
 
-Decision vector ``x = [U (p x 4, row-major), a (4), s (4)]``:
-``U[h] = u[k+h|k]`` the plan in normalised units [body frame], ``a`` the auxiliary vector and
-``s`` the diagonal of ``S``.
-
-Parameter vector, packed by :meth:`LocalProblem.pack` (all in the follower's frame at k):
+**paper** (SPEC 3). Decision vector ``x = [U (p x 4, row-major), a (4), s (4)]``: ``U[h] =
+u[k+h|k]`` the plan in normalised units [body frame], ``a`` the auxiliary vector, ``s`` the
+diagonal of ``S``. Parameters, packed by :meth:`LocalProblem.pack` (the follower's frame at k):
 
 ===============  =========  =====================================================================
 name             shape      meaning
@@ -20,6 +18,36 @@ others_u         (n, p, 4)  l's inputs over the horizon (only with ``collision: 
 ===============  =========  =====================================================================
 
 Constraints ``g`` in order: rate (p x 4, linear), contraction (p), collision (n or n x p).
+
+**robust** (SPEC 7). ``x = [U, a, s, t (p)]`` and, for the recovery stage, ``sigma (p)`` after
+them; ``t_h >= 0`` relaxes the contraction row h by an exact penalty (``W_CONTRACTION t_h`` in
+the cost, zero whenever (25d) can be met), ``sigma_h >= 0`` every collision row of step h
+(``W_SEPARATION sigma_h``: the recovery stage restores separation as fast as the limits allow).
+The parameters replace ``others_d``/``others_u`` by the others' predicted path and margins:
+
+===============  ============  ==================================================================
+root_d0          (4,)          displacement to V0 at k, predicted (the formation's root)
+root_des         (4,)          its desired value: the offsets composed up the leader tree
+u_root           (p, 4)        V0's inputs over the horizon
+root_on          (1,)          1 when the vehicle followed is not V0 itself, else 0
+others_pos       (n, p+1, 2)   l's predicted horizontal position at k..k+p [m; i's frame at k]
+others_r         (n, p)        the collision radius against l over step h: ``d_safe +
+                               horizon_margin_m`` plus the uncertainty of l's position [m]
+others_active    (n,)          1 for a vehicle of the collision set, 0 for an empty slot
+===============  ============  ==================================================================
+
+The robust formulation measures the formation errors in the formation's frame (V0's heading
+less each vehicle's composed yaw offset, :func:`formation_error`), not the follower's, and its
+cost adds ``options.root_weight`` times the formation term (24) against V0 through the
+composed offset: each vehicle tracks its place in the whole formation as well as its leader,
+so that a transient is not passed on, amplified, from leader to follower down a long chain
+(string stability; a leader-predecessor scheme). Both were needed: either alone left a
+20-vehicle column's errors growing from follower to follower.
+
+A robust collision row keeps the whole straight segment between two samples clear, not only
+its ends: with ``A, B`` the relative positions at h-1 and h, ``M`` their midpoint and ``L =
+|B - A|``, every point P of the segment has ``|P| >= |M| - L/2``, so ``|M| - L/2 >= r`` (one
+smooth row per step) keeps the vehicles ``r`` apart in between samples too.
 """
 
 from __future__ import annotations
@@ -37,20 +65,49 @@ from ndmpc.model import symbolic as sym
 # constraint is slack by d_contraction, so the smoothing (1e-6 m at most) never binds.
 _NORM_EPS = 1e-12
 S_REGULARISATION = 1e-3
+W_CONTRACTION = 100.0  # exact penalty of t: far above (25d)'s multipliers (order 1 here)
+W_SEPARATION = 1e4  # exact penalty of sigma: above what any formation term pays per metre
+# each slack also costs its square: a penalty that is only linear leaves the QP's Hessian
+# singular in it, and DAQP then returns the slack a little below its bound (seen: -1.8e-7,
+# failing the primal test); at a slack of 0 the square adds nothing, so exactness is kept
+W_SLACK_CURVATURE = 1.0
+_DIST_EPS = 1e-6  # sqrt(|v|^2 + eps): smooth at v = 0, 1e-3 m off at most
+STAGES = ("nominal", "recovery")
 
 
 @dataclass(frozen=True)
 class ProblemShape:
-    """What the NLP's structure depends on (the compiled artefact is cached by this)."""
+    """What the NLP's structure depends on (the compiled artefact is cached by this).
+
+    ``collision`` is ``one_step`` or ``horizon`` (paper) or ``robust``; ``stage`` is
+    ``nominal`` or ``recovery`` (robust only).
+    """
 
     horizon: int
     n_others: int
     effort_reference: str
     collision: str
+    stage: str = "nominal"
+
+    @property
+    def robust(self) -> bool:
+        return self.collision == "robust"
 
     @property
     def n_x(self) -> int:
-        return 4 * self.horizon + 8
+        extra = (self.horizon if self.robust else 0) + (self.horizon if self.stage == "recovery" else 0)
+        return 4 * self.horizon + 8 + extra
+
+    @property
+    def x_slices(self) -> dict[str, slice]:
+        """Where ``U``, ``a``, ``s`` (and ``t``, ``sigma``) sit in the decision vector."""
+        p = self.horizon
+        out = {"U": slice(0, 4 * p), "a": slice(4 * p, 4 * p + 4), "s": slice(4 * p + 4, 4 * p + 8)}
+        if self.robust:
+            out["t"] = slice(4 * p + 8, 5 * p + 8)
+        if self.stage == "recovery":
+            out["sigma"] = slice(5 * p + 8, 6 * p + 8)
+        return out
 
 
 @dataclass
@@ -77,17 +134,25 @@ class LocalProblem:
         u_leader: np.ndarray,
         u_applied: np.ndarray,
         u_prev_plan: np.ndarray,
-        others_d: np.ndarray,
         others_active: np.ndarray,
+        others_d: np.ndarray | None = None,
         others_u: np.ndarray | None = None,
+        others_pos: np.ndarray | None = None,
+        others_r: np.ndarray | None = None,
+        root: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
     ) -> np.ndarray:
-        """Pack the information of sample k into the parameter vector (shapes as the table)."""
-        parts = [d0, d_des, u_leader, u_applied, u_prev_plan, others_d, others_active]
-        if self.shape.collision == "horizon":
-            if others_u is None:
-                raise ValueError("collision: horizon needs the others' inputs (others_u)")
-            parts.append(others_u)
-        return np.concatenate([np.asarray(a, dtype=float).ravel() for a in parts])
+        """Pack the information of sample k into the parameter vector (shapes as the tables;
+        ``root`` is ``(root_d0, root_des, u_root, root_on)``)."""
+        given = {"others_d": others_d, "others_u": others_u, "others_pos": others_pos, "others_r": others_r}
+        if root is not None:
+            given.update(zip(("root_d0", "root_des", "u_root", "root_on"), root, strict=True))
+        parts = {"d0": d0, "d_des": d_des, "u_leader": u_leader, "u_applied": u_applied, "u_prev_plan": u_prev_plan,
+                 "others_active": others_active, **given}
+        names = list(self.slices)
+        missing = [n for n in names if parts.get(n) is None]
+        if missing:
+            raise ValueError(f"{self.shape.collision} collision needs {', '.join(missing)}")
+        return np.concatenate([np.asarray(parts[n], dtype=float).ravel() for n in names])
 
     def hash(self) -> str:
         """A digest of the NLP's expressions: a compiled artefact is valid for equal digests."""
@@ -105,12 +170,17 @@ def agent_terms(
     u_lead: ca.SX,
     u_applied: ca.SX,
     u_prev_plan: ca.SX | None,
+    contraction_slack: ca.SX | None = None,
+    frame_angles: list[ca.SX] | None = None,
 ) -> tuple[ca.SX, list[ca.SX], list[ca.SX]]:
     """Cost (24) and constraints (25d), (25g) of one agent over the horizon.
 
     ``U`` (4, p) own plan (column h is ``u[k+h|k]``), ``a`` and ``s`` (4,), ``d0`` and ``d_des``
     (4,), ``u_lead`` (4, p) the leader's inputs (parameters for an agent, decision variables
-    in a centralised problem), ``u_applied`` (4,), ``u_prev_plan`` (4, p-1) or None for p = 1.
+    in a centralised problem), ``u_applied`` (4,), ``u_prev_plan`` (4, p-1) or None for p = 1;
+    ``contraction_slack`` (p,) the robust formulation's ``t``, subtracted from row h;
+    ``frame_angles`` (p of them): the error measured in the formation's frame
+    (:func:`formation_error`), not the follower's.
 
     Returns the cost, the rate-constraint rows (each (4,), bounded by ``+-Ts^2 a_max``) and
     the contraction rows (each scalar, ``<= 0``).
@@ -126,12 +196,12 @@ def agent_terms(
         u_h = U[:, h]
         d_psi = d[3]
         # effort term: the paper's mu |u|^2, or (option) relative to the leader's input
-        if scenario.options.effort_reference == "leader":
+        if scenario.effort_reference == "leader":
             effort = u_h - sym.rotate_body_to_earth(d_psi, u_lead[:, h])
         else:
             effort = u_h
         d = sym.formation_update(d, u_h, u_lead[:, h])  # d[k+h+1|k]
-        e = d - d_des
+        e = formation_error(d, d_des, frame_angles[h]) if frame_angles is not None else d - d_des
         f += rho[0] * e[0] ** 2 + rho[1] * e[1] ** 2 + rho[2] * e[2] ** 2
         f += rho[3] * ca.sin(e[3] / 2) ** 2
         f += w.nu * ca.sumsqr(a_h) + w.mu * ca.sumsqr(effort)
@@ -145,7 +215,8 @@ def agent_terms(
         # (both sides are >= 0): C1 everywhere, polynomial in (a, s), no norm of a.
         norm_e = ca.sqrt(ca.sumsqr(e[:3]) + _NORM_EPS)
         excess = ca.fmax(0, norm_e - scenario.safety.d_contraction_m)
-        g_contr.append(excess**2 - ca.sumsqr(a_h))
+        row = excess**2 - ca.sumsqr(a_h)
+        g_contr.append(row if contraction_slack is None else row - contraction_slack[h])
         a_h = s * a_h
     # The cost reaches (a, s) only through a_h = S^h a; at a = 0 it is flat in s, a degenerate
     # optimum on which Newton-type solvers converge only linearly. A tiny pull of s towards the
@@ -155,20 +226,67 @@ def agent_terms(
     return f, g_rate, g_contr
 
 
-def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
-    """Build the NLP (25) for one agent that knows ``n_others`` other vehicles.
+def formation_error(d: ca.SX, d_des: ca.SX, angle: ca.SX) -> ca.SX:
+    """The error of a displacement ``d`` (4,) [follower's frame] against ``d~``, its horizontal
+    part measured in the formation's frame: ``R(angle) d_xy - d~_xy`` with ``angle`` the
+    follower's heading less the heading the formation wants of it (``V0's heading - its composed
+    yaw offset``, :func:`formation_angles`). Where the follower flies its desired heading it is
+    the paper's ``d - d~``. In the follower's own frame (the paper's) a heading error alone
+    swings the target around the leader by the offset's length times the error: metres for a
+    vehicle far down a chain, which its follower then follows and amplifies; in the leader's
+    frame the leader's heading error does the same. In the formation's frame neither does."""
+    c, s = ca.cos(angle), ca.sin(angle)
+    return ca.vertcat(c * d[0] - s * d[1] - d_des[0], s * d[0] + c * d[1] - d_des[1],
+                      d[2] - d_des[2], d[3] - d_des[3])
+
+
+def root_displacements(U: ca.SX, root_d0: ca.SX, u_root: ca.SX) -> list[ca.SX]:
+    """V0's displacement from this vehicle at k+1..k+p (follower's frame), along the plan ``U``
+    (4, p) and V0's inputs ``u_root`` (4, p): the exact update (17)-(18)."""
+    out, d = [], root_d0
+    for h in range(U.shape[1]):
+        d = sym.formation_update(d, U[:, h], u_root[:, h])
+        out.append(d)
+    return out
+
+
+def formation_angles(root_d: list[ca.SX], root_des: ca.SX) -> list[ca.SX]:
+    """Per step, this vehicle's heading less the one the formation wants of it:
+    ``psi_i - (psi_0 - root_des_psi) = root_des_psi - d_root_psi``."""
+    return [root_des[3] - d[3] for d in root_d]
+
+
+def tracking_cost(scenario: Scenario, root_d: list[ca.SX], root_des: ca.SX, angles: list[ca.SX]) -> ca.SX:
+    """The formation term of (24) against V0, ``sum_h <e[h]>^2`` with ``e`` its displacements
+    ``root_d`` against the composed offset ``root_des``, in the formation's frame."""
+    rho = np.asarray(scenario.weights.rho, dtype=float)
+    f = 0
+    for d, angle in zip(root_d, angles, strict=True):
+        e = formation_error(d, root_des, angle)
+        f += rho[0] * e[0] ** 2 + rho[1] * e[1] ** 2 + rho[2] * e[2] ** 2 + rho[3] * ca.sin(e[3] / 2) ** 2
+    return f
+
+
+def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal") -> LocalProblem:
+    """Build the NLP (25) for one agent that knows ``n_others`` other vehicles, in the
+    scenario's formulation (``stage``: ``nominal``, or ``recovery`` for the robust one's
+    separation-restoring solve).
 
     Weights, limits and distances come from the scenario and are baked into the expressions;
     everything that changes from sample to sample is a parameter.
     """
+    if stage not in STAGES or (stage == "recovery" and not scenario.robust):
+        raise ValueError(f"stage {stage!r}: the {scenario.options.formulation} formulation has no such stage")
     p_h = scenario.horizon
-    opts = scenario.options
-    shape = ProblemShape(p_h, n_others, opts.effort_reference, opts.collision)
+    collision = "robust" if scenario.robust else scenario.options.collision
+    shape = ProblemShape(p_h, n_others, scenario.effort_reference, collision, stage)
 
     U = ca.SX.sym("U", 4, p_h)  # column h is u[k+h|k]
     a = ca.SX.sym("a", 4)
     s = ca.SX.sym("s", 4)
-    x = ca.vertcat(ca.reshape(U, -1, 1), a, s)
+    t = ca.SX.sym("t", p_h) if shape.robust else None
+    sigma = ca.SX.sym("sigma", p_h) if stage == "recovery" else None
+    x = ca.vertcat(ca.reshape(U, -1, 1), a, s, *([t] if t is not None else []), *([sigma] if sigma is not None else []))
     slices = parameter_slices(shape)
     P = ca.SX.sym("P", max(sl.stop for sl in slices.values()))
 
@@ -176,27 +294,49 @@ def build_problem(scenario: Scenario, n_others: int) -> LocalProblem:
         return P[slices[name]]
 
     u_prev_plan = ca.reshape(par("u_prev_plan"), 4, p_h - 1) if p_h > 1 else None
+    angles = root_d = None
+    if shape.robust:
+        root_d = root_displacements(U, par("root_d0"), ca.reshape(par("u_root"), 4, p_h))
+        angles = formation_angles(root_d, par("root_des"))
     f, g_rate, g_contr = agent_terms(scenario, U, a, s, par("d0"), par("d_des"),
                                      ca.reshape(par("u_leader"), 4, p_h),  # row-major (p, 4) -> column h
-                                     par("u_applied"), u_prev_plan)
-    g_coll = collision_rows(scenario, shape, U, par) if n_others else []
+                                     par("u_applied"), u_prev_plan, contraction_slack=t, frame_angles=angles)
+    if shape.robust:
+        f += W_CONTRACTION * ca.sum1(t) + W_SLACK_CURVATURE * ca.sumsqr(t)
+        f += par("root_on") * scenario.options.root_weight * tracking_cost(scenario, root_d, par("root_des"), angles)
+        g_coll = robust_collision_rows(scenario, shape, U, par, sigma) if n_others else []
+        if sigma is not None:
+            f += W_SEPARATION * ca.sum1(sigma) + W_SLACK_CURVATURE * ca.sumsqr(sigma)
+    else:
+        g_coll = collision_rows(scenario, shape, U, par) if n_others else []
     g = ca.vertcat(*g_rate, *g_contr, *g_coll)
-    u_max = scenario.u_max
+    lbx, ubx = _variable_bounds(scenario, shape)
     du_max = scenario.du_max
-    lbx = np.concatenate([np.tile(-u_max, p_h), np.full(4, -np.inf), np.zeros(4)])
-    ubx = np.concatenate([np.tile(u_max, p_h), np.full(4, np.inf), np.full(4, scenario.safety.s_max)])
     lbg = np.concatenate([np.tile(-du_max, p_h), np.full(p_h, -np.inf), np.zeros(len(g_coll))])
     ubg = np.concatenate([np.tile(du_max, p_h), np.zeros(p_h), np.full(len(g_coll), np.inf)])
     return LocalProblem(scenario, shape, x, P, f, g, lbx, ubx, lbg, ubg, slices)
 
 
+def _variable_bounds(scenario: Scenario, shape: ProblemShape) -> tuple[np.ndarray, np.ndarray]:
+    """Box (25f) on U, a free, 0 <= s <= s_max (25c), slacks >= 0."""
+    p_h, u_max = shape.horizon, scenario.u_max
+    lbx = [np.tile(-u_max, p_h), np.full(4, -np.inf), np.zeros(4)]
+    ubx = [np.tile(u_max, p_h), np.full(4, np.inf), np.full(4, scenario.safety.s_max)]
+    slacks = shape.n_x - (4 * p_h + 8)
+    return np.concatenate([*lbx, np.zeros(slacks)]), np.concatenate([*ubx, np.full(slacks, np.inf)])
+
+
 def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
-    """Where each parameter of the module docstring's table sits in the parameter vector."""
+    """Where each parameter of the module docstring's tables sits in the parameter vector."""
     p_h, n = shape.horizon, shape.n_others
-    names_sizes = [("d0", 4), ("d_des", 4), ("u_leader", 4 * p_h), ("u_applied", 4), ("u_prev_plan", 4 * (p_h - 1)),
-                   ("others_d", 4 * n), ("others_active", n)]
-    if shape.collision == "horizon":
-        names_sizes.append(("others_u", 4 * p_h * n))
+    names_sizes = [("d0", 4), ("d_des", 4), ("u_leader", 4 * p_h), ("u_applied", 4), ("u_prev_plan", 4 * (p_h - 1))]
+    if shape.robust:
+        names_sizes += [("root_d0", 4), ("root_des", 4), ("u_root", 4 * p_h), ("root_on", 1),
+                        ("others_pos", 2 * (p_h + 1) * n), ("others_r", p_h * n), ("others_active", n)]
+    else:
+        names_sizes += [("others_d", 4 * n), ("others_active", n)]
+        if shape.collision == "horizon":
+            names_sizes.append(("others_u", 4 * p_h * n))
     slices: dict[str, slice] = {}
     offset = 0
     for name, size in names_sizes:
@@ -206,7 +346,7 @@ def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
 
 
 def collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par) -> list[ca.SX]:
-    """The collision constraints (each ``>= 0``), against every other vehicle l:
+    """The paper formulation's collision constraints (each ``>= 0``), against every other l:
 
     - ``one_step`` (21): ``|M (A d_li + B u_i)|^2 = |d_li_xy - u_i_xy|^2 >= (d_safe + sqrt(2) v_bar)^2``;
     - ``horizon``: at every step of the horizon, in i's frame at k, l's position predicted by its
@@ -226,13 +366,7 @@ def collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par) -> li
         return rows
     r = scenario.safety.d_safe_m + scenario.options.horizon_margin_m
     others_u = ca.reshape(par("others_u"), 4, p_h * n)
-    own_pos = ca.SX.zeros(2)
-    own_psi = 0
-    own_track = []
-    for h in range(p_h):
-        own_pos = own_pos + _rot2(own_psi, U[0:2, h])
-        own_psi = own_psi + U[3, h]
-        own_track.append(own_pos)
+    own_track = own_positions(U)
     for l in range(n):
         pos = others_d[0:2, l]
         psi = others_d[3, l]
@@ -240,7 +374,43 @@ def collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par) -> li
             u_l = others_u[:, l * p_h + h]
             pos = pos + _rot2(psi, u_l[0:2])
             psi = psi + u_l[3]
-            rows.append(active[l] * (ca.sumsqr(pos - own_track[h]) - r**2))
+            rows.append(active[l] * (ca.sumsqr(pos - own_track[h + 1]) - r**2))
+    return rows
+
+
+def own_positions(U: ca.SX) -> list[ca.SX]:
+    """This vehicle's horizontal positions at k..k+p along its plan ``U`` (4, p), in its own
+    frame at k (the first is the origin): the kinematics (14) rolled out symbolically."""
+    own_pos = ca.SX.zeros(2)
+    own_psi = 0
+    track = [own_pos]
+    for h in range(U.shape[1]):
+        own_pos = own_pos + _rot2(own_psi, U[0:2, h])
+        own_psi = own_psi + U[3, h]
+        track.append(own_pos)
+    return track
+
+
+def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par,
+                          sigma: ca.SX | None) -> list[ca.SX]:
+    """The robust formulation's collision rows (each ``>= 0``), l by l and step by step:
+    ``|M| - L/2 - r_lh (+ sigma_h)``, the segment between samples h-1 and h kept clear (module
+    docstring), against l's predicted path ``others_pos`` with radius ``others_r``."""
+    n, p_h = shape.n_others, shape.horizon
+    pos = ca.reshape(par("others_pos"), 2 * (p_h + 1), n)  # column l: x0, y0, x1, y1, ...
+    radius = ca.reshape(par("others_r"), p_h, n)
+    active = par("others_active")
+    own = own_positions(U)
+    rows = []
+    for l in range(n):
+        rel = [pos[2 * h : 2 * h + 2, l] - own[h] for h in range(p_h + 1)]
+        for h in range(1, p_h + 1):
+            mid = 0.5 * (rel[h - 1] + rel[h])
+            chord = rel[h] - rel[h - 1]
+            row = ca.sqrt(ca.sumsqr(mid) + _DIST_EPS) - 0.5 * ca.sqrt(ca.sumsqr(chord) + _DIST_EPS) - radius[h - 1, l]
+            if sigma is not None:
+                row = row + sigma[h - 1]
+            rows.append(active[l] * row)
     return rows
 
 

@@ -216,7 +216,8 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
         cfg = str(config)
         procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log"))
         for vid in scenario.ids:
-            procs.append(_spawn(["agent", "--config", cfg, "--id", str(vid), *common], logs / f"agent_{vid}.log"))
+            if vid not in scenario.faults.dead_agents:
+                procs.append(_spawn(["agent", "--config", cfg, "--id", str(vid), *common], logs / f"agent_{vid}.log"))
         supervisor = _spawn(_supervisor_argv(config, out, common, options), logs / "supervisor.log", pipe=True)
         procs.append(supervisor)
         bar = sys.stderr.isatty() if options.bar is None else options.bar

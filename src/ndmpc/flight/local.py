@@ -21,6 +21,7 @@ from ndmpc.config import Scenario
 from ndmpc.control.agent import Agent, make_agents
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.reference import VirtualLeader
+from ndmpc.model import fallback_plan
 from ndmpc.output.record import FlightRecord
 from ndmpc.plant.network import Network
 from ndmpc.plant.world import World
@@ -46,13 +47,15 @@ def simulate(
         pass their own to watch the solvers).
     """
     K = scenario.steps
-    agents = agents if agents is not None else make_agents(scenario)
+    agents = agents if agents is not None else make_agents(scenario)  # dead agents' are never asked
     world = World(scenario)
     net = Network(scenario)
     leader = VirtualLeader(scenario)
     rec = FlightRecord.empty(scenario)
     rec.q[0] = world.q
     u_applied = np.zeros_like(world.q)
+    dead = set(scenario.faults.dead_agents)
+    last_plan = np.zeros((len(world.ids), scenario.horizon, 4))
     ran = K
     for k in range(K):
         if should_stop is not None and should_stop():
@@ -63,11 +66,18 @@ def simulate(
         rec.plans[k, 0] = leader.plan(k)
         u[0] = rec.plans[k, 0, 0]
         for n, vid in enumerate(scenario.ids, start=1):
-            dec = agents[vid].step(k, world.q[n], u_applied[n], due.get(vid, ()))
-            u[n] = dec.u
-            rec.plans[k, n] = dec.plan
-            rec.put_diagnostics(k, n - 1, dec.diagnostics)
-        net.send(k, [Broadcast(vid, k, world.q[n].copy(), rec.plans[k, n].copy()) for n, vid in enumerate(world.ids)])
+            if vid in dead:  # no agent: the inner loop flies out the last plan and hovers
+                net.stats.undeliverable += len(due.get(vid, ()))
+                rec.plans[k, n] = fallback_plan(last_plan[n], u_applied[n], scenario.u_max, scenario.du_max)
+                rec.lost[k, n - 1] = rec.fallback[k, n - 1] = True
+            else:
+                dec = agents[vid].step(k, world.q[n], u_applied[n], due.get(vid, ()))
+                rec.plans[k, n] = dec.plan
+                rec.put_diagnostics(k, n - 1, dec.diagnostics)
+            u[n] = rec.plans[k, n, 0]
+        last_plan = rec.plans[k].copy()
+        net.send(k, [Broadcast(vid, k, world.q[n].copy(), rec.plans[k, n].copy()) for n, vid in enumerate(world.ids)
+                     if vid not in dead])
         rec.u[k] = u
         world.apply(u)
         rec.q[k + 1] = world.q

@@ -80,7 +80,8 @@ class Supervisor:
         self.net = Network(scenario)
         self.sources = {vid: listens_to(scenario, vid) for vid in scenario.ids}
         self.sources[VIRTUAL_LEADER_ID] = []
-        self.gone: set[int] = set()  # vehicles whose process is gone (read by the clock thread)
+        self.dead = set(scenario.faults.dead_agents)  # agents that never run (faults.dead_agents)
+        self.gone: set[int] = set(self.dead)  # vehicles whose process is gone (read by the clock thread)
         self.membership: queue.SimpleQueue[tuple[str, int]] = queue.SimpleQueue()  # ("lost" | "back", id)
         self.events: list[dict] = []  # lost and rejoined, with the sample they took effect
         self.leader_lost_samples = 0
@@ -128,7 +129,7 @@ class Supervisor:
         self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids}
         self._stop = publisher(s, keys.stop(self.run))
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0))
-        expected = {"agent": {str(v) for v in self.sc.ids}, "leader": {"0"}}
+        expected = {"agent": {str(v) for v in self.sc.ids if v not in self.dead}, "leader": {"0"}}
         deadline = time.monotonic() + startup_timeout_s
         missing: dict[str, set[str]] = dict(expected)
         while time.monotonic() < deadline and not self.stop_requested.is_set():
@@ -158,6 +159,8 @@ class Supervisor:
         if role not in ("agent", "leader") or not vid_text.isdigit() or int(vid_text) not in self.world.row:
             return
         vid = int(vid_text)
+        if vid in self.dead:
+            return  # its agent is not part of this flight, whoever runs it
         if sample.kind == zenoh.SampleKind.DELETE:
             if self.sc.faults.on_agent_loss == "end":
                 if not self.stop_requested.is_set():

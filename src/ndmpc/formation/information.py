@@ -136,3 +136,40 @@ class Inbox:
             return False
         self.news[message.vehicle] = message
         return True
+
+
+def held_steps(ages: np.ndarray, plan_len: int, horizon: int, hold_age: int) -> np.ndarray:
+    """How many of the samples rolled to reach k+h (h = 1..p) lie past the end of each
+    sender's published plan, where its last element is only held (SPEC 4) and its true motion
+    unknown: ``max(0, age + h - P)``; for data older than ``hold_age`` (a vehicle taken to have
+    stopped, :func:`predict_aged`) frozen at ``max(0, hold_age - P)``.
+
+    Parameters
+    ----------
+    ages : (n,) ``k - stamp`` of each sender's freshest data [samples].
+
+    Returns
+    -------
+    (n, horizon) integers.
+    """
+    ages = np.asarray(ages)[:, None]
+    h = np.arange(1, horizon + 1)[None, :]
+    moving = np.maximum(0, ages + h - plan_len)
+    held = np.full_like(moving, max(0, hold_age - plan_len))
+    return np.where(ages > hold_age, held, moving)
+
+
+def uncertainty_m(steps: np.ndarray, du_xy: float, u_xy: float) -> np.ndarray:
+    """How far a vehicle can be from where its held plan puts it after ``steps`` samples past
+    the plan's end [m]: its velocity drifts from the held one by at most its rate limit a
+    sample (``du_xy = |Ts^2 a_max_xy|``) and never by more than twice its top speed (``u_xy``),
+    so the distance grows by ``min(j du_xy, 2 u_xy)`` in the j-th such sample: at most its speed
+    limit per sample (SPEC 7), and much less at first.
+
+    ``steps`` any shape of integers; returns the same shape.
+    """
+    steps = np.asarray(steps)
+    top = int(steps.max(initial=0))
+    j = np.arange(1, top + 1)
+    cumulative = np.concatenate([[0.0], np.cumsum(np.minimum(j * du_xy, 2.0 * u_xy))])
+    return cumulative[steps]

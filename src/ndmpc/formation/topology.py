@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 
 
@@ -23,3 +25,17 @@ def listens_to(scenario: Scenario, vehicle_id: int) -> list[int]:
     constraint (21), l = 1..N, l != i)."""
     others = [v for v in scenario.ids if v != vehicle_id]
     return sorted({*ancestors(scenario, vehicle_id), *others})
+
+
+def collision_set(own_xy: np.ndarray, known_xy: np.ndarray, reach_m: float) -> np.ndarray:
+    """Who is near (SPEC 8): the indices of the vehicles whose last known horizontal position
+    ``known_xy`` (n, 2) [m; earth frame] is within ``reach_m`` of ``own_xy`` (2,), nearest first.
+
+    With ``reach_m`` the collision radius plus what both can travel within the horizon and the
+    worst delay (:attr:`ndmpc.config.Scenario.collision_reach_m`), a vehicle outside the set
+    cannot come within the radius during the horizon: leaving it out is exact.
+    """
+    dist = np.hypot(*(np.asarray(known_xy, dtype=float) - np.asarray(own_xy, dtype=float)[None, :]).T) \
+        if len(known_xy) else np.zeros(0)
+    near = np.flatnonzero(dist < reach_m)
+    return near[np.argsort(dist[near], kind="stable")]

@@ -72,6 +72,7 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
             "solve_ms": percentiles(record.solve_ms),
         },
         "faults": fault_metrics(record),
+        "robust": robust_metrics(record, scenario),
         "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
         "wall_s": float(wall_s),
     }
@@ -102,6 +103,26 @@ def fault_metrics(record: FlightRecord) -> dict[str, Any]:
     return out
 
 
+def robust_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]:
+    """What the robust formulation had to do (``metrics.json``: ``robust``), in total and per
+    agent: solves with (25d) relaxed, recovery solves (separation could not be kept), last
+    resorts (every solve failed), and the collision sets' sizes (largest, median) and the
+    members dropped for want of slots."""
+    flown = np.isfinite(record.solve_ms)
+    out: dict[str, Any] = {"formulation": scenario.options.formulation, "relaxations": int(record.relaxed.sum()),
+                           "recoveries": int(record.recovery.sum()), "last_resorts": int(record.last_resort.sum()),
+                           "last_resort_fraction": float(record.last_resort.sum() / max(1, flown.sum())),
+                           "collision_set": {"max": int(record.neighbours[flown].max(initial=0)),
+                                             "median": float(np.median(record.neighbours[flown])) if flown.any() else 0.0,
+                                             "dropped": int(record.dropped.sum())},
+                           "agents": {}}
+    for n, vid in enumerate(record.ids[1:]):
+        out["agents"][str(int(vid))] = {"relaxations": int(record.relaxed[:, n].sum()),
+                                        "recoveries": int(record.recovery[:, n].sum()),
+                                        "last_resorts": int(record.last_resort[:, n].sum())}
+    return out
+
+
 def write_metrics(metrics: dict[str, Any], path: str | Path) -> None:
     Path(path).write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
 
@@ -121,6 +142,7 @@ def summary(metrics: dict, out: Path) -> str:
         f"deadline misses {s['deadline_misses']}, rescued {s['sqp_rescued_by_ipopt']}; "
         f"solve ms p50 {s['solve_ms']['p50']:.3f} p99 {s['solve_ms']['p99']:.3f}\n"
         + _faults_line(metrics)
+        + _robust_line(metrics)
         + f"  artefacts in {out}/"
     )
 
@@ -135,3 +157,13 @@ def _faults_line(metrics: dict) -> str:
             f"{modes['hold']}, reparent {modes['reparent']}), {f['lost_samples']} agent-samples lost, "
             f"{f['rejoins']} rejoins; network lost {net.get('lost', 0)}, cut {net.get('cut', 0)} of "
             f"{net.get('sent', 0)} messages\n")
+
+
+def _robust_line(metrics: dict) -> str:
+    """One line on what the robust formulation did, when it is the one flown."""
+    r = metrics.get("robust", {})
+    if r.get("formulation") != "robust":
+        return ""
+    cs = r["collision_set"]
+    return (f"  robust: {r['relaxations']} relaxed, {r['recoveries']} recoveries, {r['last_resorts']} last resorts; "
+            f"collision sets up to {cs['max']} (median {cs['median']:g}), {cs['dropped']} dropped\n")

@@ -1,0 +1,79 @@
+"""The robust formulation's geometry in numpy, and its last resort (SPEC 7).
+
+When every solve of a sample fails, the vehicle brakes towards hovering within its rate limits,
+on the braking plan that keeps it clearest of the others' predicted paths: straight braking,
+or braking while side-stepping left or right of its heading, and SPEC 3's fallback (the
+previous plan's next element), whichever leaves the most clearance (straight braking when
+several keep every segment clear). Clearance is measured as the robust collision rows measure it
+(:func:`ndmpc.control.problem.robust_collision_rows`): the straight segment between two samples
+must stay ``r`` away from the other's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ndmpc.model import clip_to_limits, fallback_plan
+
+
+def own_track(plan: np.ndarray) -> np.ndarray:
+    """(p+1, 2) horizontal positions at k..k+p along ``plan`` (p, 4) [normalised; body frame],
+    in the vehicle's frame at k (the first is the origin): the kinematics (14) rolled out."""
+    psi = np.concatenate([[0.0], np.cumsum(plan[:, 3])])[:-1]
+    c, s = np.cos(psi), np.sin(psi)
+    steps = np.stack([c * plan[:, 0] - s * plan[:, 1], s * plan[:, 0] + c * plan[:, 1]], axis=1)
+    return np.vstack([np.zeros(2), np.cumsum(steps, axis=0)])
+
+
+def clearance(plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Per step h = 1..p, the least ``|M| - L/2 - r`` over the active others (module docstring;
+    ``>= 0``: the segment is clear); +inf where there is no active other.
+
+    Parameters
+    ----------
+    plan : (p, 4) own plan.
+    others_pos : (n, p+1, 2) the others' predicted positions [m; own frame at k].
+    others_r : (n, p) radii [m].
+    active : (n,) 1 for a vehicle of the collision set.
+    """
+    p = plan.shape[0]
+    on = np.asarray(active) > 0.5
+    if not on.any():
+        return np.full(p, np.inf)
+    rel = others_pos[on] - own_track(plan)[None]  # (n, p+1, 2)
+    mid = 0.5 * (rel[:, 1:] + rel[:, :-1])
+    chord = rel[:, 1:] - rel[:, :-1]
+    gap = np.linalg.norm(mid, axis=-1) - 0.5 * np.linalg.norm(chord, axis=-1) - others_r[on]
+    return gap.min(axis=0)
+
+
+def braking_plans(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray,
+                  du_max: np.ndarray) -> list[tuple[str, np.ndarray]]:
+    """The candidates of the last resort, each (p, 4) within box and rate limits: braking
+    straight to a hover, braking while side-stepping left and right (the body y input ramped
+    towards its limit), and SPEC 3's fallback."""
+    p = previous_plan.shape[0]
+    out = []
+    for name, lateral in (("brake", 0.0), ("brake-left", 1.0), ("brake-right", -1.0)):
+        plan = np.empty((p, 4))
+        prev = np.asarray(u_applied, dtype=float)
+        for h in range(p):
+            target = np.zeros(4)
+            target[1] = lateral * u_max[1]
+            prev = plan[h] = clip_to_limits(target, prev, u_max, du_max)
+        out.append((name, plan))
+    out.append(("fallback", fallback_plan(previous_plan, u_applied, u_max, du_max)))
+    return out
+
+
+def last_resort_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray,
+                     others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray) -> tuple[str, np.ndarray]:
+    """The braking plan that stays clearest of the others (the first of :func:`braking_plans`
+    whose every segment is clear, else the one with the largest least clearance)."""
+    scored = [(name, plan, float(clearance(plan, others_pos, others_r, active).min()))
+              for name, plan in braking_plans(previous_plan, u_applied, u_max, du_max)]
+    clear = [(name, plan) for name, plan, gap in scored if gap >= 0]
+    if clear:
+        return clear[0]
+    name, plan, _ = max(scored, key=lambda c: c[2])
+    return name, plan

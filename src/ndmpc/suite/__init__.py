@@ -1,0 +1,2 @@
+"""The robustness suite: many flights in parallel, judged and tabulated (``ndmpc suite``,
+``ndmpc sweep``)."""
