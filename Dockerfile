@@ -38,7 +38,10 @@ ENV PYTHONUNBUFFERED=1 \
 # gcc at run time too: a scenario of another shape than the bundled ones is compiled on start
 RUN command -v gcc >/dev/null || (apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*) \
- && groupadd --gid "$GID" ndmpc && useradd --uid "$UID" --gid "$GID" --create-home --shell /bin/sh ndmpc
+ && groupadd --gid "$GID" ndmpc && useradd --uid "$UID" --gid "$GID" --create-home --shell /bin/sh ndmpc \
+ && mkdir -m 1777 /keys
+# /keys: compose's flight-key volume starts as a copy of it, writable by whatever NDMPC_UID runs
+# the router (sticky: one user's key cannot be replaced by another's)
 COPY --from=build /opt/venv /opt/venv
 COPY --from=build /opt/ndmpc-cache /opt/ndmpc-cache
 USER ndmpc

@@ -13,6 +13,11 @@
 # (default 1000:1000; `NDMPC_UID=$(id -u) NDMPC_GID=$(id -g) docker compose up` for yours: the
 # folder ships with the repository, so it is the cloner's). Settings by environment:
 # NDMPC_CONFIG, NDMPC_RUN_ID, NDMPC_RERUN_CONNECT, NDMPC_IMAGE, NDMPC_BASE_IMAGE (README).
+#
+# Every message of the flight is authenticated with a flight key (README, Security): the router
+# makes a fresh one for each `up`, before it answers, into the volume `flight-key`, which only the
+# flight's containers mount (`docker compose down -v` removes it). A finished flight's folder is never
+# overwritten: a second flight needs another NDMPC_RUN_ID (or remove runs/<run id>).
 
 x-ndmpc: &ndmpc
   image: ${NDMPC_IMAGE:-ndmpc:local}
@@ -27,13 +32,17 @@ x-ndmpc: &ndmpc
     NDMPC_ZENOH_MODE: client
     NDMPC_ZENOH_CONNECT: tcp/router:7447
     NDMPC_NO_MULTICAST: "1"
+    NDMPC_KEY_FILE: /keys/flight.key
     NDMPC_RERUN_CONNECT: ${NDMPC_RERUN_CONNECT:-}
   networks: [flight]
 
+# the flight's processes: after the router answers (and so the key is made), which they read
 x-after-router: &after-router
   depends_on:
     router:
       condition: service_healthy
+  volumes:
+    - flight-key:/keys:ro
 
 x-agent: &agent
   <<: [*ndmpc, *after-router]
@@ -42,7 +51,11 @@ x-agent: &agent
 services:
   router:
     <<: *ndmpc
-    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--exit-with-supervisor"]
+    # a fresh flight key per `up` (owner-only: the flight's user), then the router itself
+    entrypoint: ["sh", "-c"]
+    command: ["ndmpc make-key --out /keys/flight.key && exec ndmpc router --listen tcp/0.0.0.0:7447 --exit-with-supervisor"]
+    volumes:
+      - flight-key:/keys
     environment:
       <<: *env
       NDMPC_ZENOH_MODE: router
@@ -77,6 +90,7 @@ services:
     <<: [*ndmpc, *after-router]
     command: ["supervisor", "--out", "/runs/${NDMPC_RUN_ID:-compose}"]
     volumes:
+      - flight-key:/keys:ro
       - ${NDMPC_RUNS_DIR:-./runs}:/runs
 
   # replays the flight's recording once the supervisor has finished it, in the web viewer:
@@ -96,3 +110,6 @@ services:
 
 networks:
   flight: {}
+
+volumes:
+  flight-key: {}

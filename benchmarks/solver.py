@@ -11,6 +11,11 @@ do-mpc (what a user would reach for; it cannot express the auxiliary ``a``, ``S`
 SQP active-set method like the paper's MATLAB solver) on every ``--slsqp-every``-th problem;
 do-mpc and scipy need the ``bench`` extra. Prints p50 / p99 / max per solve, the ratio to
 the fast path, and how far each solver's cost is from Ipopt's.
+
+Then the robust formulation (SPEC 7, every scenario's default but the paper's) on the same
+scenario: the nominal problems its agents met (recorded from a robust flight of
+``configs/paper.yaml``), solved by its fast path and by Ipopt in this run, beside the paper
+formulation's fast path: the robust default's cost per solve against the paper's.
 """
 
 from __future__ import annotations
@@ -154,8 +159,31 @@ def main() -> int:
     print(table(rows, ["solver", "p50 ms", "p99 ms", "max ms", "success", "p50 / fast", "cost rel diff p99"]))
     print(f"fast path: {fast.resolves} solves needed the second call (complementarity), timed within their solve; "
           f"the same cost as the reference (1e-6 relative) on {same} of the {len(both)} problems both solved")
-    write_json(args.out, {"machine": machine(), "problems": len(problems), "results": results})
+    robust = robust_formulation(sc, results["fast path (sqp+daqp as C, ctypes)"], problem)
+    write_json(args.out, {"machine": machine(), "problems": len(problems), "results": results, "robust": robust})
     return 0
+
+
+def robust_formulation(sc, paper_fast: dict, paper_problem) -> dict:
+    """The robust formulation's nominal problems on the paper's scenario, fast path and Ipopt."""
+    rsc = sc.model_copy(update={"options": sc.options.model_copy(update={"formulation": "robust"})})
+    problems, ctrls = record_problems(rsc)
+    problem = next(iter(ctrls.values())).problem
+    solvers = {"robust: fast path (sqp+daqp as C, ctypes)": (CompiledSqp(problem, rsc.solver.max_iter), True),
+               "robust: ipopt (CasADi defaults)": (NlpSolver(problem, "ipopt", 3000, ipopt_defaults=True), False)}
+    out = {name: time_solves(s, problems, warm_duals=duals) for name, (s, duals) in solvers.items()}
+    rows = [["paper: fast path (the first table)", paper_fast["p50_ms"], paper_fast["p99_ms"], paper_fast["max_ms"],
+             f"{paper_fast['success']}/{paper_fast['solves']}"]]
+    for name, r in out.items():
+        rows.append([name, r["p50_ms"], r["p99_ms"], r["max_ms"], f"{r['success']}/{r['solves']}"])
+        del r["costs"], r["ok"]
+    recoveries = sum(c.stats.recoveries for c in ctrls.values())
+    print(f"\nthe robust formulation on the same scenario: {len(problems)} nominal problems "
+          f"({problem.shape.n_x} variables, {problem.g.shape[0]} constraints; paper: {paper_problem.shape.n_x}, "
+          f"{paper_problem.g.shape[0]}), "
+          f"{recoveries} recovery solves in the flight")
+    print(table(rows, ["solver", "p50 ms", "p99 ms", "max ms", "success"]))
+    return {"problems": len(problems), "recoveries": recoveries, "results": out}
 
 
 if __name__ == "__main__":

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import builtins
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -19,9 +20,14 @@ from ndmpc.cli import build_parser, main
 from .helpers import CONFIGS
 
 
-def ndmpc(*argv: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    """``ndmpc ARGV`` as a user runs it: its own process, output captured."""
-    return subprocess.run([sys.executable, "-m", "ndmpc", *argv], capture_output=True, text=True, timeout=timeout)
+def ndmpc(*argv: str, timeout: float = 120, key: bool = True) -> subprocess.CompletedProcess:
+    """``ndmpc ARGV`` as a user runs it: its own process, output captured (with a flight key
+    in NDMPC_FLIGHT_KEY unless ``key`` is false)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("NDMPC_FLIGHT_KEY", "NDMPC_KEY_FILE")}
+    if key:
+        env["NDMPC_FLIGHT_KEY"] = "ab" * 32
+    return subprocess.run([sys.executable, "-m", "ndmpc", *argv], capture_output=True, text=True, timeout=timeout,
+                          env=env)
 
 
 def assert_user_error(res: subprocess.CompletedProcess, *fragments: str) -> None:
@@ -61,6 +67,20 @@ def test_an_unreachable_router() -> None:
     assert_user_error(ndmpc("leader", "--config", "paper", "--connect", f"tcp/127.0.0.1:{port}",
                             "--no-multicast-scouting", "--connect-timeout", "1"),
                       "no zenoh router reachable", f"tcp/127.0.0.1:{port}", "ndmpc router")
+
+
+def test_a_process_without_a_flight_key() -> None:
+    assert_user_error(ndmpc("leader", "--config", "paper", "--connect", "tcp/127.0.0.1:1", key=False),
+                      "no flight key", "--key-file", "ndmpc make-key")
+
+
+def test_a_folder_that_holds_a_flight_already(tmp_path: Path) -> None:
+    assert ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet").returncode == 0
+    before = (tmp_path / "metrics.json").read_text()
+    assert_user_error(ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet"), "holds a flight already",
+                      "--force")
+    assert (tmp_path / "metrics.json").read_text() == before  # nothing recorded was touched
+    assert ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet", "--force").returncode == 0
 
 
 def test_an_output_folder_that_cannot_be_made(tmp_path: Path) -> None:

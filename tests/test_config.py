@@ -122,3 +122,45 @@ def test_fuzzed_configs_never_raise_anything_but_config_errors() -> None:
             refused += 1
             assert str(err).strip() and "Traceback" not in str(err)
     assert refused > 300
+
+
+def write(tmp_path, text: str | bytes, name: str = "c.yaml"):
+    path = tmp_path / name
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    return path
+
+
+def test_configs_that_used_to_crash_or_mislead_are_refused_by_name(tmp_path) -> None:
+    """Each passed ``ndmpc check`` once and then crashed or misled (integrity issue, item 7)."""
+    text = (CONFIGS / "pair.yaml").read_text()
+    cases = [
+        (bytes(range(256)) * 4, "not a text file"),
+        (text + "steps: 90\n", "the key 'steps' is given twice"),
+        (text.replace("steps: 80", "steps: true"), "steps: Input should be a valid integer"),
+        (text.replace("a_max: [0.25, 0.25, 0.25, 0.005]", "a_max: [.nan, 0.25, 0.25, 0.005]"), "finite number"),
+        (text.replace("rho: [10, 10, 10, 200]", "rho: [.inf, 10, 10, 200]"), "finite number"),
+        (text.replace("start: [-2.0, 1.0, 9.0, 0.0]", "start: [1.0e+308, 1.0, 9.0, 0.0]"), "less than or equal to 1000000"),
+        (text.replace("{id: 2, leader: 1", "{id: 100000000000000000000, leader: 1"), "id: Input should be less than"),
+        (text.replace("horizon: 3", "horizon: 50"), "horizon: at most 20: the generated solver grows"),
+    ]
+    for n, (content, fragment) in enumerate(cases):
+        path = write(tmp_path, content, f"bad{n}.yaml")
+        with pytest.raises(ConfigError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+            load_scenario(path)
+        assert main(["check", str(path)]) == 2
+
+
+def test_metrics_are_strict_json(tmp_path) -> None:
+    import json
+
+    from ndmpc.output.metrics import strict_json, write_metrics
+
+    write_metrics({"a": float("nan"), "b": [float("inf"), 1.0], "c": {"d": -float("inf")}}, tmp_path / "m.json")
+    assert json.loads((tmp_path / "m.json").read_text()) == {"a": None, "b": [None, 1.0], "c": {"d": None}}
+    assert strict_json({"x": 2}) == {"x": 2}
+
+
+def test_pace_must_be_a_finite_number_at_least_zero(capsys) -> None:
+    with pytest.raises(SystemExit) as err:
+        main(["fly", "pair", "--out", "/tmp/never", "--pace-ms", "-5"])
+    assert err.value.code == 2 and "finite number >= 0" in capsys.readouterr().err

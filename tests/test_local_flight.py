@@ -45,6 +45,25 @@ def test_paper_scenario(tmp_path: Path) -> None:
         assert z["d"].shape == (351, 5, 4)
 
 
+# The paper's flight with the paper's formulation, as this project has reproduced it since the
+# fast path (README "Results"): the robust default must leave it untouched, bit for bit.
+PAPER_FIGURES = {"min_separation_m": 12.0631255270163, "final_position_m": {
+    "1": 0.0015397499299843755, "2": 0.02245716103676189, "3": 0.13113151886276855, "4": 0.1700101643472404,
+    "5": 0.16987842577981235}, "final_yaw_rad": {"1": 0.00011535343689583755, "2": 0.03753186263750585,
+    "3": 0.08830985060586061, "4": 0.13376052179237208, "5": 0.24012408377560668}}
+
+
+def test_the_paper_flight_reproduces_its_figures_in_paper_mode() -> None:
+    sc = make_scenario("paper")
+    assert sc.options.formulation == "paper"  # set explicitly in configs/paper.yaml
+    m = compute_metrics(simulate(sc), sc, wall_s=0)
+    assert m["min_separation_m"] == pytest.approx(PAPER_FIGURES["min_separation_m"], rel=1e-9)
+    for vid, e in m["final_error"].items():
+        assert e["position_m"] == pytest.approx(PAPER_FIGURES["final_position_m"][vid], rel=1e-6, abs=1e-9), vid
+        assert e["yaw_rad"] == pytest.approx(PAPER_FIGURES["final_yaw_rad"][vid], rel=1e-6, abs=1e-9), vid
+    assert m["solver"]["failures"] == 0 and m["robust"]["formulation"] == "paper"
+
+
 @pytest.mark.slow
 def test_paper_scenario_leader_effort(tmp_path: Path) -> None:
     sc = make_scenario(options__effort_reference="leader")

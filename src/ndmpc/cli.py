@@ -24,11 +24,12 @@ from ndmpc.errors import UserError
 # -- the commands -----------------------------------------------------------------------------
 def cmd_simulate(args: argparse.Namespace) -> int:
     from ndmpc.flight.local import run_simulation
+    from ndmpc.flight.supervisor_process import claim_output_folder
     from ndmpc.output.artefacts import write_artefacts
     from ndmpc.output.metrics import summary
 
     scenario = load_scenario(args.config)
-    out = output_folder(args.out)
+    out = claim_output_folder(args.out, force=args.force)
     record, wall, network = run_simulation(scenario, show_progress=sys.stderr.isatty() and not args.quiet)
     metrics = write_artefacts(record, scenario, out, wall_s=wall, extra={"network": network})
     print(summary(metrics, args.out))
@@ -36,9 +37,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
+    """Validate a scenario (errors are refusals, exit 2), then say where it is likely to fail
+    (warnings, :mod:`ndmpc.control.advice`: exit 0)."""
+    from ndmpc.control.advice import warnings
+
     scenario: Scenario = load_scenario(args.config)
     print(f"{resolve_config(args.config)}: valid scenario {scenario.name!r}, {len(scenario.vehicles)} vehicles, "
-          f"{scenario.steps} samples, collision radius {scenario.collision_radius_m:.3f} m")
+          f"{scenario.steps} samples, {scenario.options.formulation} formulation, collision radius "
+          f"{scenario.collision_radius_m:.3f} m")
+    for text in warnings(scenario):
+        print(f"  warning: {text}")
     return 0
 
 
@@ -132,25 +140,51 @@ def cmd_make_suite(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from ndmpc.flight.agent import run
+    from ndmpc.flight.agent import check_vehicle, run
 
-    return run(load_scenario(args.config), args.id, session_options(args), run_id=args.run_id)
+    scenario = load_scenario(args.config)
+    check_vehicle(scenario, args.id)  # before anything else is looked at
+    return run(scenario, args.id, session_options(args), run_id=args.run_id, auth=flight_keys(args),
+               reconnect_s=args.reconnect_timeout)
 
 
 def cmd_leader(args: argparse.Namespace) -> int:
     from ndmpc.flight.leader import run
 
-    return run(load_scenario(args.config), session_options(args), run_id=args.run_id)
+    return run(load_scenario(args.config), session_options(args), run_id=args.run_id, auth=flight_keys(args),
+               reconnect_s=args.reconnect_timeout)
 
 
 def cmd_supervisor(args: argparse.Namespace) -> int:
-    from ndmpc.flight.supervisor import SupervisorOptions, run
+    from ndmpc.flight.supervisor_process import SupervisorOptions, run
 
-    options = SupervisorOptions(out=output_folder(args.out), run_id=args.run_id,
-                                startup_timeout_s=args.startup_timeout, rerun_connect=args.rerun_connect,
-                                spawn_viewer=args.spawn, record=not args.no_rerun, pace_ms=args.pace_ms,
-                                progress_every=args.progress_every)
-    return run(load_scenario(args.config), session_options(args), options)
+    options = SupervisorOptions(out=args.out, run_id=args.run_id, startup_timeout_s=args.startup_timeout,
+                                rerun_connect=args.rerun_connect, spawn_viewer=args.spawn, record=not args.no_rerun,
+                                pace_ms=args.pace_ms, progress_every=args.progress_every,
+                                reconnect_s=args.reconnect_timeout, force=args.force)
+    return run(load_scenario(args.config), session_options(args), options, flight_keys(args))
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from ndmpc.output.metrics import summary
+    from ndmpc.output.recover import recover
+
+    metrics = recover(args.folder, recording=not args.no_rerun)
+    print(f"ndmpc recover: {metrics['recovered']['samples']} samples from {args.folder}/flight.journal")
+    print(summary(metrics, args.folder))
+    return 0
+
+
+def cmd_make_key(args: argparse.Namespace) -> int:
+    from ndmpc.bus.auth import Keys, make_shared_key, write_key_file
+
+    key = make_shared_key()
+    if args.out is None:
+        print(key.hex())
+    else:
+        write_key_file(args.out, Keys("hmac", shared=key))
+        print(f"{args.out}: a flight key (owner-only); give it to every process of the flight with --key-file")
+    return 0
 
 
 def cmd_router(args: argparse.Namespace) -> int:
@@ -161,11 +195,14 @@ def cmd_router(args: argparse.Namespace) -> int:
 
 def cmd_fly(args: argparse.Namespace) -> int:
     from ndmpc.flight.launcher import FlyOptions, fly
+    from ndmpc.flight.supervisor_process import claim_output_folder
 
     scenario = load_scenario(args.config)
     options = FlyOptions(run_id=args.run_id, rerun_connect=args.rerun_connect, spawn_viewer=args.spawn,
-                         record=not args.no_rerun, pace_ms=args.pace_ms, progress_every=args.progress_every)
-    return fly(scenario, resolve_config(args.config).resolve(), output_folder(args.out), options)
+                         record=not args.no_rerun, pace_ms=args.pace_ms, progress_every=args.progress_every,
+                         reconnect_s=args.reconnect_timeout)
+    return fly(scenario, resolve_config(args.config).resolve(), claim_output_folder(args.out, force=args.force),
+               options)
 
 
 def cmd_secure_config(args: argparse.Namespace) -> int:
@@ -173,11 +210,12 @@ def cmd_secure_config(args: argparse.Namespace) -> int:
 
     written = write_secure_configs(load_scenario(args.config), args.out, run_id=args.run_id,
                                    router_host=args.router_host, port=args.port, hosts=args.host or None,
-                                   install_dir=args.install_dir)
+                                   install_dir=args.install_dir, listen_host=args.listen_host)
     print(f"ndmpc secure-config: {len(written)} files in {args.out}/ for run {args.run_id!r}\n"
           f"  router:  ndmpc router --zenoh-config {args.out}/router.json5 --run-id {args.run_id}\n"
-          f"  agent i: ndmpc agent --config CONFIG --id i --zenoh-config {args.out}/agent<i>.json5 --run-id {args.run_id}\n"
-          f"  (and leader.json5, supervisor.json5 likewise; users.txt and ca.key stay secret)")
+          f"  agent i: ndmpc agent --config CONFIG --id i --zenoh-config {args.out}/agent<i>.json5 "
+          f"--key-file {args.out}/agent<i>.key --run-id {args.run_id}\n"
+          f"  (and leader, supervisor likewise; users.txt, ca.key and each .key stay with their own process)")
     return 0
 
 
@@ -218,6 +256,17 @@ def output_folder(path: Path) -> Path:
 
 
 
+def non_negative(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value >= 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"{text!r}: give a finite number >= 0")
+    return value
+
+
 def run_id_arg(text: str) -> str:
     """argparse type for a run id."""
     try:
@@ -246,6 +295,25 @@ def add_zenoh_args(parser: argparse.ArgumentParser) -> None:
                    help="seconds to keep retrying to reach a router (env NDMPC_CONNECT_TIMEOUT)")
 
 
+def add_key_args(parser: argparse.ArgumentParser) -> None:
+    """``--key-file`` (env NDMPC_KEY_FILE; or NDMPC_FLIGHT_KEY, the key in hex) and
+    ``--reconnect-timeout``."""
+    g = parser.add_argument_group("integrity")
+    g.add_argument("--key-file", type=Path, default=env.text("KEY_FILE"),
+                   help="the flight's key file (ndmpc make-key, or secure-config's per-process one; env NDMPC_KEY_FILE; "
+                   "or the key itself in hex in NDMPC_FLIGHT_KEY)")
+    g.add_argument("--reconnect-timeout", type=non_negative, default=float(env.text("RECONNECT_TIMEOUT", "60")),
+                   help="seconds to wait for the router or the supervisor to come back before giving up "
+                   "(env NDMPC_RECONNECT_TIMEOUT)")
+
+
+def flight_keys(args: argparse.Namespace):
+    """The process's keys (:func:`ndmpc.bus.auth.load_keys`): the key file, else NDMPC_FLIGHT_KEY."""
+    from ndmpc.bus.auth import load_keys
+
+    return load_keys(args.key_file, shared_hex=env.text("FLIGHT_KEY"))
+
+
 def session_options(args: argparse.Namespace) -> SessionOptions:
     """The zenoh flags of ``args`` as the bus takes them."""
     return SessionOptions(mode=args.mode, connect=tuple(args.connect), listen=tuple(args.listen),
@@ -259,12 +327,17 @@ def _rerun_args(p: argparse.ArgumentParser) -> None:
                    "(env NDMPC_RERUN_CONNECT)")
     p.add_argument("--spawn", action="store_true", help="spawn a Rerun viewer and stream to it")
     p.add_argument("--no-rerun", action="store_true", help="write no flight.rrd (benchmarks)")
-    p.add_argument("--pace-ms", type=float, default=float(env.text("PACE_MS", "0")),
+    p.add_argument("--pace-ms", type=non_negative, default=float(env.text("PACE_MS", "0")),
                    help="each sample lasts at least this many milliseconds of wall time, e.g. 1000 for "
                    "the paper's Ts in real time; 0: as fast as the agents (env NDMPC_PACE_MS)")
 
 
 CONFIG_HELP = "scenario YAML file, or the name of a bundled one (paper, tree7, pair, ...)"
+
+
+def _force_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true",
+                   help="replace a flight already in --out (otherwise refused: nothing recorded is overwritten)")
 
 
 def _progress_arg(p: argparse.ArgumentParser) -> None:
@@ -308,6 +381,7 @@ def _local_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("config", type=Path, help=CONFIG_HELP)
     p.add_argument("--out", type=Path, required=True, help="output folder (metrics, trajectories, figures)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _force_arg(p)
     p.set_defaults(func=cmd_simulate)
 
     p = _command(sub, "warm", help="compile the solvers of scenario files into the cache")
@@ -339,6 +413,15 @@ def _local_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="the folder to write them into")
     p.set_defaults(func=cmd_make_suite)
 
+    p = _command(sub, "recover", help="rebuild a crashed flight's artefacts from its journal")
+    p.add_argument("folder", type=Path, help="the flight's output folder (it holds flight.journal)")
+    p.add_argument("--no-rerun", action="store_true", help="do not rebuild flight.rrd")
+    p.set_defaults(func=cmd_recover)
+
+    p = _command(sub, "make-key", help="make a flight key for processes started by hand (across hosts)")
+    p.add_argument("--out", type=Path, help="write it to this key file, owner-only (default: print it in hex)")
+    p.set_defaults(func=cmd_make_key)
+
     p = _command(sub, "check", help="validate a scenario file")
     p.add_argument("config", type=Path, help=CONFIG_HELP)
     p.set_defaults(func=cmd_check)
@@ -364,11 +447,13 @@ def _process_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--id", type=int, default=int(env.text("ID")) if env.text("ID") else None,
                    required=env.text("ID") is None, help="vehicle id (env NDMPC_ID)")
     add_zenoh_args(p)
+    add_key_args(p)
     p.set_defaults(func=cmd_agent)
 
     p = _command(sub, "leader", help="the virtual leader V0's process")
     _config_option(p)
     add_zenoh_args(p)
+    add_key_args(p)
     p.set_defaults(func=cmd_leader)
 
     p = _command(sub, "supervisor", help="ground truth, clock, network emulation and recording")
@@ -379,7 +464,9 @@ def _process_commands(sub: argparse._SubParsersAction) -> None:
                    help="seconds to wait for every agent and the leader to appear (env NDMPC_STARTUP_TIMEOUT)")
     _rerun_args(p)
     _progress_arg(p)
+    _force_arg(p)
     add_zenoh_args(p)
+    add_key_args(p)
     p.set_defaults(func=cmd_supervisor)
 
     p = _command(sub, "router", help="a Zenoh router (pure Python)")
@@ -393,8 +480,11 @@ def _process_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True,
                    help="output folder (metrics, trajectories, figures, flight.rrd, logs/)")
     p.add_argument("--run-id", type=run_id_arg, help="the run's id (default: <scenario name>-<random>)")
+    p.add_argument("--reconnect-timeout", type=non_negative, default=float(env.text("RECONNECT_TIMEOUT", "60")),
+                   help="seconds the processes wait for a lost router to come back (env NDMPC_RECONNECT_TIMEOUT)")
     _rerun_args(p)
     _progress_arg(p)
+    _force_arg(p)
     p.set_defaults(func=cmd_fly)
 
     p = _command(sub, "secure-config", help="TLS, passwords and access control for a flight across hosts")
@@ -405,6 +495,8 @@ def _process_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", action="append", help="more names/addresses for the router certificate (repeatable)")
     p.add_argument("--port", type=int, default=7447, help="the router's TLS port")
     p.add_argument("--install-dir", type=Path, help="where the folder will be on the hosts (default: --out)")
+    p.add_argument("--listen-host", help="the address the router listens on (default: --router-host when it is "
+                   "an IP address, else 0.0.0.0)")
     p.set_defaults(func=cmd_secure_config)
 
 

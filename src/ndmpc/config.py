@@ -18,11 +18,27 @@ from typing import Annotated, Literal
 
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from ndmpc.errors import UserError
 
-Vec4 = Annotated[list[float], Field(min_length=4, max_length=4)]
+# Every number of a scenario is finite, and no integer is a boolean (strict, below); a
+# coordinate (a start, an offset) is within a thousand kilometres, an id within a million, a
+# horizon within MAX_HORIZON: a config past these is a typo or an attack, not a flight.
+MAX_COORDINATE_M = 1e6
+MAX_ID = 1_000_000
+MAX_HORIZON = 20
+MAX_STEPS = 1_000_000
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
+Vec4 = Annotated[list[Coordinate], Field(min_length=4, max_length=4)]
+VehicleId = Annotated[int, Field(ge=1, le=MAX_ID)]
 VIRTUAL_LEADER_ID = 0
 
 
@@ -31,7 +47,9 @@ class ConfigError(UserError, ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+    # strict: an integer field takes no boolean or float, a float no boolean (an int is fine);
+    # allow_inf_nan: False refuses NaN and infinities everywhere
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, strict=True, allow_inf_nan=False)
 
 
 class Limits(_Strict):
@@ -108,7 +126,8 @@ class Cut(_Strict):
     from_step: int = Field(ge=0)
     to_step: int = Field(ge=1)
     vehicles: list[int] = Field(default_factory=list, description="every link to and from these vehicles")
-    links: list[tuple[int, int]] = Field(default_factory=list, description="(sender, receiver) pairs")
+    links: list[Annotated[list[int], Field(min_length=2, max_length=2)]] = Field(
+        default_factory=list, description="[sender, receiver] pairs")
 
     @model_validator(mode="after")
     def _span(self) -> Cut:
@@ -225,8 +244,8 @@ class Leader(_Strict):
 
 
 class Vehicle(_Strict):
-    id: int = Field(ge=1, description="vehicle id; 0 is the virtual leader V0")
-    leader: int = Field(ge=0, description="id of the vehicle this one follows (0 = V0)")
+    id: VehicleId = Field(description="vehicle id (1 .. 1e6); 0 is the virtual leader V0")
+    leader: int = Field(ge=0, le=MAX_ID, description="id of the vehicle this one follows (0 = V0)")
     offset: Vec4 = Field(description="desired displacement d~ of the leader, follower's frame")
     start: Vec4 = Field(description="[x, y, z, psi] at k = 0 [earth frame]")
 
@@ -236,8 +255,8 @@ class Scenario(_Strict):
 
     name: str = "scenario"
     sample_time_s: float = Field(gt=0)
-    steps: int = Field(ge=1)
-    horizon: int = Field(ge=1)
+    steps: int = Field(ge=1, le=MAX_STEPS)
+    horizon: int = Field(ge=1, description=f"prediction horizon p [samples], at most {MAX_HORIZON}")
     seed: int = 0
     limits: Limits
     weights: Weights
@@ -248,6 +267,14 @@ class Scenario(_Strict):
     solver: Solver = Solver()
     leader: Leader
     vehicles: list[Vehicle] = Field(min_length=1)
+
+    @field_validator("horizon")
+    @classmethod
+    def _sane_horizon(cls, p: int) -> int:
+        if p > MAX_HORIZON:
+            raise ValueError(f"at most {MAX_HORIZON}: the generated solver grows with p (p = 50 wrote a 17 MB C file "
+                             f"and compiled for minutes) and the paper's p = 3 already looks 3 s ahead")
+        return p
 
     # Each rule is a validator of its own, run in this order (the first broken rule is reported).
     @model_validator(mode="after")
@@ -466,16 +493,34 @@ def resolve_config(path: str | Path) -> Path:
                       f"(bundled: {', '.join(bundled_scenarios())})")
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """YAML's safe loader, refusing a key given twice in one mapping (YAML keeps the last,
+    silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: set = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise ConfigError(f"line {key_node.start_mark.line + 1}: the key {key!r} is given twice")
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a YAML scenario file (or a bundled scenario by name,
     :func:`resolve_config`); raise :class:`ConfigError` naming the problem."""
     path = resolve_config(path)
     try:
-        text = path.read_text()
+        text = path.read_bytes().decode("utf-8")
     except OSError as err:
         raise ConfigError(f"{path}: cannot read ({err.strerror})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file (a scenario is UTF-8 YAML)") from None
     try:
-        data = yaml.safe_load(text)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML: {err}") from None
     return parse_scenario(data, source=str(path))

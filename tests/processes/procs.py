@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,9 +17,15 @@ from pathlib import Path
 import yaml
 import zenoh
 
+from ndmpc.bus.auth import Keys, write_key_file
 from ndmpc.bus.session import SessionOptions, free_tcp_port
 
 from ..helpers import CONFIGS
+
+# one flight key for the processes every test starts by hand (fly makes its own)
+TEST_KEYS = Keys("hmac", shared=bytes(range(32)))
+_KEY_DIR = Path(tempfile.mkdtemp(prefix="ndmpc-test-key-"))
+TEST_KEY_FILE = write_key_file(_KEY_DIR / "flight.key", TEST_KEYS)
 
 
 def session_options(endpoint: str, mode: str = "client") -> SessionOptions:
@@ -27,7 +34,8 @@ def session_options(endpoint: str, mode: str = "client") -> SessionOptions:
 
 
 def common_flags(endpoint: str, run_id: str) -> list[str]:
-    return ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run_id]
+    return ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run_id,
+            "--key-file", str(TEST_KEY_FILE)]
 
 
 @contextmanager
@@ -117,7 +125,9 @@ def wait_for_line(log: Path, text: str, *, timeout: float = 120, proc: subproces
     """Wait (bounded) until ``text`` appears in the log file ``log``."""
     deadline = time.monotonic() + timeout
     while not (log.exists() and text in log.read_text(errors="replace")):
-        assert proc is None or proc.poll() is None, f"exited early: {proc.stdout.read().decode()[-3000:]}"
+        if proc is not None and proc.poll() is not None:
+            tail = log.read_text(errors="replace")[-3000:] if log.exists() else ""
+            raise AssertionError(f"exited ({proc.returncode}) before {text!r} appeared:\n{tail}")
         assert time.monotonic() < deadline, f"{text!r} never appeared in {log}"
         time.sleep(0.02)
 
@@ -134,10 +144,12 @@ def pair_config(tmp_path: Path, steps: int, **sections: dict) -> str:
     return str(cfg)
 
 
-def spawn_pair_flight(procs, endpoint: str, run: str, cfg: str, out: Path) -> subprocess.Popen:
-    """Leader, agents 1 and 2 and the supervisor as processes; returns agent 2's process."""
+def spawn_pair_flight(procs, endpoint: str, run: str, cfg: str, out: Path, *supervisor_args: str) -> subprocess.Popen:
+    """Leader, agents 1 and 2 and the supervisor (with ``supervisor_args`` added) as processes;
+    returns agent 2's process."""
     procs.spawn("leader", "leader", "--config", cfg, *common_flags(endpoint, run))
     procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(endpoint, run))
     agent2 = procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(endpoint, run))
-    procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(endpoint, run))
+    procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(endpoint, run),
+                *supervisor_args)
     return agent2

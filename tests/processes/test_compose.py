@@ -103,9 +103,12 @@ def test_compose_up_flies_the_paper(tmp_path: Path) -> None:
         rec = FlightRecord.load(out / "trajectories.npz")
         np.testing.assert_allclose(rec.q, simulate(make_scenario("paper")).q, rtol=0, atol=1e-9)
     finally:
-        down = subprocess.run([*cmd, "down", "--rmi", "all", "--remove-orphans"], env=env, capture_output=True,
+        down = subprocess.run([*cmd, "down", "--rmi", "all", "--remove-orphans", "--volumes"], env=env, capture_output=True,
                               text=True, timeout=300, cwd=ROOT)
     assert down.returncode == 0, down.stderr
     left = subprocess.run(["docker", "ps", "-a", "--filter", f"label=com.docker.compose.project={project}", "-q"],
                           capture_output=True, text=True)
     assert left.stdout.strip() == ""
+    volumes = subprocess.run(["docker", "volume", "ls", "--filter", f"label=com.docker.compose.project={project}", "-q"],
+                             capture_output=True, text=True)
+    assert volumes.stdout.strip() == ""

@@ -18,15 +18,18 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
+from ndmpc.bus.auth import HMAC_TAG
 from ndmpc.bus.endpoint import serve
 from ndmpc.bus.session import free_tcp_port, open_session
+from ndmpc.config import load_scenario
 from ndmpc.flight.leader import leader_step
 from ndmpc.flight.local import simulate
 from ndmpc.flight.supervisor import Supervisor
 from ndmpc.output.record import FlightRecord
 
-from ..helpers import CONFIGS, assert_same_flight, make_scenario, require_program
+from ..helpers import CONFIGS, ROOT, assert_same_flight, make_scenario, require_program
 from .procs import (
+    TEST_KEYS,
     common_flags,
     leftover,
     pair_config,
@@ -49,7 +52,7 @@ def test_agent_against_leader(tmp_path: Path) -> None:
         procs.spawn("leader", "leader", "--config", str(SOLO), *common_flags(ep, run))
         procs.spawn("agent", "agent", "--config", str(SOLO), "--id", "1", *common_flags(ep, run))
         with open_session(session_options(ep)) as session:
-            sup = Supervisor(sc, session, run)
+            sup = Supervisor(sc, session, run, auth=TEST_KEYS)
             sup.open(startup_timeout_s=60)
             assert sup.fly() == sc.steps
             sup.close("done")
@@ -70,7 +73,7 @@ def test_supervisor_and_agent(tmp_path: Path) -> None:
         with open_session(session_options(ep)) as session:
             leader = threading.Thread(target=serve, kwargs=dict(
                 session=session, run=run, vid=0, role="leader", horizon=sc.horizon, step=leader_step(sc),
-                idle_timeout_s=60))
+                idle_timeout_s=60, auth=TEST_KEYS))
             leader.start()
             assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
             leader.join(timeout=30)
@@ -152,7 +155,8 @@ def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
     d = m["distributed"]
     assert d["samples_flown"] == 350 and d["processes"] == 8
     assert d["bad_messages"] == 0 and d["late_messages"] == 0 and m["solver"]["deadline_misses"] == 0
-    assert d["bytes_sent_per_vehicle_sample"] < 2 * d["payload_bytes_per_broadcast"]
+    # near its payload: the configuration and plan, plus the header, the session id and the tag
+    assert d["bytes_sent_per_vehicle_sample"] < 2 * d["payload_bytes_per_broadcast"] + 32 + HMAC_TAG
     check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr
     for name in ("fig3.png", "fig4.png"):
@@ -253,3 +257,25 @@ def test_fly_streams_progress_while_it_flies(tmp_path: Path) -> None:
     assert all(running for _, running in seen[:3])  # printed while the flight was still going
     log = (tmp_path / "out" / "logs" / "supervisor.log").read_text()
     assert "sample 40/80" in log and "sample 41/80" not in log  # the log keeps the same lines
+
+
+@pytest.mark.slow
+def test_fly_equals_simulate_on_the_robust_default(tmp_path: Path) -> None:
+    """A suite scenario in the robust formulation, with a dead agent whose vehicle hovers in the
+    formation's path (its agent is never started): ``ndmpc fly`` gives the single-process
+    flight's trajectories to 1e-9, the same robust counts, the dead vehicle lost throughout."""
+    cfg = ROOT / "configs" / "suite" / "dead_agent.yaml"
+    out = tmp_path / "fly"
+    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    sc = load_scenario(cfg)
+    assert sc.robust and sc.faults.dead_agents == [6]
+    ref = simulate(sc)
+    rec = FlightRecord.load(out / "trajectories.npz")
+    assert_same_flight(rec, ref)
+    for name in ("relaxed", "recovery", "last_resort", "neighbours"):
+        np.testing.assert_array_equal(getattr(rec, name), getattr(ref, name), err_msg=name)
+    assert rec.lost[:, 5].all() and not rec.lost[:, :5].any()
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["distributed"]["processes"] == 1 + 1 + 5 + 1  # router, V0, five live agents, the supervisor

@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import SCHEMA, encode_tick
+from ndmpc.bus.messages import SCHEMA
 from ndmpc.bus.session import open_session
 from ndmpc.config import parse_scenario
 from ndmpc.control.diagnostics import FIELDS, Diagnostics
@@ -24,6 +24,7 @@ from ndmpc.output.record import FlightRecord
 
 from ..helpers import assert_same_flight
 from .procs import (
+    TEST_KEYS,
     pair_config,
     processes,
     router,
@@ -41,7 +42,7 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
     f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
     good = {"state": {"q": f64(4), "plan": f64(12), "diag": list(DIAG)},
             "tick": {"q": f64(4), "u": f64(4), "msgs": [[1, 0, f64(4), f64(12)]]}}[kind]
-    base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), **good}
+    base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), "sid": "f" * 32, **good}
     choice = rng.randrange(15)
     if choice == 0:
         return bytes(rng.randrange(256) for _ in range(rng.randrange(1, 64)))  # garbage
@@ -95,6 +96,9 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
         spawn_pair_flight(procs, ep, run, cfg, out)
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
         with open_session(session_options(ep)) as session:
+            captured: list[bytes] = []  # a genuine tick of agent 1, to replay later
+            spy = session.declare_subscriber(keys.tick(run, 1), lambda s: captured.append(s.payload.to_bytes())
+                                             if not captured else None)
             pubs = {
                 "state": [session.declare_publisher(keys.state(run, v), congestion_control=zenoh.CongestionControl.BLOCK)
                           for v in (1, 2)],
@@ -106,16 +110,21 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
                 target = rng.choice(list(sent))
                 if target == "state":
                     v = rng.choice((1, 2))
-                    pubs["state"][v - 1].put(malformed(rng, run, "state", v, steps))
+                    body = malformed(rng, run, "state", v, steps)
                 else:
-                    pubs[target].put(malformed(rng, run, "tick", int(target[-1]), steps))
+                    body = malformed(rng, run, "tick", int(target[-1]), steps)
+                # half from outside the flight (no key), half from an insider (sealed with the
+                # flight's key): both refused, the second by validation (or its session)
+                payload = TEST_KEYS.seal(body) if i % 2 else body
+                (pubs["state"][v - 1] if target == "state" else pubs[target]).put(payload)
                 sent[target] += 1
                 if i % 100 == 0:
                     time.sleep(0.005)  # spread over the flight
-            # well-formed ticks of a sample already flown (a replay): ignored and counted
-            stale = encode_tick(run, 1, 0, np.zeros(4), np.zeros(4))
+            # a genuine tick of a sample already flown, replayed: ignored and counted
+            assert captured, "no tick of agent 1 was seen"
             for _ in range(20):
-                pubs["tick1"].put(stale)
+                pubs["tick1"].put(captured[0])
+            spy.undeclare()
             assert "sample 1200/" not in (tmp_path / "supervisor.log").read_text(), "fuzzing outlasted the flight"
             for p in [*pubs["state"], pubs["tick0"], pubs["tick1"], pubs["tick2"]]:
                 p.undeclare()

@@ -16,7 +16,7 @@ from ndmpc.flight.local import simulate
 from ndmpc.output.record import FlightRecord
 
 from ..helpers import CONFIGS, assert_same_flight, make_scenario, require_program
-from .procs import processes, rrd_verify, wait_for_line
+from .procs import TEST_KEY_FILE, processes, rrd_verify, wait_for_line
 
 pytestmark = [
     pytest.mark.netns,
@@ -80,7 +80,7 @@ def spawn_namespaced_flight(procs, net: dict[str, tuple[str, str]], run: str, cf
     supervisor's process."""
     def flags(host: str) -> list[str]:
         return ["--mode", "client", "--connect", f"tcp/{net[host][1]}:7447", "--no-multicast-scouting",
-                "--run-id", run]
+                "--run-id", run, "--key-file", str(TEST_KEY_FILE)]
 
     procs.spawn("router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
                 prefix=in_ns(net, "router"))

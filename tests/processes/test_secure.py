@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import msgpack
@@ -13,11 +14,13 @@ import pytest
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import SCHEMA, encode_stop
+from ndmpc.bus.auth import load_keys
+from ndmpc.bus.messages import SCHEMA, StateMessage, encode_state, encode_stop
 from ndmpc.bus.router import READY
 from ndmpc.bus.session import free_tcp_port
 from ndmpc.config import load_scenario
 from ndmpc.flight.local import simulate
+from ndmpc.formation.information import Broadcast
 from ndmpc.output.record import FlightRecord
 
 from ..helpers import assert_same_flight
@@ -44,13 +47,16 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
     write_secure_configs(load_scenario(cfg), sec, run_id=run, router_host="127.0.0.1", port=port)
     endpoint = f"tls/127.0.0.1:{port}"
     assert oct((sec / "users.txt").stat().st_mode)[-3:] == "600"
+    # the router listens where it was told it is (127.0.0.1), not on every interface
+    assert json.loads((sec / "router.json5").read_text())["listen"]["endpoints"] == [endpoint]
     with processes(tmp_path) as procs:
         procs.spawn("router", "router", "--zenoh-config", str(sec / "router.json5"), "--run-id", run)
         wait_for_line(tmp_path / "router.log", READY)
         roles = {"leader": ["leader"], "agent1": ["agent", "--id", "1"], "agent2": ["agent", "--id", "2"],
                  "supervisor": ["supervisor", "--out", str(out)]}
         for name, argv in roles.items():
-            procs.spawn(name, *argv, "--config", cfg, "--zenoh-config", str(sec / f"{name}.json5"), "--run-id", run)
+            procs.spawn(name, *argv, "--config", cfg, "--zenoh-config", str(sec / f"{name}.json5"),
+                        "--key-file", str(sec / f"{name}.key"), "--run-id", run)
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
         # a stranger: no password, or a wrong one, cannot even connect
         for bad in (None, sec / "agent1.json5"):
@@ -61,21 +67,38 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
                 bad.write_text(json.dumps(forged))
             with pytest.raises(zenoh.ZError):
                 client(bad, endpoint)
-        # an insider (agent 1's credentials) tries to speak for agent 2 and for the supervisor
+        # an insider (agent 1's credentials and key) tries to speak for agent 2 and for the
+        # supervisor, and, as a second session of agent 1, for agent 1 itself
+        agent1_keys = load_keys(sec / "agent1.key")
         with client(sec / "agent1.json5", endpoint) as insider:
             nan = np.full(12, np.nan).astype("<f8").tobytes()
             forged_state = msgpack.packb({"v": SCHEMA, "t": "state", "run": run, "id": 2, "k": 60,
                                           "q": np.zeros(4).tobytes(), "plan": nan})
-            for _ in range(20):
+            second = insider.liveliness().declare_token(keys.alive(run, "agent", 1, "e" * 32))
+            wild = StateMessage(Broadcast(1, 0, np.zeros(4), np.full((3, 4), 2.0)))
+            for k in range(60, 90):
                 insider.put(keys.state(run, 2), forged_state)
-                insider.put(keys.stop(run), encode_stop(run, "forged"))
+                insider.put(keys.stop(run), encode_stop(run, "forged", keys=agent1_keys, sid="e" * 32))
                 insider.put(keys.tick(run, 2), b"not msgpack")
+                # signed with agent 1's own key, at every sample it may meet: not its token's session
+                signed = encode_state(run, StateMessage(Broadcast(1, k, wild.broadcast.q, wild.broadcast.plan)),
+                                      keys=agent1_keys, sid="e" * 32)
+                insider.put(keys.state(run, 1), signed)
+                time.sleep(0.01)
+            second.undeclare()
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
         for name in ("agent1", "agent2", "leader"):
             assert procs.wait(name, 30) == 0
         agent2 = json.loads(procs.log("agent2").strip().splitlines()[-1])
     m = json.loads((out / "metrics.json").read_text())
-    assert m["distributed"]["stop_reason"] == "done" and m["distributed"]["bad_messages"] == 0
+    assert m["distributed"]["stop_reason"] == "done"
+    # the second session's states reached the supervisor (agent 1 may publish its own key) and
+    # were refused for their session; the conflict of two sessions for agent 1 is reported
+    reasons = m["distributed"]["bad_reasons"]
+    assert reasons.get("state: not the session holding the vehicle's token", 0) >= 1, reasons
+    assert set(reasons) == {"state: not the session holding the vehicle's token"}, reasons
+    assert any(e["event"] == "conflict" and e["who"] == "agent 1" for e in m["distributed"]["peer_events"])
+    assert m["plant"]["clipped_inputs"] == 0
     # the forged stop never reached agent 2, nor the forged tick: it flew every sample
     assert agent2["bad_messages"] == 0 and agent2["samples"] == 800
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(load_scenario(cfg)))

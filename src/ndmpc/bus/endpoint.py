@@ -1,5 +1,12 @@
 """The event loop shared by the agent and leader processes: one tick in, one state message
-out per sample, until the supervisor says stop or disappears."""
+out per sample, until the supervisor says stop or is gone for good.
+
+Every tick and stop message is authenticated (:mod:`ndmpc.bus.auth`) and must come from the
+session that holds the supervisor's liveliness token; anything else is counted by its reason
+and dropped. When the supervisor's token goes (its process ended, or the router is gone and
+with it every token), the loop waits up to ``reconnect_s`` for it to come back (a router
+restarted: zenoh reconnects by itself) before it gives up.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +22,15 @@ import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import BadMessage, StateMessage, Tick, decode_tick, encode_state
+from ndmpc.bus.auth import Keys, new_session_id
+from ndmpc.bus.messages import (
+    BadMessage,
+    StateMessage,
+    Tick,
+    decode_stop,
+    decode_tick,
+    encode_state,
+)
 from ndmpc.bus.session import publisher
 from ndmpc.formation.information import Broadcast
 
@@ -30,6 +45,7 @@ class EndpointStats:
     stop_reason: str = ""
     stale_ticks: int = 0
     skipped_ticks: int = 0  # ticks of samples passed over to catch up with the newest one
+    supervisor_absences: int = 0  # times its token went and came back within the window
 
     def bad(self, reason: str) -> None:
         """Count a dropped message under the first part of its reason (``tick: q``...)."""
@@ -41,60 +57,118 @@ class EndpointStats:
 Step = Callable[[int, np.ndarray, np.ndarray, list[Broadcast]], StateMessage]
 
 
+# how far ahead of the newest believed tick a tick may be: the supervisor's clock advances one
+# sample at a time and ticks are sent every sample, so only lost ticks (best-effort delivery
+# under congestion) open a gap; 25 in a row with the supervisor's token up does not happen
+MAX_TICK_JUMP = 25
+
+
 class _Stop(Exception):
     """The loop ends; the message is the reason."""
 
 
 class _Events:
-    """What reaches one vehicle's process: its ticks (decoded, or counted as bad), the
-    supervisor's stop message or disappearance, and SIGTERM/SIGINT, in one queue."""
+    """What reaches one vehicle's process, in one queue: its ticks, the supervisor's stop
+    message, its token coming and going, and SIGTERM/SIGINT; the supervisor's session pinned
+    (the one whose token is up) and its messages checked against it."""
 
     def __init__(self, session: zenoh.Session, *, run: str, vid: int, horizon: int, steps: int | None,
-                 stats: EndpointStats) -> None:
+                 auth: Keys, stats: EndpointStats) -> None:
         self.stats = stats
         # SimpleQueue: in C, and reentrant (the signal handler puts into it on the main thread)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.supervisor: str | None = None  # the pinned supervisor session
+        self.absent_since: float | None = None
+        self.newest: int | None = None  # the newest tick believed since the supervisor's token came
 
         def on_tick(sample: zenoh.Sample) -> None:
             raw = sample.payload.to_bytes()
             stats.bytes_in += len(raw)
             try:
-                self.queue.put(("tick", decode_tick(raw, run=run, vid=vid, horizon=horizon, steps=steps)))
+                self.queue.put(("tick", decode_tick(raw, run=run, vid=vid, horizon=horizon, keys=auth, steps=steps)))
             except BadMessage as err:
                 stats.bad(f"tick: {err}")
 
+        def on_stop(sample: zenoh.Sample) -> None:
+            try:
+                reason, sid = decode_stop(sample.payload.to_bytes(), run=run, keys=auth)
+            except BadMessage as err:
+                stats.bad(f"stop: {err}")
+                return
+            self.queue.put(("stop", f"supervisor stop ({reason})", sid))
+
         def on_supervisor(sample: zenoh.Sample) -> None:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self.queue.put(("stop", "supervisor gone"))
+            parsed = keys.parse_alive_key(str(sample.key_expr))
+            if parsed is not None:
+                self.queue.put(("down" if sample.kind == zenoh.SampleKind.DELETE else "up", parsed[2]))
 
         self._subs = [
             session.declare_subscriber(keys.tick(run, vid), on_tick),
-            session.declare_subscriber(keys.stop(run), lambda s: self.queue.put(("stop", "supervisor stop"))),
-            session.liveliness().declare_subscriber(keys.alive(run, "supervisor", 0), on_supervisor),
+            session.declare_subscriber(keys.stop(run), on_stop),
+            session.liveliness().declare_subscriber(keys.alive(run, "supervisor", 0), on_supervisor, history=True),
         ]
         self._old_handlers = {}
         if threading.current_thread() is threading.main_thread():
             self._old_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
 
     def _on_signal(self, signum, _frame) -> None:
-        self.queue.put(("stop", signal.Signals(signum).name))
+        self.queue.put(("stop", signal.Signals(signum).name, None))
 
-    def pending_ticks(self, timeout_s: float) -> list[Tick]:
-        """Every tick waiting (at least one: waits up to ``timeout_s``), oldest first; raises
-        :class:`_Stop` on a stop event or a silence of ``timeout_s``."""
-        try:
-            pending = [self.queue.get(timeout=timeout_s)]
-        except queue.Empty:
-            raise _Stop(f"idle for {timeout_s:.0f} s") from None
-        while True:
+    def _from_supervisor(self, sid: str, what: str) -> bool:
+        """Whether a message of session ``sid`` is the pinned supervisor's (pinned by its token,
+        or by the first authentic message when the token has not been seen yet)."""
+        if self.supervisor is None:
+            self.supervisor = sid
+        if sid != self.supervisor:
+            self.stats.bad(f"{what}: not the session holding the supervisor's token")
+            return False
+        return True
+
+    def pending_ticks(self, idle_s: float, reconnect_s: float) -> list[Tick]:
+        """Every tick waiting (at least one: waits up to ``idle_s``), oldest first; raises
+        :class:`_Stop` on an authentic stop, a signal, a silence of ``idle_s``, or a supervisor
+        gone for longer than ``reconnect_s``."""
+        ticks: list[Tick] = []
+        while not ticks:
+            timeout = idle_s
+            if self.absent_since is not None:
+                timeout = min(idle_s, max(0.0, self.absent_since + reconnect_s - time.monotonic()))
             try:
-                pending.append(self.queue.get_nowait())
+                events = [self.queue.get(timeout=timeout)]
             except queue.Empty:
-                break
-        stop = next((e for e in pending if e[0] == "stop"), None)
-        if stop is not None:
-            raise _Stop(stop[1])
-        return [tick for _, tick in pending]
+                if self.absent_since is not None:
+                    raise _Stop(f"supervisor gone for {reconnect_s:.0f} s") from None
+                raise _Stop(f"idle for {idle_s:.0f} s") from None
+            while True:
+                try:
+                    events.append(self.queue.get_nowait())
+                except queue.Empty:
+                    break
+            for ev in events:
+                kind = ev[0]
+                if kind == "stop" and (ev[2] is None or self._from_supervisor(ev[2], "stop")):
+                    raise _Stop(ev[1])
+                if kind == "up" and (self.supervisor is None or ev[1] == self.supervisor):
+                    self.supervisor = ev[1]
+                    self.newest = None  # a clock that was away may have moved on
+                    if self.absent_since is not None:
+                        self.stats.supervisor_absences += 1
+                    self.absent_since = None
+                elif kind == "down" and ev[1] == self.supervisor:
+                    self.absent_since = time.monotonic()
+                elif kind == "tick" and self._from_supervisor(ev[1].sid, "tick") and self._on_clock(ev[1].k):
+                    ticks.append(ev[1])
+        return ticks
+
+    def _on_clock(self, k: int) -> bool:
+        """Whether tick ``k`` follows the supervisor's clock: the clock moves one sample at a
+        time, so a tick more than :data:`MAX_TICK_JUMP` ahead of the newest one believed is
+        refused (it would make every real tick below it look already flown)."""
+        if self.newest is not None and k > self.newest + MAX_TICK_JUMP:
+            self.stats.bad("tick: far ahead of the supervisor's clock")
+            return False
+        self.newest = k if self.newest is None else max(self.newest, k)
+        return True
 
     def close(self) -> None:
         for s in self._subs:
@@ -111,31 +185,35 @@ def serve(
     role: str,
     horizon: int,
     step: Step,
+    auth: Keys,
     steps: int | None = None,
     idle_timeout_s: float = 600.0,
+    reconnect_s: float = 60.0,
 ) -> EndpointStats:
     """Run one vehicle's process until the flight ends.
 
     For each sample k it waits for its tick (measured configuration, applied input, and what
     its network links deliver at k), calls ``step(k, q, u_applied, delivered)`` and publishes
-    the returned state. Malformed messages (and samples outside ``0..steps-1``) are counted and
+    the returned state, authenticated with ``auth`` and stamped with this process's session.
+    Malformed or unauthentic messages (and samples outside ``0..steps-1``) are counted and
     dropped; a tick of a sample already flown is counted (``stale_ticks``) and ignored. An
     agent that fell behind (a slow solve, a stopped process) solves only the newest sample
     waiting, but keeps what the skipped ticks delivered. It ends on the supervisor's stop
-    message, when the supervisor's liveliness token disappears, on SIGTERM/SIGINT, or after
-    ``idle_timeout_s`` of silence.
+    message, when the supervisor has been gone for ``reconnect_s``, on SIGTERM/SIGINT, or
+    after ``idle_timeout_s`` of silence.
     """
     stats = EndpointStats()
-    events = _Events(session, run=run, vid=vid, horizon=horizon, steps=steps, stats=stats)
+    sid = new_session_id()
+    events = _Events(session, run=run, vid=vid, horizon=horizon, steps=steps, auth=auth, stats=stats)
     pub = publisher(session, keys.state(run, vid))
-    token = session.liveliness().declare_token(keys.alive(run, role, vid))  # last: we are ready
+    token = session.liveliness().declare_token(keys.alive(run, role, vid, sid))  # last: we are ready
     done = -1  # the last sample flown
     try:
         while True:
             ticks = []
-            for tick in events.pending_ticks(idle_timeout_s):
+            for tick in events.pending_ticks(idle_timeout_s, reconnect_s):
                 if tick.k <= done:
-                    stats.stale_ticks += 1  # a sample already flown (a duplicate): never twice
+                    stats.stale_ticks += 1  # a sample already flown (a duplicate, a replay): never twice
                 else:
                     ticks.append(tick)
             if not ticks:
@@ -145,7 +223,8 @@ def serve(
             stats.skipped_ticks += len(ticks) - 1
             t0 = time.perf_counter()
             out = step(tick.k, tick.q, tick.u_applied, [b for t in ticks for b in t.delivered])
-            payload = encode_state(run, dataclasses.replace(out, step_ms=(time.perf_counter() - t0) * 1e3))
+            payload = encode_state(run, dataclasses.replace(out, step_ms=(time.perf_counter() - t0) * 1e3), keys=auth,
+                                   sid=sid)
             stats.bytes_out += len(payload)
             pub.put(payload)
             stats.samples += 1

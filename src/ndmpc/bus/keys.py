@@ -10,8 +10,9 @@ key                                             content (msgpack, see :mod:`.mes
                                                 configuration, the input applied at k-1 and
                                                 the broadcasts its network links deliver at k
 ``ndmpc/<run>/supervisor/stop``                 the flight is over (or aborted)
-``ndmpc/<run>/alive/<role>/<id>``               liveliness tokens (role: agent, leader,
-                                                supervisor)
+``ndmpc/<run>/alive/<role>/<id>/<session>``     liveliness tokens (role: agent, leader,
+                                                supervisor; session: the process's random
+                                                session id, :mod:`.auth`)
 ==============================================  =========================================
 """
 
@@ -42,8 +43,17 @@ def stop(run: str) -> str:
     return f"{PREFIX}/{run}/supervisor/stop"
 
 
-def alive(run: str, role: str, vid: int | str = 0) -> str:
-    return f"{PREFIX}/{run}/alive/{role}/{vid}"
+def alive(run: str, role: str, vid: int | str = 0, session: str = "*") -> str:
+    """A process's liveliness token (``session="*"``: every session of that role and id)."""
+    return f"{PREFIX}/{run}/alive/{role}/{vid}/{session}"
+
+
+def parse_alive_key(key: str) -> tuple[str, int, str] | None:
+    """``(role, id, session)`` of a liveliness token's key, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) == 6 and parts[2] == "alive" and parts[4].isdigit():
+        return parts[3], int(parts[4]), parts[5]
+    return None
 
 
 def parse_state_key(key: str) -> int | None:

@@ -1,8 +1,9 @@
-"""Wire messages: msgpack maps with a schema version, run id, vehicle id and sample k.
+"""Wire messages: msgpack maps with a schema version, run id, vehicle id, sample k and the
+sender's session, followed by their tag or signature (:mod:`ndmpc.bus.auth`).
 
 Arrays travel as raw little-endian float64 bytes (exact, compact): a configuration is
-32 bytes, a p x 4 plan 32 p bytes. Decoding validates everything and raises
-:class:`BadMessage` naming the problem; a receiver counts and drops such messages.
+32 bytes, a p x 4 plan 32 p bytes. Decoding checks the tag first, then validates everything,
+and raises :class:`BadMessage` naming the problem; a receiver counts and drops such messages.
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from ndmpc.bus.auth import Keys, NotAuthentic
 from ndmpc.control import diagnostics
 from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.policy import MODES
 from ndmpc.formation.information import Broadcast
 
-SCHEMA = 3  # 3: the robust diagnostics (relaxed, recovery, last resort, collision set); 2: one tick per vehicle
+SCHEMA = 4  # 4: authenticated, with the sender's session; 3: the robust diagnostics; 2: one tick per vehicle
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
 
 
@@ -65,6 +67,19 @@ def _sample(k: int, steps: int | None) -> int:
     return k
 
 
+def _sealed(keys: Keys, body: dict) -> bytes:
+    return keys.seal(msgpack.packb(body))
+
+
+def _opened(keys: Keys, payload: bytes, sender: str) -> Any:
+    """The decoded body of an authentic payload (``sender``: the role name it must be from)."""
+    try:
+        body = keys.open(payload, sender)
+    except NotAuthentic as err:
+        raise BadMessage(f"not authenticated: {err}") from None
+    return _unpack(body)
+
+
 def _header(data: Any, run: str, kind: str) -> dict:
     if not isinstance(data, dict):
         raise BadMessage("not a msgpack map")
@@ -77,7 +92,14 @@ def _header(data: Any, run: str, kind: str) -> dict:
     for name in ("id", "k"):
         if not isinstance(data.get(name), int) or isinstance(data.get(name), bool):
             raise BadMessage(f"{name}: expected an integer")
+    if not isinstance(data.get("sid"), str):
+        raise BadMessage("sid: expected the sender's session id")
     return data
+
+
+def sender_role(vid: int) -> str:
+    """The role name a vehicle's state comes from: ``leader`` for V0, ``agent<id>`` else."""
+    return "leader" if vid == 0 else f"agent{vid}"
 
 
 def _unpack(payload: bytes) -> Any:
@@ -90,12 +112,14 @@ def _unpack(payload: bytes) -> Any:
 @dataclass(frozen=True)
 class StateMessage:
     """A vehicle's broadcast of sample k with its solver's diagnostics (for the supervisor's
-    record; only ``broadcast`` is delivered to other vehicles) and ``step_ms``, the process's
-    time from its tick to this message [ms]."""
+    record; only ``broadcast`` is delivered to other vehicles), ``step_ms``, the process's
+    time from its tick to this message [ms], and ``sid``, the session that sent it (set on
+    decoding)."""
 
     broadcast: Broadcast
     diagnostics: Diagnostics = Diagnostics()
     step_ms: float = float("nan")
+    sid: str = ""
 
 
 def _typed(kind: type, value: Any) -> bool:
@@ -106,22 +130,23 @@ def _typed(kind: type, value: Any) -> bool:
     return isinstance(value, float | int) and not isinstance(value, bool)
 
 
-def encode_state(run: str, msg: StateMessage) -> bytes:
+def encode_state(run: str, msg: StateMessage, *, keys: Keys, sid: str) -> bytes:
     """The ``diag`` array holds the :class:`Diagnostics` fields in order, then ``step_ms``
     (compact: no key names)."""
     b, d = msg.broadcast, msg.diagnostics
     diag = [diagnostics.TYPES[name](getattr(d, name)) for name in diagnostics.FIELDS] + [float(msg.step_ms)]
-    return msgpack.packb({
-        "v": SCHEMA, "t": "state", "run": run, "id": int(b.vehicle), "k": int(b.k),
+    return _sealed(keys, {
+        "v": SCHEMA, "t": "state", "run": run, "id": int(b.vehicle), "k": int(b.k), "sid": sid,
         "q": _f64(b.q), "plan": _f64(b.plan), "diag": diag,
     })
 
 
-def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None = None,
+def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int,
                  steps: int | None = None) -> StateMessage:
-    """Decode and validate; ``sender`` (from the key) must match the id inside."""
-    d = _header(_unpack(payload), run, "state")
-    if sender is not None and d["id"] != sender:
+    """Authenticate as vehicle ``sender``'s (from the key), decode and validate; the id inside
+    must be ``sender``."""
+    d = _header(_opened(keys, payload, sender_role(sender)), run, "state")
+    if d["id"] != sender:
         raise BadMessage(f"sender id {d['id']} does not match the key's vehicle {sender}")
     k = _sample(d["k"], steps)
     q = _array(d.get("q"), (4,), "q")
@@ -137,7 +162,7 @@ def decode_state(payload: bytes, *, run: str, horizon: int, sender: int | None =
     values = dict(zip(diagnostics.FIELDS, diag, strict=False))
     if not 0 <= values["mode"] < len(MODES):
         raise BadMessage(f"diagnostics: fault mode {values['mode']} unknown")
-    return StateMessage(Broadcast(d["id"], k, q, plan), Diagnostics(**values), step_ms=diag[-1])
+    return StateMessage(Broadcast(d["id"], k, q, plan), Diagnostics(**values), step_ms=diag[-1], sid=d["sid"])
 
 
 def broadcast_entry(b: Broadcast) -> list:
@@ -162,16 +187,19 @@ class Tick:
     q: np.ndarray
     u_applied: np.ndarray
     delivered: list[Broadcast]
+    sid: str = ""  # the supervisor session that sent it
 
 
-def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray, entries: list[list] = ()) -> bytes:
+def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray, entries: list[list] = (), *,
+                keys: Keys, sid: str) -> bytes:
     """``entries`` are :func:`broadcast_entry` items."""
-    return msgpack.packb({"v": SCHEMA, "t": "tick", "run": run, "id": int(vid), "k": int(k),
+    return _sealed(keys, {"v": SCHEMA, "t": "tick", "run": run, "id": int(vid), "k": int(k), "sid": sid,
                           "q": _f64(q), "u": _f64(u_applied), "msgs": list(entries)})
 
 
-def decode_tick(payload: bytes, *, run: str, vid: int, horizon: int, steps: int | None = None) -> Tick:
-    d = _header(_unpack(payload), run, "tick")
+def decode_tick(payload: bytes, *, run: str, vid: int, horizon: int, keys: Keys, steps: int | None = None) -> Tick:
+    """Authenticate as the supervisor's, decode and validate (it must be for vehicle ``vid``)."""
+    d = _header(_opened(keys, payload, "supervisor"), run, "tick")
     if d["id"] != vid:
         raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
     k = _sample(d["k"], steps)
@@ -186,8 +214,16 @@ def decode_tick(payload: bytes, *, run: str, vid: int, horizon: int, steps: int 
             raise BadMessage(f"msgs: a broadcast stamped {m[1]} delivered at sample {k}")
     qs = _arrays([m[2] for m in msgs], (4,), "msgs q")
     plans = _arrays([m[3] for m in msgs], (horizon, 4), "msgs plan")
-    return Tick(k, q, u, [Broadcast(m[0], m[1], qs[n], plans[n]) for n, m in enumerate(msgs)])
+    return Tick(k, q, u, [Broadcast(m[0], m[1], qs[n], plans[n]) for n, m in enumerate(msgs)], sid=d["sid"])
 
 
-def encode_stop(run: str, reason: str) -> bytes:
-    return msgpack.packb({"v": SCHEMA, "t": "stop", "run": run, "id": 0, "k": 0, "reason": reason})
+def encode_stop(run: str, reason: str, *, keys: Keys, sid: str) -> bytes:
+    return _sealed(keys, {"v": SCHEMA, "t": "stop", "run": run, "id": 0, "k": 0, "sid": sid, "reason": reason})
+
+
+def decode_stop(payload: bytes, *, run: str, keys: Keys) -> tuple[str, str]:
+    """``(reason, supervisor session)`` of an authentic stop message of this run."""
+    d = _header(_opened(keys, payload, "supervisor"), run, "stop")
+    if not isinstance(d.get("reason"), str):
+        raise BadMessage("reason: expected a text")
+    return d["reason"], d["sid"]

@@ -50,7 +50,8 @@ def run(options: SessionOptions, *, run_id: str, exit_with_supervisor: bool = Fa
                 if sample.kind == zenoh.SampleKind.DELETE:
                     done.set()
 
-            watch = session.liveliness().declare_subscriber(keys.alive(run_id, "supervisor", 0), on_supervisor)
+            watch = session.liveliness().declare_subscriber(keys.alive(run_id, "supervisor", 0), on_supervisor,
+                                                            history=True)
         print(f"{READY} {' '.join(listen)} (zid {session.zid()})", flush=True)
         done.wait()
         if watch is not None:

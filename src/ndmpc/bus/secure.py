@@ -13,6 +13,9 @@ file                what it is
 ``router.json5``    the router: TLS, the dictionary, access control (deny by default)
 ``<role>.json5``    one client config per process: ``supervisor``, ``leader``, ``agent<id>``,
                     each with its own user and password and the CA to trust
+``<role>.key``      one key file per process (``--key-file``): its own Ed25519 private key and
+                    every process's public key; it signs what it sends and checks what it
+                    receives (:mod:`ndmpc.bus.auth`): one process cannot speak for another
 ==================  ==========================================================================
 
 Access control at the router, per user: agent i may only publish its state
@@ -32,6 +35,7 @@ import secrets
 from pathlib import Path
 
 from ndmpc.bus import keys
+from ndmpc.bus.auth import Keys, write_key_file
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.errors import UserError
 
@@ -110,8 +114,37 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
     ]
 
 
+def _signing_keys(out: Path, users: list[str]) -> list[Path]:
+    """An Ed25519 key pair per process; each one's key file holds its private key and every
+    process's public key (:func:`ndmpc.bus.auth.write_key_file`)."""
+    try:
+        from cryptography.hazmat.primitives import serialization
+        from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+    except ImportError:
+        raise UserError("ndmpc secure-config needs the 'cryptography' package: pip install 'ndmpc[secure]'") from None
+    raw = serialization.Encoding.Raw
+    private = {u: Ed25519PrivateKey.generate() for u in users}
+    public = {u: k.public_key().public_bytes(raw, serialization.PublicFormat.Raw) for u, k in private.items()}
+    return [write_key_file(out / f"{u}.key", Keys("ed25519", private=k.private_bytes(
+        raw, serialization.PrivateFormat.Raw, serialization.NoEncryption()), public=public))
+        for u, k in private.items()]
+
+
+def _listen_address(router_host: str, listen_host: str | None) -> str:
+    """Where the router listens: ``listen_host`` if given, else the router host when it is an IP
+    address (a name cannot be bound: then every interface, 0.0.0.0, said in the output)."""
+    if listen_host:
+        return listen_host
+    try:
+        ipaddress.ip_address(router_host)
+        return router_host
+    except ValueError:
+        return "0.0.0.0"
+
+
 def write_secure_configs(scenario: Scenario, out: Path, *, run_id: str, router_host: str, port: int = 7447,
-                         hosts: list[str] | None = None, install_dir: Path | None = None) -> list[Path]:
+                         hosts: list[str] | None = None, install_dir: Path | None = None,
+                         listen_host: str | None = None) -> list[Path]:
     """Write the files of the module docstring into ``out``; returns the paths written.
 
     Parameters
@@ -143,7 +176,7 @@ def write_secure_configs(scenario: Scenario, out: Path, *, run_id: str, router_h
     tls_dir = (install_dir or out).resolve()
     router = {
         "mode": "router",
-        "listen": {"endpoints": [f"tls/0.0.0.0:{port}"]},
+        "listen": {"endpoints": [f"tls/{_listen_address(router_host, listen_host)}:{port}"]},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {
             "link": {"tls": {"listen_private_key": str(tls_dir / "router.key"),
@@ -169,4 +202,5 @@ def write_secure_configs(scenario: Scenario, out: Path, *, run_id: str, router_h
         path.write_text(json.dumps(client, indent=2) + "\n")
         path.chmod(0o600)
         written.append(path)
+    written += _signing_keys(out, [user for user, _, _ in roles])
     return written

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import zenoh
 
+from ndmpc.bus import keys
 from ndmpc.errors import UserError
 
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/.+")
@@ -109,10 +110,12 @@ def wait_for(predicate: Callable[[], bool], timeout: float, *, interval: float =
     return True
 
 
-def alive_ids(session: zenoh.Session, key_prefix: str, timeout: float = 1.0) -> set[str]:
-    """The last key chunks of the liveliness tokens under ``key_prefix/*`` now alive."""
-    out = set()
-    for reply in session.liveliness().get(f"{key_prefix}/*", timeout=timeout):
+def alive_tokens(session: zenoh.Session, key_prefix: str, timeout: float = 1.0) -> list[tuple[str, int, str]]:
+    """``(role, id, session)`` of every liveliness token under ``key_prefix/**`` now alive."""
+    out = []
+    for reply in session.liveliness().get(f"{key_prefix}/**", timeout=timeout):
         if reply.ok is not None:
-            out.add(str(reply.ok.key_expr).rsplit("/", 1)[-1])
+            parsed = keys.parse_alive_key(str(reply.ok.key_expr))
+            if parsed is not None:
+                out.append(parsed)
     return out

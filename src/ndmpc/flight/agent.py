@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 
+from ndmpc.bus.auth import Keys
 from ndmpc.bus.endpoint import EndpointStats, serve
 from ndmpc.bus.messages import StateMessage
 from ndmpc.bus.session import SessionOptions, open_session
@@ -26,7 +27,8 @@ def check_vehicle(scenario: Scenario, vid: int) -> None:
                         f"(its vehicles: {', '.join(map(str, scenario.ids))})")
 
 
-def run(scenario: Scenario, vid: int, session: SessionOptions, *, run_id: str) -> int:
+def run(scenario: Scenario, vid: int, session: SessionOptions, *, run_id: str, auth: Keys,
+        reconnect_s: float = 60.0) -> int:
     """Fly vehicle ``vid``'s agent until the flight ends; prints its statistics as one JSON line
     on stderr (the tests and benchmarks read it)."""
     check_vehicle(scenario, vid)  # before any network or compile work
@@ -39,7 +41,7 @@ def run(scenario: Scenario, vid: int, session: SessionOptions, *, run_id: str) -
     cpu0 = time.process_time()
     with open_session(session) as zs:
         stats = serve(zs, run=run_id, vid=vid, role="agent", horizon=scenario.horizon, step=step,
-                      steps=scenario.steps)
+                      steps=scenario.steps, auth=auth, reconnect_s=reconnect_s)
     print(json.dumps(agent_report(agent, stats, time.process_time() - cpu0)), file=sys.stderr)
     return 0
 
@@ -52,5 +54,6 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
             "solver_statuses": c.statuses, "bad_messages": stats.bad_messages, "bad_reasons": stats.bad_reasons,
             "modes": c.modes, "switches": c.switches, "stale_ticks": stats.stale_ticks,
             "skipped_ticks": stats.skipped_ticks, "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
+            "supervisor_absences": stats.supervisor_absences,
             "solve_ms_total": float(sum(c.solve_ms)), "cpu_s_flight": cpu_s,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

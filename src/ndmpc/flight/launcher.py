@@ -13,18 +13,22 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
+from ndmpc.bus.auth import Keys, make_shared_key, write_key_file
 from ndmpc.bus.router import READY
 from ndmpc.config import Scenario
 from ndmpc.flight.supervisor import PROGRESS
+from ndmpc.output.metrics import write_metrics
 
 GRACE_S = 20.0
 
@@ -41,6 +45,7 @@ class FlyOptions:
     pace_ms : each sample lasts at least this long [ms].
     progress_every : samples between progress lines when stdout is not a terminal.
     bar : draw a progress bar (default: when stderr is a terminal).
+    reconnect_s : how long the processes wait for a lost router to come back [s].
     """
 
     run_id: str | None = None
@@ -51,6 +56,7 @@ class FlyOptions:
     pace_ms: float = 0.0
     progress_every: int = 50
     bar: bool | None = None
+    reconnect_s: float = 60.0
 
 
 def _spawn(argv: list[str], log: Path, *, pipe: bool = False) -> subprocess.Popen:
@@ -182,10 +188,11 @@ def _add_launch_figures(out: Path, t_launch: float, processes: int) -> None:
     if metrics_path.exists():
         m = json.loads(metrics_path.read_text())
         dist = m.get("distributed", {})
-        dist["launch_to_first_sample_s"] = dist.get("first_tick_unix", float("nan")) - t_launch
+        first = dist.get("first_tick_unix")
+        dist["launch_to_first_sample_s"] = None if first is None else first - t_launch
         dist["processes"] = processes
         m["distributed"] = dist
-        metrics_path.write_text(json.dumps(m, indent=2) + "\n")
+        write_metrics(m, metrics_path)
 
 
 def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOptions()) -> int:
@@ -195,6 +202,9 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     run = options.run_id or f"{scenario.name}-{secrets.token_hex(4)}"
+    # the flight's own key, readable by this user only, gone with the flight
+    key_dir = Path(tempfile.mkdtemp(prefix="ndmpc-key-"))
+    key_file = write_key_file(key_dir / "flight.key", Keys("hmac", shared=make_shared_key()))
     t_launch = time.time()
     procs: list[subprocess.Popen] = []
     stopping = {"sig": None}
@@ -210,9 +220,11 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
     try:
         router, endpoint = _start_router(logs)
         procs.append(router)
-        print(f"ndmpc fly: run {run}, router {endpoint}, {len(scenario.vehicles)} agents, V0 and the supervisor; "
-              f"logs in {logs}/", flush=True)
-        common = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run]
+        dead = len(scenario.faults.dead_agents)
+        agents = f"{len(scenario.vehicles) - dead} agents" + (f" ({dead} dead: not started)" if dead else "")
+        print(f"ndmpc fly: run {run}, router {endpoint}, {agents}, V0 and the supervisor; logs in {logs}/", flush=True)
+        common = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run,
+                  "--key-file", str(key_file), "--reconnect-timeout", str(options.reconnect_s)]
         cfg = str(config)
         procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log"))
         for vid in scenario.ids:
@@ -238,6 +250,7 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
             _stop(p)
         if progress is not None:
             progress.close()
+        shutil.rmtree(key_dir, ignore_errors=True)
     _add_launch_figures(out, t_launch, len(procs))
     if stopping["sig"] is not None and rc <= 0:  # a clean stop, or killed before it could handle the signal
         return 130

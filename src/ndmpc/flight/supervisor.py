@@ -1,5 +1,4 @@
-"""The supervisor process (``ndmpc supervisor``): ground truth, the lock-step clock, the
-network emulator, the record and the Rerun stream.
+"""The supervisor: ground truth, the lock-step clock, the network emulator, the record.
 
 Sample k begins when the supervisor publishes, for every vehicle, its tick: its measured
 configuration, the input applied at k-1 and what its network links deliver at k
@@ -9,29 +8,34 @@ element of its last plan applied (clipped to the limits, a hover beyond the plan
 a deadline miss, and its late broadcast is never delivered. All inputs of k are applied
 together.
 
+Integrity (:mod:`ndmpc.bus.auth`): every state is authenticated, and believed only from the
+session that holds its vehicle's liveliness token (a second session claiming a vehicle is a
+conflict, reported; its states are dropped), and two different states of one vehicle and
+sample are a conflict too (the first stands). The plant obeys physics: an input beyond the
+vehicle's box or rate limits is clipped to them, and counted against its agent.
+
 Vehicle faults (``faults.on_agent_loss: continue``, the default): when an agent's or V0's
 process disappears (its liveliness token goes: milliseconds for a killed process on one host,
 the zenoh lease across a broken link) the supervisor stops waiting for it from that sample on;
 its vehicle's inner loop flies the rest of its last plan and hovers, recorded as ``lost``, and
 its broadcasts stop. When the same agent comes back it gets its ticks again, the first one
 carrying the newest broadcast of every vehicle it listens to, and resumes. With ``end`` a
-departing peer ends the flight (exit code 4).
+departing peer ends the flight (exit code 4). When every peer goes at once (the router died,
+taking every token with it) the clock stops: the flight resumes when they are back, or ends
+after the reconnect timeout with its reason (exit code 5).
 """
 
 from __future__ import annotations
 
 import queue
-import signal
-import sys
 import threading
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
+from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.messages import (
     BadMessage,
     StateMessage,
@@ -40,50 +44,86 @@ from ndmpc.bus.messages import (
     encode_stop,
     encode_tick,
 )
-from ndmpc.bus.session import (
-    SessionOptions,
-    alive_ids,
-    open_session,
-    publisher,
-    wait_for,
-)
+from ndmpc.bus.session import alive_tokens, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.topology import listens_to
-from ndmpc.model import fallback_plan
-from ndmpc.output.artefacts import write_artefacts
-from ndmpc.output.metrics import summary
+from ndmpc.model import clip_to_limits, fallback_plan
 from ndmpc.output.record import FlightRecord
 from ndmpc.plant.network import Network
 from ndmpc.plant.world import World
 
 PROGRESS_EVERY = 50  # samples between progress lines on stdout, by default
 PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndmpc fly parses it)
+CLIP_TOL = 1e-9  # an input clipped by more than this is counted
 
 
 class StartupError(RuntimeError):
     """A peer never appeared; the message names it."""
 
 
-class Supervisor:
-    """One flight's supervisor over an open zenoh session."""
+class Peers:
+    """Which session holds each vehicle's liveliness token (the one whose messages are believed).
 
-    def __init__(self, scenario: Scenario, session: zenoh.Session, run: str, *, recorder=None,
-                 pace_s: float = 0.0, stop: threading.Event | None = None, progress_every: int = PROGRESS_EVERY) -> None:
+    A vehicle's first token pins its session; while it is up, a second session claiming the
+    same vehicle is a conflict (reported once per session, its messages refused); when the
+    pinned token goes, the vehicle is lost, and its next token pins the new session (a restarted
+    agent rejoins).
+    """
+
+    def __init__(self) -> None:
+        self.pinned: dict[int, str] = {}
+        self.conflicts: dict[int, set[str]] = {}
+        self._lock = threading.Lock()  # zenoh's callback thread and the clock's
+
+    def token(self, vid: int, sid: str, present: bool) -> str | None:
+        """Take in a token's change; returns ``joined``, ``lost``, ``conflict`` or None (nothing
+        that the flight must act on)."""
+        with self._lock:
+            held = self.pinned.get(vid)
+            if present:
+                if held is None:
+                    self.pinned[vid] = sid
+                    return "joined"
+                if held != sid and sid not in self.conflicts.setdefault(vid, set()):
+                    self.conflicts[vid].add(sid)
+                    return "conflict"
+                return None
+            if held == sid:
+                del self.pinned[vid]
+                return "lost"
+            return None
+
+    def believes(self, vid: int, sid: str) -> bool:
+        with self._lock:
+            return self.pinned.get(vid) == sid
+
+
+class Supervisor:
+    """One flight's supervisor over an open zenoh session, authenticating with ``auth``."""
+
+    def __init__(self, scenario: Scenario, session: zenoh.Session, run: str, *, auth: Keys, recorder=None,
+                 journal=None, pace_s: float = 0.0, stop: threading.Event | None = None,
+                 progress_every: int = PROGRESS_EVERY, reconnect_s: float = 60.0) -> None:
         self.sc = scenario
+        self.auth = auth
+        self.sid = new_session_id()
         self.progress_every = max(1, progress_every)
         self.pace_s = pace_s  # each sample lasts at least this long (0: as fast as the agents)
+        self.reconnect_s = reconnect_s  # how long the clock waits for every peer lost at once
         self.session = session
         self.run = run
         self.recorder = recorder
+        self.journal = journal
         self.world = World(scenario)
         self.net = Network(scenario)
         self.sources = {vid: listens_to(scenario, vid) for vid in scenario.ids}
         self.sources[VIRTUAL_LEADER_ID] = []
         self.dead = set(scenario.faults.dead_agents)  # agents that never run (faults.dead_agents)
         self.gone: set[int] = set(self.dead)  # vehicles whose process is gone (read by the clock thread)
+        self.peers = Peers()
         self.membership: queue.SimpleQueue[tuple[str, int]] = queue.SimpleQueue()  # ("lost" | "back", id)
-        self.events: list[dict] = []  # lost and rejoined, with the sample they took effect
+        self.events: list[dict] = []  # lost, rejoined, conflicts, pauses, with the sample they took effect
         self.leader_lost_samples = 0
         self.record = FlightRecord.empty(scenario)
         self.record.q[0] = self.world.q
@@ -91,6 +131,7 @@ class Supervisor:
         self.bad_messages = 0
         self.bad_reasons: dict[str, int] = {}
         self.late_messages = 0
+        self.conflicting_states = 0
         self.bytes_in = 0
         self.bytes_ticks = 0
         self.stop_requested = stop or threading.Event()  # set by a signal or a peer that left
@@ -108,6 +149,12 @@ class Supervisor:
         self._rejoining: set[int] = set()
 
     # -- bus --------------------------------------------------------------------------------
+    def _bad(self, key: str, reason: str) -> None:
+        """Count a dropped message by its key's kind and the first part of its reason."""
+        self.bad_messages += 1
+        label = f"{key}: {reason.split(':')[0]}"
+        self.bad_reasons[label] = self.bad_reasons.get(label, 0) + 1
+
     def _on_state(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
         self.bytes_in += len(raw)
@@ -115,31 +162,38 @@ class Supervisor:
         try:
             if sender is None or sender not in self.world.row:
                 raise BadMessage(f"key {sample.key_expr} is no vehicle of this run")
-            self.inbox.put(decode_state(raw, run=self.run, horizon=self.sc.horizon, sender=sender,
-                                        steps=self.sc.steps))
+            msg = decode_state(raw, run=self.run, horizon=self.sc.horizon, keys=self.auth, sender=sender,
+                               steps=self.sc.steps)
+            if not self.peers.believes(sender, msg.sid):
+                raise BadMessage("not the session holding the vehicle's token")
+            self.inbox.put(msg)
         except BadMessage as err:
-            self.bad_messages += 1
-            reason = str(err).split(":")[0]
-            self.bad_reasons[reason] = self.bad_reasons.get(reason, 0) + 1
+            self._bad("state", str(err))
 
     def open(self, startup_timeout_s: float) -> None:
         t0 = time.monotonic()
         s = self.session
         self._sub = s.declare_subscriber(f"{keys.PREFIX}/{self.run}/vehicle/*/state", self._on_state)
-        self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids}
+        self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids if vid not in self.dead}
         self._stop = publisher(s, keys.stop(self.run))
-        self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0))
-        expected = {"agent": {str(v) for v in self.sc.ids if v not in self.dead}, "leader": {"0"}}
+        self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0, self.sid))
+        # every token from now on: joins, losses, rejoins and second sessions (history: the
+        # tokens already up are reported too)
+        self._peers = s.liveliness().declare_subscriber(f"{keys.PREFIX}/{self.run}/alive/**", self._on_peer,
+                                                        history=True)
+        expected = {vid for vid in self.world.ids if vid not in self.dead}
         deadline = time.monotonic() + startup_timeout_s
-        missing: dict[str, set[str]] = dict(expected)
         while time.monotonic() < deadline and not self.stop_requested.is_set():
-            missing = {role: ids - alive_ids(s, f"{keys.PREFIX}/{self.run}/alive/{role}", 0.5)
-                       for role, ids in expected.items()}
-            if not any(missing.values()):
+            for role, vid, sid in alive_tokens(s, f"{keys.PREFIX}/{self.run}/alive", 0.5):
+                if role in ("agent", "leader") and vid in self.world.row:
+                    self._token_changed(role, vid, sid, True)
+            if expected <= set(self.peers.pinned):
                 break
             time.sleep(0.05)
-        if any(missing.values()):
-            names = [f"agent {i}" for i in sorted(missing["agent"], key=int)] + (["leader"] if missing["leader"] else [])
+        missing = expected - set(self.peers.pinned)
+        if missing:
+            names = [f"agent {i}" for i in sorted(missing) if i != VIRTUAL_LEADER_ID]
+            names += ["leader"] if VIRTUAL_LEADER_ID in missing else []
             raise StartupError(f"run {self.run!r}: never appeared within {startup_timeout_s:.0f} s: {', '.join(names)}")
         pubs = list(self._ticks.values())
 
@@ -149,19 +203,29 @@ class Supervisor:
         wait_for(lambda: self.stop_requested.is_set() or matched(), max(1.0, deadline - time.monotonic()))
         if not matched():
             raise StartupError(f"run {self.run!r}: peers are alive but not subscribed to their ticks")
-        # from now on a peer that leaves (its process ended, its token gone) is lost, or ends
-        # the flight (faults.on_agent_loss)
-        self._peers = s.liveliness().declare_subscriber(f"{keys.PREFIX}/{self.run}/alive/*/*", self._on_peer)
+        self._flying = True  # from now on a peer that leaves is lost, or ends the flight
         self.startup_s = time.monotonic() - t0
 
     def _on_peer(self, sample: zenoh.Sample) -> None:
-        role, vid_text = str(sample.key_expr).split("/")[-2:]
-        if role not in ("agent", "leader") or not vid_text.isdigit() or int(vid_text) not in self.world.row:
+        parsed = keys.parse_alive_key(str(sample.key_expr))
+        if parsed is None:
             return
-        vid = int(vid_text)
+        role, vid, sid = parsed
+        if role in ("agent", "leader") and vid in self.world.row:
+            self._token_changed(role, vid, sid, sample.kind != zenoh.SampleKind.DELETE)
+
+    def _token_changed(self, role: str, vid: int, sid: str, present: bool) -> None:
         if vid in self.dead:
             return  # its agent is not part of this flight, whoever runs it
-        if sample.kind == zenoh.SampleKind.DELETE:
+        what = self.peers.token(vid, sid, present)
+        who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
+        if what == "conflict":
+            self.events.append({"event": "conflict", "who": who, "sample": self.k,
+                                "detail": "a second session claims this vehicle; its messages are refused"})
+            print(f"ndmpc supervisor: a second session claims {who}: refused", flush=True)
+        if not getattr(self, "_flying", False) or what not in ("joined", "lost"):
+            return
+        if what == "lost":
             if self.sc.faults.on_agent_loss == "end":
                 if not self.stop_requested.is_set():
                     self.stop_reason = f"{role} {vid} left" if role == "agent" else "leader left"
@@ -174,7 +238,7 @@ class Supervisor:
 
     def close(self, reason: str) -> None:
         try:
-            self._stop.put(encode_stop(self.run, reason))
+            self._stop.put(encode_stop(self.run, reason, keys=self.auth, sid=self.sid))
         finally:
             peers = [self._peers] if hasattr(self, "_peers") else []
             for h in (*peers, self._token, self._sub, self._stop, *self._ticks.values()):
@@ -198,16 +262,52 @@ class Supervisor:
                 self.events.append({"event": "rejoined", "who": who, "sample": k})
                 print(f"ndmpc supervisor: {who} rejoined at sample {k}", flush=True)
 
+    def _everyone_gone(self) -> bool:
+        return all(vid in self.gone for vid in self.world.ids)
+
+    def _router_lost(self) -> bool:
+        try:
+            return not list(self.session.info.routers_zid())
+        except Exception:  # a closed session: as lost as it gets
+            return True
+
+    def _pause_until_back(self, k: int) -> bool:
+        """Every peer is gone at once (their tokens went together: the router died, or the
+        network): the clock stops until every one of them is back, or ``reconnect_s`` passes.
+        Returns whether the flight goes on; otherwise ``stop_reason`` names the loss."""
+        lost = set(self.world.ids) - self.dead
+        cause = "router lost" if self._router_lost() else "every peer lost"
+        self.events.append({"event": "paused", "who": cause, "sample": k})
+        print(f"ndmpc supervisor: {cause} at sample {k}; the clock waits up to {self.reconnect_s:.0f} s", flush=True)
+        deadline = time.monotonic() + self.reconnect_s
+        while time.monotonic() < deadline and not self.stop_requested.is_set():
+            self._membership(k, self._rejoining)
+            if not lost & self.gone:
+                self.events.append({"event": "resumed", "who": cause, "sample": k})
+                print(f"ndmpc supervisor: every peer is back; resuming at sample {k}", flush=True)
+                return True
+            time.sleep(0.05)
+        if not self.stop_requested.is_set():
+            self.stop_reason = f"{cause} for {self.reconnect_s:.0f} s"
+            self.stop_requested.set()
+        return False
+
     def fly(self) -> int:
         """Fly until the end or a stop request; returns the number of samples flown."""
         t_first = time.monotonic()
+        paused_s = 0.0  # the time the clock stood still: paced samples keep their spacing
         for k in range(self.sc.steps):
             if self.pace_s > 0:  # sample k starts no earlier than k pace_s after sample 0
-                self.stop_requested.wait(max(0.0, t_first + k * self.pace_s - time.monotonic()))
+                self.stop_requested.wait(max(0.0, t_first + paused_s + k * self.pace_s - time.monotonic()))
             if self.stop_requested.is_set():
                 return k
             self.k = k
             self._membership(k, self._rejoining)
+            if self._everyone_gone() and len(self.gone) > len(self.dead):
+                t_pause = time.monotonic()
+                if not self._pause_until_back(k):
+                    return k
+                paused_s += time.monotonic() - t_pause
             expected = self._send_ticks(k)
             t_tick = time.monotonic()
             if k == 0:
@@ -216,6 +316,8 @@ class Supervisor:
             if self.stop_requested.is_set() and not expected - self.gone <= got.keys():
                 return k  # this sample never completed: the record keeps samples < k
             self._apply(k, got)
+            if self.journal is not None:
+                self.journal.append(k, self.record)
             if self.recorder is not None:
                 self.recorder.sample(k, self.record)
             if (k + 1) % self.progress_every == 0:
@@ -243,7 +345,8 @@ class Supervisor:
                 msgs = [self._newest[s] for s in self.sources[vid] if s in self._newest] + msgs
                 self._rejoining.discard(vid)
             items = [entries[id(b)] if id(b) in entries else broadcast_entry(b) for b in msgs]
-            payload = encode_tick(self.run, vid, k, world.q[n], self._u_applied[n], items)
+            payload = encode_tick(self.run, vid, k, world.q[n], self._u_applied[n], items, keys=self.auth,
+                                  sid=self.sid)
             self._ticks[vid].put(payload)
             self.bytes_ticks += len(payload)
             expected.add(vid)
@@ -251,7 +354,8 @@ class Supervisor:
 
     def _collect(self, k: int, expected: set[int], t_tick: float) -> dict[int, StateMessage]:
         """The states of sample k that arrive before the deadline (or until every expected
-        vehicle that is still there has answered, or a stop)."""
+        vehicle that is still there has answered, or a stop). A second, different state of a
+        vehicle for the same sample is a conflict: counted, refused (the first stands)."""
         deadline_s = self.sc.solver.deadline_ms / 1e3
         got: dict[int, StateMessage] = {}
         while not expected - self.gone <= got.keys():
@@ -265,16 +369,38 @@ class Supervisor:
             if msg.broadcast.k != k:
                 self.late_messages += 1
                 continue
-            got[msg.broadcast.vehicle] = msg
+            self._take(got, msg)
+        while True:  # what is already waiting: a conflicting twin is counted now, not next sample
+            try:
+                msg = self.inbox.get_nowait()
+            except queue.Empty:
+                break
+            if msg.broadcast.k == k:
+                self._take(got, msg)
+            else:
+                self.inbox.put(msg)  # a later sample's (cannot be: states answer ticks); keep it
+                break
         self.wait_s.append(time.monotonic() - t_tick)
         steps = [m.step_ms for m in got.values() if np.isfinite(m.step_ms)]
         self.compute_s.append(max(steps, default=0.0) / 1e3)
         return got
 
+    def _take(self, got: dict[int, StateMessage], msg: StateMessage) -> None:
+        vid = msg.broadcast.vehicle
+        first = got.get(vid)
+        if first is None:
+            got[vid] = msg
+        elif not (np.array_equal(first.broadcast.q, msg.broadcast.q)
+                  and np.array_equal(first.broadcast.plan, msg.broadcast.plan)):
+            self.conflicting_states += 1
+            self._bad("state", "conflict: a second, different state of this vehicle and sample")
+
     def _apply(self, k: int, got: dict[int, StateMessage]) -> None:
         """Apply every vehicle's input of sample k together, record the sample, and offer the
         broadcasts that reached the supervisor to the network. A vehicle without a state (a
-        deadline miss, a process gone) flies the next element of its last plan (clipped)."""
+        deadline miss, a process gone) flies the next element of its last plan (clipped); a
+        received input beyond the vehicle's box or rate limits is clipped to what it can do,
+        and counted against its agent."""
         sc, world, rec = self.sc, self.world, self.record
         u = np.empty_like(world.q)
         sent = []
@@ -294,7 +420,9 @@ class Supervisor:
                 sent.append(msg.broadcast)
                 if vid != VIRTUAL_LEADER_ID:
                     rec.put_diagnostics(k, n - 1, msg.diagnostics)
-            u[n] = plan[0]
+            u[n] = clip_to_limits(plan[0], self._u_applied[n], sc.u_max, sc.du_max)
+            if vid != VIRTUAL_LEADER_ID and np.max(np.abs(u[n] - plan[0])) > CLIP_TOL:
+                rec.clipped[k, n - 1] = True
             rec.plans[k, n] = plan
             self._last_plan[n] = plan
         self.net.send(k, sent)
@@ -302,163 +430,3 @@ class Supervisor:
         world.apply(u)
         rec.q[k + 1] = world.q
         self._u_applied = u
-
-
-@dataclass(frozen=True)
-class SupervisorOptions:
-    """What ``ndmpc supervisor`` is told besides the scenario and the session.
-
-    Attributes
-    ----------
-    out : the output folder (metrics, trajectories, figures, ``flight.rrd``, ``logs/``).
-    run_id : the run's id (its keys are ``ndmpc/<run_id>/...``).
-    startup_timeout_s : how long to wait for every agent and the leader [s].
-    rerun_connect : also stream to a viewer at this URL.
-    spawn_viewer : spawn a native viewer and stream to it.
-    record : write ``flight.rrd`` (off for benchmarks).
-    pace_ms : each sample lasts at least this long [ms] (0: as fast as the agents).
-    progress_every : samples between progress lines on stdout.
-    """
-
-    out: Path
-    run_id: str
-    startup_timeout_s: float = 60.0
-    rerun_connect: str | None = None
-    spawn_viewer: bool = False
-    record: bool = True
-    pace_ms: float = 0.0
-    progress_every: int = PROGRESS_EVERY
-
-
-def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions) -> int:
-    """``ndmpc supervisor``: fly, write the artefacts and finalise the recording, and only then
-    tell the other processes that the flight is over (so nothing that stops with them, a
-    ``docker compose`` abort say, can cut the record short).
-
-    SIGTERM and SIGINT are handled from the start: one that comes before the recording exists
-    leaves nothing behind; one that comes later, in start-up or in flight, leaves a finalised
-    recording and metrics covering every sample flown (none, in start-up)."""
-    from ndmpc.output.recording import Recorder
-
-    stop = threading.Event()
-    signalled: list[str] = []
-
-    def on_signal(signum, _frame) -> None:
-        signalled.append(signal.Signals(signum).name)
-        stop.set()
-
-    for s in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(s, on_signal)
-    out = Path(options.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open_session(session) as zs:
-        if stop.is_set():
-            return exit_code(signalled[0])
-        recorder = Recorder(scenario, out / "flight.rrd", run_id=options.run_id, connect=options.rerun_connect,
-                            spawn=options.spawn_viewer, enabled=options.record)
-        sup = Supervisor(scenario, zs, options.run_id, recorder=recorder, pace_s=options.pace_ms / 1e3, stop=stop,
-                         progress_every=options.progress_every)
-        reason = "aborted"
-        try:
-            t0 = time.monotonic()
-            flown, fly_s, reason = _start_and_fly(sup, options, stop)
-            if reason is None:
-                return 3  # start-up failed (said on stderr); nothing was recorded
-            reason = reason or sup.stop_reason or (signalled[0] if signalled else "")
-            reason = reason or ("done" if flown == scenario.steps else "aborted")
-            metrics = _write_outputs(sup, recorder, out, flown, fly_s, reason, wall_s=time.monotonic() - t0)
-        finally:
-            recorder.finish()  # no-op when already finished
-            try:
-                sup.close(reason if reason is not None else "startup failed")
-            except Exception as err:  # the record is safe already; say why the goodbye failed
-                print(f"ndmpc supervisor: could not announce the end: {err!r}", file=sys.stderr)
-    print(summary(metrics, out))
-    return exit_code(reason)
-
-
-def _start_and_fly(sup: Supervisor, options: SupervisorOptions, stop: threading.Event) -> tuple[int, float, str | None]:
-    """Wait for the peers, then fly; returns the samples flown, the flight's wall time [s] and
-    a stop reason of its own: ``None`` when start-up failed, ``error: ...`` when the flight
-    aborted on an exception (the samples before it are kept), ``""`` otherwise."""
-    try:
-        sup.open(options.startup_timeout_s)
-    except StartupError as err:
-        if stop.is_set():
-            return 0, 0.0, ""
-        print(f"ndmpc supervisor: {err}", file=sys.stderr)
-        return 0, 0.0, None
-    if stop.is_set():
-        return 0, 0.0, ""
-    sc = sup.sc
-    print(f"ndmpc supervisor: run {options.run_id!r}: {len(sc.vehicles)} agents and the leader are up "
-          f"after {sup.startup_s:.2f} s; flying {sc.steps} samples", flush=True)
-    t_fly, cpu_fly = time.monotonic(), time.process_time()
-    try:
-        flown, reason = sup.fly(), ""
-    except Exception as err:  # a bug must not lose the samples already flown
-        flown, reason = sup.k, f"error: {err!r}"
-        print(f"ndmpc supervisor: flight aborted at sample {sup.k}: {err!r}", file=sys.stderr)
-    sup.cpu_s = time.process_time() - cpu_fly
-    return flown, time.monotonic() - t_fly, reason
-
-
-def _write_outputs(sup: Supervisor, recorder, out: Path, flown: int, fly_s: float, reason: str, *,
-                   wall_s: float) -> dict:
-    """Metrics, trajectories and figures of the samples flown, then the finished recording."""
-    sc = sup.sc
-    rec = sup.record if flown == sc.steps else sup.record.truncated(flown)
-    extra = {"network": sup.net.report(), "recording": recorder.drain(),
-             "distributed": distributed_metrics(sup, sc, rec, flown, fly_s, reason, sup.run)}
-    metrics = write_artefacts(rec, sc, out, wall_s=wall_s, extra=extra)
-    recorder.finish(metrics)
-    if metrics["recording"]["errors"]:
-        print(f"ndmpc supervisor: the recording lost {metrics['recording']['errors']} samples "
-              f"({metrics['recording']['last_error']})", file=sys.stderr)
-    return metrics
-
-
-def exit_code(reason: str) -> int:
-    """0 for a finished flight, 130 when stopped by a signal, 4 when a peer left, 1 on error."""
-    if reason == "done":
-        return 0
-    if reason in ("SIGTERM", "SIGINT"):
-        return 130
-    if reason.endswith(" left"):
-        return 4
-    return 1
-
-
-def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, flown: int, fly_s: float,
-                        reason: str, run_id: str) -> dict:
-    """The ``distributed`` block of ``metrics.json``."""
-    wait = np.asarray(sup.wait_s[:flown])
-    compute = np.asarray(sup.compute_s[:flown])
-    n_veh = len(scenario.vehicles) + 1
-    return {
-        "run_id": run_id,
-        "stop_reason": reason,
-        "samples_flown": flown,
-        "startup_s": sup.startup_s,
-        "first_tick_unix": sup.first_tick_unix,
-        "fly_s": fly_s,
-        # CPU time of the supervisor process over the flight (all its threads: Rerun included)
-        "supervisor_cpu_s": sup.cpu_s,
-        "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
-        # the wait for the last state of a sample, less the longest time any process spent
-        # from its tick to its state (decoding, prediction, solve, encoding): what the
-        # messages and the synchronisation cost
-        "messaging_ms_per_sample_p50": float(np.median(wait - compute) * 1e3) if flown else float("nan"),
-        "compute_ms_per_sample_p50": float(np.median(compute) * 1e3) if flown else float("nan"),
-        "bad_messages": sup.bad_messages,
-        "bad_reasons": sup.bad_reasons,
-        "late_messages": sup.late_messages,
-        "peer_events": sup.events,
-        "leader_lost_samples": sup.leader_lost_samples,
-        # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
-        "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
-        # what one vehicle receives a sample: its tick, which carries the broadcasts its links
-        # deliver (each agent listens to every other vehicle and its ancestors)
-        "bytes_received_per_vehicle_sample": sup.bytes_ticks / max(1, flown * n_veh),
-        "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
-    }

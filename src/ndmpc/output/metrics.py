@@ -73,6 +73,9 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
         },
         "faults": fault_metrics(record),
         "robust": robust_metrics(record, scenario),
+        "plant": {"clipped_inputs": int(record.clipped.sum()),
+                  "agents": {str(int(v)): int(record.clipped[:, n].sum()) for n, v in enumerate(record.ids[1:])
+                             if record.clipped[:, n].any()}},
         "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
         "wall_s": float(wall_s),
     }
@@ -123,8 +126,21 @@ def robust_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]:
     return out
 
 
+def strict_json(value: Any) -> Any:
+    """``value`` with every float that is not finite (NaN where nothing was measured, an
+    infinite separation of a lone vehicle) as None: ``metrics.json`` is strict JSON."""
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [strict_json(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
 def write_metrics(metrics: dict[str, Any], path: str | Path) -> None:
-    Path(path).write_text(json.dumps(metrics, indent=2, sort_keys=False) + "\n")
+    """Write ``metrics.json``: strict JSON (no NaN or Infinity: null where not finite)."""
+    Path(path).write_text(json.dumps(strict_json(metrics), indent=2, sort_keys=False, allow_nan=False) + "\n")
 
 
 def summary(metrics: dict, out: Path) -> str:

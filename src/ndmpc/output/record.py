@@ -18,7 +18,12 @@ d_des              (N, 4)          desired displacements d~
 solve_ms           (K, N)          wall time of each local solve [ms]
 success            (K, N)          the solver reported success
 rescued            (K, N)          the fast SQP solve failed and the Ipopt retry succeeded
-fallback           (K, N)          the applied input came from the previous plan
+fallback           (K, N)          no solve gave a usable plan (SPEC 3's fallback; robust: the last resort)
+relaxed            (K, N)          robust: (25d) was relaxed
+recovery           (K, N)          robust: the recovery solve restored separation
+last_resort        (K, N)          robust: every solve failed, the vehicle braked
+neighbours         (K, N)          robust: the size of the agent's collision set
+dropped            (K, N)          robust: collision-set members left out for want of slots
 deadline_miss      (K, N)          distributed flight: the agent missed the sample's deadline
 iterations         (K, N)          solver iterations
 mode               (K, N)          fault mode of each agent (0 nominal, 1 predict, 2 hold, 3 reparent;
@@ -27,6 +32,8 @@ followed           (K, N)          the vehicle each agent followed (its leader u
 leader_age         (K, N)          age of the agent's freshest data from its own leader [samples]
 lost               (K, N)          distributed flight: the agent's process was gone (its vehicle
                                    flew the rest of its last plan, then hovered)
+clipped            (K, N)          distributed flight: the input received was beyond the vehicle's box
+                                   or rate limits, and clipped to them
 sample_time_s      ()              Ts [s]
 =================  ==============  ===================================================================
 
@@ -48,10 +55,12 @@ from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.model import displacement, wrap_angle
 
 # per (sample, agent): a solve's diagnostics, then what the supervisor knows of each agent
-SUPERVISOR_ARRAYS = ("deadline_miss", "lost")
+SUPERVISOR_ARRAYS = ("deadline_miss", "lost", "clipped")
 AGENT_ARRAYS = (*diagnostics.FIELDS, *SUPERVISOR_ARRAYS)
 ARRAYS = ("ids", "leaders", "q", "u", "plans", "d", "d_des", *AGENT_ARRAYS, "sample_time_s")
-FAULT_ARRAYS = ("mode", "followed", "leader_age", "lost")  # absent from records made before them
+# absent from records made before them (loaded as unknown)
+FAULT_ARRAYS = ("mode", "followed", "leader_age", "lost", "clipped", "relaxed", "recovery", "last_resort",
+                "neighbours", "dropped")
 
 
 class FlightRecord:

@@ -11,6 +11,8 @@ Entities (timelines ``step`` = k and ``time`` = k Ts):
 - ``displacement/{x,y,z,psi}/Vi`` and ``.../Vi_desired``: Fig. 4 as time series;
 - ``solver/solve_ms/Vi``, ``network/message_age/Vi`` (age of the freshest data from the own
   leader at k [samples]), ``safety/min_separation_m``;
+- ``robust/kind/Vi`` (robust formulation: 0 nominal, 1 (25d) relaxed, 2 recovery, 3 last resort,
+  -1 process gone) and ``robust/events``, a text log line whenever an agent leaves nominal;
 - ``faults/mode/Vi`` (0 nominal, 1 predict, 2 hold, 3 reparent, -1 process gone) and
   ``faults/events``, a text log line at every switch of mode or of the vehicle followed, and
   whenever a process is lost or rejoins.
@@ -28,6 +30,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ndmpc.config import Scenario
+from ndmpc.control.diagnostics import SOLVE_KINDS, solve_kind
 from ndmpc.control.policy import MODES
 from ndmpc.formation.reference import reference_trajectory
 from ndmpc.model import displacement, horizontal_separations, rollout, wrap_angle
@@ -49,6 +52,7 @@ def blueprint(ids: list[int]) -> rrb.Blueprint:
                     rrb.TimeSeriesView(name="solve time [ms]", origin="solver"),
                     rrb.TimeSeriesView(name="message age [samples]", origin="network"),
                     rrb.TimeSeriesView(name="fault mode", origin="faults/mode"),
+                    rrb.TimeSeriesView(name="solve kind", origin="robust/kind"),
                     rrb.TimeSeriesView(name="min separation [m]", origin="safety"),
                 ),
                 row_shares=[3, 1],
@@ -71,6 +75,7 @@ class Recorder:
         self._closed = False
         self._drained = False
         self._state: dict[int, tuple[int, int]] = {}  # agent -> (mode shown, vehicle followed)
+        self._kind: dict[int, int] = {}  # agent -> robust solve kind shown last
         self.errors = 0  # samples the viewer side failed to log (reported in metrics.json)
         self.last_error = ""
         if not enabled:
@@ -104,7 +109,8 @@ class Recorder:
         if not self.enabled or self._drained:
             return
         lo = max(0, k + 1 - TRAIL)
-        faults = np.stack([record.mode[k], record.followed[k], record.leader_age[k], record.lost[k]]).astype(int)
+        kind = solve_kind(record.relaxed[k], record.recovery[k], record.last_resort[k])
+        faults = np.stack([record.mode[k], record.followed[k], record.leader_age[k], record.lost[k], kind]).astype(int)
         self._queue.put((k, record.q[lo : k + 2].copy(), record.plans[k].copy(), record.solve_ms[k].copy(), faults))
 
     # -- consumer side ---------------------------------------------------------------------
@@ -120,7 +126,8 @@ class Recorder:
                 self.last_error = repr(err)
 
     def _log(self, k: int, q_hist: np.ndarray, plans: np.ndarray, solve_ms: np.ndarray, faults: np.ndarray) -> None:
-        """``faults`` (4, N): mode, vehicle followed, leader data age, lost, per agent at k."""
+        """``faults`` (5, N): mode, vehicle followed, leader data age, lost, robust solve kind,
+        per agent at k."""
         s, sc = self.stream, self.sc
         ids = [0, *sc.ids]
         row = {v: n for n, v in enumerate(ids)}
@@ -149,7 +156,7 @@ class Recorder:
                 s.log(f"displacement/{comp}/V{v.id}_desired", rr.Scalars(v.offset[c]))
             if np.isfinite(solve_ms[n]):
                 s.log(f"solver/solve_ms/V{v.id}", rr.Scalars(solve_ms[n]))
-            mode, followed, age, lost = faults[:, n]
+            mode, followed, age, lost, kind = faults[:, n]
             if age >= 0:
                 s.log(f"network/message_age/V{v.id}", rr.Scalars(age))
             shown = -1 if lost else mode
@@ -159,6 +166,12 @@ class Recorder:
             if before is not None and before != now:
                 s.log("faults/events", rr.TextLog(_switch_text(v.id, before, now, age), level="WARN"))
             self._state[v.id] = now
+            if sc.robust:
+                shown_kind = -1 if lost else int(kind)
+                s.log(f"robust/kind/V{v.id}", rr.Scalars(shown_kind))
+                if shown_kind != self._kind.get(v.id, 0) and shown_kind > 0:
+                    s.log("robust/events", rr.TextLog(f"V{v.id}: {SOLVE_KINDS[shown_kind]}", level="WARN"))
+                self._kind[v.id] = shown_kind
         if len(sc.ids) > 1:
             s.log("safety/min_separation_m", rr.Scalars(horizontal_separations(q_k[1:]).min()))
 

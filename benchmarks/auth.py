@@ -1,0 +1,120 @@
+"""What authenticating every message costs (issue 16): per message, encode and decode.
+
+    python -m benchmarks.auth [--out benchmarks/results/auth.json] [--repeat 20000]
+
+The state message of the paper's scenario (horizon 3) and of a horizon-10 plan, and the
+supervisor's tick, each encoded (msgpack + tag) and decoded (authenticate, unpack, validate) in
+this run under the two schemes of :mod:`ndmpc.bus.auth`: ``hmac`` (HMAC-SHA256 with the shared
+flight key, what ``fly`` and compose use) and ``ed25519`` (a signature per process, what
+``secure-config`` writes). The baseline, in the same run, is the bare msgpack round trip of the
+same body, and the scheme's own seal/open of it: what authentication adds. The tick carries one broadcast (the
+leader's, as the supervisor relays it). Prints the median [us] per message, the bytes on the
+wire, and what one sample of the paper's flight pays in all (the supervisor encodes 5 ticks and
+decodes 5 states; each of the 5 agents decodes its tick and encodes its state).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from benchmarks.common import ROOT, machine, table, write_json
+from ndmpc.bus.auth import Keys, make_shared_key
+from ndmpc.bus.messages import (
+    StateMessage,
+    broadcast_entry,
+    decode_state,
+    decode_tick,
+    encode_state,
+    encode_tick,
+)
+from ndmpc.control.diagnostics import Diagnostics
+from ndmpc.formation.information import Broadcast
+
+
+def keys_of(scheme: str) -> tuple[Keys, Keys]:
+    """The sender's keys and the receiver's for one scheme (agent 1 signs, anyone verifies)."""
+    if scheme == "hmac":
+        k = Keys("hmac", shared=make_shared_key())
+        return k, k
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    raw = serialization.Encoding.Raw
+    priv = Ed25519PrivateKey.generate()
+    pub = priv.public_key().public_bytes(raw, serialization.PublicFormat.Raw)
+    table_ = {"agent1": pub, "supervisor": pub}
+    private = priv.private_bytes(raw, serialization.PrivateFormat.Raw, serialization.NoEncryption())
+    return Keys("ed25519", private=private, public=table_), Keys("ed25519", public=table_)
+
+
+def median_us(fn, repeat: int) -> float:
+    """Median wall time of ``fn()`` [us], over ``repeat`` calls timed in batches of 50."""
+    batch, times = 50, []
+    for _ in range(max(1, repeat // batch)):
+        t0 = time.perf_counter()
+        for _ in range(batch):
+            fn()
+        times.append((time.perf_counter() - t0) / batch * 1e6)
+    return float(np.median(times))
+
+
+def measure(scheme: str, horizon: int, repeat: int) -> dict:
+    send, recv = keys_of(scheme)
+    sid = "ab" * 16
+    rng = np.random.default_rng(0)
+    msg = StateMessage(Broadcast(1, 7, rng.normal(size=4), rng.normal(size=(horizon, 4))), Diagnostics())
+    state = encode_state("bench", msg, keys=send, sid=sid)
+    entries = [broadcast_entry(msg.broadcast)]
+    tick = encode_tick("bench", 1, 7, rng.normal(size=4), rng.normal(size=4), entries, keys=send, sid=sid)
+    body = msgpack.packb(msgpack.unpackb(state[:-send.tag_bytes]))
+    return {
+        "state_bytes": len(state),
+        "tag_bytes": send.tag_bytes,
+        "state_encode_us": median_us(lambda: encode_state("bench", msg, keys=send, sid=sid), repeat),
+        "state_decode_us": median_us(lambda: decode_state(state, run="bench", horizon=horizon, keys=recv, sender=1),
+                                     repeat),
+        "tick_bytes": len(tick),
+        "tick_encode_us": median_us(lambda: encode_tick("bench", 1, 7, msg.broadcast.q, msg.broadcast.q, entries,
+                                                        keys=send, sid=sid), repeat),
+        "tick_decode_us": median_us(lambda: decode_tick(tick, run="bench", vid=1, horizon=horizon, keys=recv),
+                                    repeat),
+        # what the scheme itself costs on the state's body, of the figures above
+        "seal_us": median_us(lambda: send.seal(body), repeat),
+        "open_us": median_us(lambda: recv.open(state, "agent1"), repeat),
+        "msgpack_roundtrip_us": median_us(lambda: msgpack.unpackb(msgpack.packb(msgpack.unpackb(body))), repeat),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "auth.json")
+    ap.add_argument("--repeat", type=int, default=20000, help="messages timed per figure")
+    args = ap.parse_args(argv)
+    results = {"machine": machine(), "repeat": args.repeat, "cases": {}}
+    rows = []
+    for scheme in ("hmac", "ed25519"):
+        for horizon in (3, 10):
+            r = measure(scheme, horizon, args.repeat)
+            # one paper sample: the supervisor's 5 ticks out and 5 states in, each agent's tick
+            # in and state out
+            r["paper_sample_us"] = 5 * (r["tick_encode_us"] + r["state_decode_us"] + r["tick_decode_us"]
+                                        + r["state_encode_us"])
+            results["cases"][f"{scheme}/h{horizon}"] = r
+            rows.append([scheme, horizon, r["state_bytes"], r["state_encode_us"], r["state_decode_us"],
+                         r["tick_encode_us"], r["tick_decode_us"], r["seal_us"], r["open_us"], r["msgpack_roundtrip_us"],
+                         r["paper_sample_us"]])
+    print(table(rows, ["scheme", "horizon", "state B", "state enc us", "state dec us", "tick enc us",
+                       "tick dec us", "seal us", "open us", "msgpack only us", "paper sample us"]))
+    write_json(args.out, results)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

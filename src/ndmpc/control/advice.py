@@ -1,0 +1,94 @@
+"""Where a valid scenario is likely to fail (``ndmpc check``): warnings, not refusals.
+
+- the horizon is shorter than the worst delivery delay (the leaders' plans are used up before
+  they arrive);
+- two vehicles' places in the formation are closer than the collision radius (they can never
+  both reach them; starts inside it are refused, SPEC 6);
+- V0's turns ask a vehicle far from it for more than its limits: a formation turns rigidly
+  about V0, so a vehicle ``r`` away moves sideways at ``r`` times V0's yaw rate and accelerates
+  at ``r`` times V0's yaw acceleration;
+- a dead agent has followers (they can only re-parent).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.control.policy import FaultPolicy
+from ndmpc.model import rotate_body_to_earth
+
+
+def formation_places(scenario: Scenario) -> dict[int, np.ndarray]:
+    """Each vehicle's place in V0's frame, ``[x, y, z, psi]`` [m, rad], from the offsets
+    composed up the leader tree (V0 at the origin, heading 0)."""
+    places = {}
+    for v in scenario.vehicles:
+        d = FaultPolicy(scenario, v.id).root_offset  # V0 seen from v, in v's frame
+        psi = -d[3]  # v's heading in V0's frame
+        xyz = -rotate_body_to_earth(psi, d)[:3]
+        places[v.id] = np.array([*xyz, psi])
+    return places
+
+
+def warnings(scenario: Scenario) -> list[str]:
+    """Every warning of the module docstring that applies, one sentence each."""
+    return [*_horizon(scenario), *_spacing(scenario), *_turns(scenario), *_dead(scenario)]
+
+
+def _horizon(sc: Scenario) -> list[str]:
+    delay = sc.worst_delay
+    if sc.horizon >= delay:
+        return []
+    handled = (f"the robust formulation widens its collision margins for it (up to "
+               f"{sc.options.uncertainty_cap_m:g} m, options.uncertainty_cap_m)" if sc.robust else
+               "the paper's formulation does not cover it: its one-step constraint may turn infeasible (see "
+               "configs/faults.yaml)")
+    return [f"horizon {sc.horizon} is shorter than the worst delivery delay {delay} (tau + jitter): the leaders' "
+            f"plans are used up before they arrive, and after a leader's maneuver a follower errs for about "
+            f"{delay} samples; {handled}; horizon: {delay + 1} covers it"]
+
+
+def _spacing(sc: Scenario) -> list[str]:
+    out = []
+    places = formation_places(sc)
+    radius = sc.collision_radius_m
+    ids = sc.ids
+    for a in range(len(ids)):
+        for b in range(a + 1, len(ids)):
+            i, j = ids[a], ids[b]
+            if i in sc.faults.dead_agents or j in sc.faults.dead_agents:
+                continue
+            dist = float(np.hypot(*(places[i][:2] - places[j][:2])))
+            if dist < radius:
+                out.append(f"V{i} and V{j} are {dist:.2f} m apart in the formation, inside the collision radius "
+                           f"{radius:.2f} m of the {sc.options.formulation} formulation: they cannot both reach "
+                           f"their places")
+    return out
+
+
+def _turns(sc: Scenario) -> list[str]:
+    yaw_rate = max(abs(s.yaw_rate_rps) for s in sc.leader.reference)  # [rad/s]
+    speed = max(abs(s.speed_mps) for s in sc.leader.reference)  # [m/s]
+    yaw_accel = sc.leader.accel_fraction * sc.limits.a_max[3]  # V0's ramp [rad/s^2]
+    v_max, a_max = sc.limits.v_max[1], sc.limits.a_max[1]  # sideways limits [m/s, m/s^2]
+    out = []
+    for vid, place in formation_places(sc).items():
+        r = float(np.hypot(*place[:2]))
+        if r == 0 or yaw_rate == 0:
+            continue
+        side_speed, side_accel = r * yaw_rate, r * yaw_accel + r * yaw_rate**2
+        if side_accel > a_max or math.hypot(side_speed, speed) > math.hypot(v_max, sc.limits.v_max[0]):
+            out.append(f"V{vid} flies {r:.0f} m from V0: V0's turns ({yaw_rate:g} rad/s, ramped at {yaw_accel:g} "
+                       f"rad/s^2) ask it {side_speed:.2f} m/s and {side_accel:.2f} m/s^2 sideways, beyond its limits "
+                       f"({v_max:g} m/s, {a_max:g} m/s^2): it will lag through them (a smaller leader.accel_fraction "
+                       f"or yaw rate helps)")
+    return out
+
+
+def _dead(sc: Scenario) -> list[str]:
+    dead = set(sc.faults.dead_agents)
+    return [f"V{v.id} follows V{v.leader}, whose agent is dead: it can only re-parent" for v in sc.vehicles
+            if v.leader in dead and v.leader != VIRTUAL_LEADER_ID]

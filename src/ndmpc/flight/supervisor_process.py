@@ -1,0 +1,218 @@
+"""``ndmpc supervisor``: the supervisor as a process (:class:`~ndmpc.flight.supervisor.Supervisor`),
+its options, what it writes, and its exit codes.
+
+It persists the record as it flies (``flight.journal``, :mod:`ndmpc.output.journal`), writes
+the artefacts and finalises the recording at the end, and only then tells the other
+processes that the flight is over. A folder that holds a finished flight is refused (``--force``
+replaces it): nothing recorded is overwritten by accident.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ndmpc.bus.auth import Keys
+from ndmpc.bus.session import SessionOptions, open_session
+from ndmpc.config import Scenario
+from ndmpc.errors import UserError
+from ndmpc.flight.supervisor import PROGRESS_EVERY, StartupError, Supervisor
+from ndmpc.output.artefacts import write_artefacts
+from ndmpc.output.journal import JOURNAL, Journal
+from ndmpc.output.metrics import summary
+from ndmpc.output.record import FlightRecord
+
+
+@dataclass(frozen=True)
+class SupervisorOptions:
+    """What ``ndmpc supervisor`` is told besides the scenario and the session.
+
+    Attributes
+    ----------
+    out : the output folder (metrics, trajectories, figures, ``flight.rrd``, ``logs/``).
+    run_id : the run's id (its keys are ``ndmpc/<run_id>/...``).
+    startup_timeout_s : how long to wait for every agent and the leader [s].
+    rerun_connect : also stream to a viewer at this URL.
+    spawn_viewer : spawn a native viewer and stream to it.
+    record : write ``flight.rrd`` (off for benchmarks).
+    pace_ms : each sample lasts at least this long [ms] (0: as fast as the agents).
+    progress_every : samples between progress lines on stdout.
+    reconnect_s : how long the clock waits when every peer is lost at once (the router) [s].
+    force : replace a finished flight already in ``out`` (otherwise refused).
+    """
+
+    out: Path
+    run_id: str
+    startup_timeout_s: float = 60.0
+    rerun_connect: str | None = None
+    spawn_viewer: bool = False
+    record: bool = True
+    pace_ms: float = 0.0
+    progress_every: int = PROGRESS_EVERY
+    reconnect_s: float = 60.0
+    force: bool = False
+
+
+def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions, auth: Keys) -> int:
+    """``ndmpc supervisor``: fly, write the artefacts and finalise the recording, and only then
+    tell the other processes that the flight is over (so nothing that stops with them, a
+    ``docker compose`` abort say, can cut the record short).
+
+    SIGTERM and SIGINT are handled from the start: one that comes before the recording exists
+    leaves nothing behind; one that comes later, in start-up or in flight, leaves a finalised
+    recording and metrics covering every sample flown (none, in start-up)."""
+    from ndmpc.output.recording import Recorder
+
+    stop = threading.Event()
+    signalled: list[str] = []
+
+    def on_signal(signum, _frame) -> None:
+        signalled.append(signal.Signals(signum).name)
+        stop.set()
+
+    for s in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(s, on_signal)
+    out = claim_output_folder(Path(options.out), force=options.force)
+    with open_session(session) as zs:
+        if stop.is_set():
+            return exit_code(signalled[0])
+        recorder = Recorder(scenario, out / "flight.rrd", run_id=options.run_id, connect=options.rerun_connect,
+                            spawn=options.spawn_viewer, enabled=options.record)
+        journal = Journal(out / JOURNAL, scenario, run_id=options.run_id)
+        sup = Supervisor(scenario, zs, options.run_id, auth=auth, recorder=recorder, journal=journal,
+                         pace_s=options.pace_ms / 1e3, stop=stop, progress_every=options.progress_every,
+                         reconnect_s=options.reconnect_s)
+        reason = "aborted"
+        try:
+            t0 = time.monotonic()
+            flown, fly_s, reason = _start_and_fly(sup, options, stop)
+            if reason is None:
+                return 3  # start-up failed (said on stderr); nothing was recorded
+            reason = reason or sup.stop_reason or (signalled[0] if signalled else "")
+            reason = reason or ("done" if flown == scenario.steps else "aborted")
+            metrics = _write_outputs(sup, recorder, out, flown, fly_s, reason, wall_s=time.monotonic() - t0)
+        finally:
+            journal.close()
+            recorder.finish()  # no-op when already finished
+            try:
+                sup.close(reason if reason is not None else "startup failed")
+            except Exception as err:  # the record is safe already; say why the goodbye failed
+                print(f"ndmpc supervisor: could not announce the end: {err!r}", file=sys.stderr)
+    print(summary(metrics, out))
+    return exit_code(reason)
+
+
+def _start_and_fly(sup: Supervisor, options: SupervisorOptions, stop: threading.Event) -> tuple[int, float, str | None]:
+    """Wait for the peers, then fly; returns the samples flown, the flight's wall time [s] and
+    a stop reason of its own: ``None`` when start-up failed, ``error: ...`` when the flight
+    aborted on an exception (the samples before it are kept), ``""`` otherwise."""
+    try:
+        sup.open(options.startup_timeout_s)
+    except StartupError as err:
+        if stop.is_set():
+            return 0, 0.0, ""
+        print(f"ndmpc supervisor: {err}", file=sys.stderr)
+        return 0, 0.0, None
+    if stop.is_set():
+        return 0, 0.0, ""
+    sc = sup.sc
+    print(f"ndmpc supervisor: run {options.run_id!r}: {len(sc.vehicles) - len(sup.dead)} agents and the leader are up "
+          f"after {sup.startup_s:.2f} s; flying {sc.steps} samples", flush=True)
+    t_fly, cpu_fly = time.monotonic(), time.process_time()
+    try:
+        flown, reason = sup.fly(), ""
+    except Exception as err:  # a bug must not lose the samples already flown
+        flown, reason = sup.k, f"error: {err!r}"
+        print(f"ndmpc supervisor: flight aborted at sample {sup.k}: {err!r}", file=sys.stderr)
+    sup.cpu_s = time.process_time() - cpu_fly
+    return flown, time.monotonic() - t_fly, reason
+
+
+def _write_outputs(sup: Supervisor, recorder, out: Path, flown: int, fly_s: float, reason: str, *,
+                   wall_s: float) -> dict:
+    """Metrics, trajectories and figures of the samples flown, then the finished recording."""
+    sc = sup.sc
+    rec = sup.record if flown == sc.steps else sup.record.truncated(flown)
+    extra = {"network": sup.net.report(), "recording": recorder.drain(),
+             "distributed": distributed_metrics(sup, sc, rec, flown, fly_s, reason, sup.run)}
+    metrics = write_artefacts(rec, sc, out, wall_s=wall_s, extra=extra)
+    recorder.finish(metrics)
+    if metrics["recording"]["errors"]:
+        print(f"ndmpc supervisor: the recording lost {metrics['recording']['errors']} samples "
+              f"({metrics['recording']['last_error']})", file=sys.stderr)
+    return metrics
+
+
+def exit_code(reason: str) -> int:
+    """0 for a finished flight, 130 when stopped by a signal, 4 when a peer left, 5 when the
+    router (or every peer) was lost for good, 1 on error."""
+    if reason == "done":
+        return 0
+    if reason in ("SIGTERM", "SIGINT"):
+        return 130
+    if reason.endswith(" left"):
+        return 4
+    if reason.startswith(("router lost", "every peer lost")):
+        return 5
+    return 1
+
+
+FLIGHT_FILES = ("metrics.json", "trajectories.npz", "fig3.png", "fig4.png", "flight.rrd", JOURNAL)
+
+
+def claim_output_folder(out: Path, *, force: bool) -> Path:
+    """``out`` made ready for a new flight: refused when a flight is already there (its
+    metrics, recording or journal), unless ``force``, which removes that flight's files first."""
+    found = [name for name in FLIGHT_FILES if (out / name).exists()]
+    if found and not force:
+        raise UserError(f"--out {out}: holds a flight already ({', '.join(found)}); choose another folder, or "
+                        f"--force to replace it")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UserError(f"--out {out}: cannot make the folder ({err.strerror}); choose a writable path") from None
+    for name in found:
+        (out / name).unlink()
+    return out
+
+
+def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, flown: int, fly_s: float,
+                        reason: str, run_id: str) -> dict:
+    """The ``distributed`` block of ``metrics.json``."""
+    wait = np.asarray(sup.wait_s[:flown])
+    compute = np.asarray(sup.compute_s[:flown])
+    n_veh = len(scenario.vehicles) + 1
+    return {
+        "run_id": run_id,
+        "stop_reason": reason,
+        "samples_flown": flown,
+        "startup_s": sup.startup_s,
+        "first_tick_unix": sup.first_tick_unix,
+        "fly_s": fly_s,
+        # CPU time of the supervisor process over the flight (all its threads: Rerun included)
+        "supervisor_cpu_s": sup.cpu_s,
+        "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
+        # the wait for the last state of a sample, less the longest time any process spent
+        # from its tick to its state (decoding, prediction, solve, encoding): what the
+        # messages and the synchronisation cost
+        "messaging_ms_per_sample_p50": float(np.median(wait - compute) * 1e3) if flown else float("nan"),
+        "compute_ms_per_sample_p50": float(np.median(compute) * 1e3) if flown else float("nan"),
+        "bad_messages": sup.bad_messages,
+        "bad_reasons": sup.bad_reasons,
+        "conflicting_states": sup.conflicting_states,
+        "late_messages": sup.late_messages,
+        "peer_events": sup.events,
+        "leader_lost_samples": sup.leader_lost_samples,
+        # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
+        "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
+        # what one vehicle receives a sample: its tick, which carries the broadcasts its links
+        # deliver (each agent listens to every other vehicle and its ancestors)
+        "bytes_received_per_vehicle_sample": sup.bytes_ticks / max(1, flown * n_veh),
+        "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
+    }
