@@ -1,12 +1,14 @@
 """How the distributed flight grows with the number of agents.
 
-    python -m benchmarks.scaling [--sizes 5 10 20 50] [--steps 150]
+    python -m benchmarks.scaling [--sizes 5 10 25 50 100] [--steps 150]
 
-For each N, a generated grid formation (``ndmpc make-scenario N``) is flown by
-``ndmpc simulate`` and by ``ndmpc fly`` (N agents + V0 + supervisor + router, all separate
-processes, no Rerun recording) in the same run. Prints per-sample wall time of both, the part
-of fly's sample that is messaging and synchronisation, launch to first sample, peak memory
-per agent process and bytes per vehicle per sample; writes JSON and a plot.
+For each N, a generated grid formation (``ndmpc make-scenario N``, the robust default) is
+flown by ``ndmpc simulate`` and by ``ndmpc fly`` (N agents + V0 + supervisor + router, all
+separate processes, no Rerun recording) in the same run. Prints per-sample wall time of both,
+the part of fly's sample that is messaging and synchronisation, launch to first sample, peak
+memory and CPU per agent process and sample, the collision sets (largest, median), the bytes
+an agent receives per sample (its tick and the states it hears, SPEC 8) and the size of a
+tick; then the ratios the data-plane issue sets targets on. Writes JSON and a plot.
 """
 
 from __future__ import annotations
@@ -34,15 +36,14 @@ def fly_once(cfg: Path, out: Path, n: int) -> dict:
     if res.returncode != 0:
         raise RuntimeError(f"fly N={n} failed:\n{res.stdout[-3000:]}{res.stderr[-3000:]}")
     m = json.loads((out / "metrics.json").read_text())
-    rss = []
-    for log in sorted((out / "logs").glob("agent_*.log")):
-        rss.append(json.loads(log.read_text().strip().splitlines()[-1])["peak_rss_mib"])
-    return {"metrics": m, "peak_rss_mib": rss, "cpu_s": flight_cpu_s(out, m)}
+    agents = [json.loads(log.read_text().strip().splitlines()[-1]) for log in sorted((out / "logs").glob("agent_*.log"))]
+    return {"metrics": m, "peak_rss_mib": [a["peak_rss_mib"] for a in agents],
+            "agent_cpu_s": [a["cpu_s_flight"] for a in agents], "cpu_s": flight_cpu_s(out, m)}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 20, 50])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 25, 50, 100])
     ap.add_argument("--steps", type=int, default=150)
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
     args = ap.parse_args()
@@ -67,7 +68,11 @@ def main() -> int:
                 "launch_to_first_sample_s": d["launch_to_first_sample_s"],
                 "peak_rss_mib_per_agent": float(np.median(r["peak_rss_mib"])),
                 "bytes_sent_per_vehicle_sample": d["bytes_sent_per_vehicle_sample"],
-                "bytes_received_per_vehicle_sample": d["bytes_received_per_vehicle_sample"],
+                "bytes_received_per_agent_sample": d["bytes_received_per_agent_sample"],
+                "tick_bytes_per_vehicle_sample": d["tick_bytes_per_vehicle_sample"],
+                "agent_cpu_ms_per_sample": float(np.median(r["agent_cpu_s"])) / sc.steps * 1e3,
+                "collision_set_max": m["robust"]["collision_set"]["max"],
+                "collision_set_median": m["robust"]["collision_set"]["median"],
                 "solver_failures": m["solver"]["failures"],
                 "deadline_misses": m["solver"]["deadline_misses"],
                 "min_separation_m": m["min_separation_m"],
@@ -79,13 +84,21 @@ def main() -> int:
             results.append(row)
             rows.append([n, row["simulate_ms_per_sample"], row["fly_ms_per_sample"], row["messaging_ms_per_sample"],
                          row["launch_to_first_sample_s"], row["peak_rss_mib_per_agent"],
-                         row["bytes_sent_per_vehicle_sample"], row["bytes_received_per_vehicle_sample"],
-                         row["cpu_ms_per_sample"], row["cores_busy"],
+                         row["agent_cpu_ms_per_sample"], f"{row['collision_set_max']}/{row['collision_set_median']:g}",
+                         row["bytes_sent_per_vehicle_sample"], row["bytes_received_per_agent_sample"],
+                         row["tick_bytes_per_vehicle_sample"], row["cpu_ms_per_sample"], row["cores_busy"],
                          f"{row['solver_failures']}/{row['deadline_misses']}"])
             print(f"N={n} done", file=sys.stderr)
     print(f"generated grid formations, {args.steps} samples each; fly without recording")
     print(table(rows, ["N", "simulate ms/sample", "fly ms/sample", "messaging ms", "launch s", "RSS MiB/agent",
-                       "B sent/veh", "B recv/veh", "CPU ms/sample", "cores busy", "failures/misses"]))
+                       "agent CPU ms/sample", "coll. set max/med", "B sent/veh", "B recv/agent", "tick B",
+                       "CPU ms/sample", "cores busy", "failures/misses"]))
+    by_n = {r["n"]: r for r in results}
+    for key, a, b, what in (("agent_cpu_ms_per_sample", 10, 100, "CPU per agent per sample"),
+                            ("bytes_received_per_agent_sample", 25, 100, "bytes an agent receives per sample"),
+                            ("tick_bytes_per_vehicle_sample", 5, 50, "tick size")):
+        if a in by_n and b in by_n:
+            print(f"{what}: N = {b} / N = {a} = {by_n[b][key] / by_n[a][key]:.2f}")
     ns = np.array([r["n"] for r in results], float)
     if len(ns) >= 2:
         for key, what in (("fly_ms_per_sample", "fly per-sample time"), ("simulate_ms_per_sample", "simulate per-sample time"),

@@ -19,8 +19,8 @@ from ndmpc.bus.auth import (
 )
 from ndmpc.bus.messages import (
     BadMessage,
+    Received,
     StateMessage,
-    broadcast_entry,
     decode_state,
     decode_stop,
     decode_tick,
@@ -53,25 +53,41 @@ def test_state_round_trip_is_exact_and_small() -> None:
     assert len(raw) < 2 * 8 * (4 + 12) + 100  # near the payload: a configuration, a 3 x 4 plan, the tag
 
 
-def test_tick_round_trip_carries_the_delivered_broadcasts() -> None:
-    b = [state(vid=v, k=4).broadcast for v in (0, 1, 2)]
-    tick = decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [broadcast_entry(x) for x in b], keys=K, sid=SID),
-                       run=RUN, vid=2, horizon=3, keys=K)
+def test_tick_round_trip_names_what_the_links_deliver() -> None:
+    """SPEC 8: a tick names (sender, sample) pairs, carries no broadcast; a real network's
+    tick names nothing (None)."""
+    named = [(0, 4, b"abcdefgh"), (1, 4, bytes(8)), (2, 3, b"\xff" * 8)]
+    raw = encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), named, keys=K, sid=SID)
+    tick = decode_tick(raw, run=RUN, vid=2, keys=K)
     assert tick.k == 5 and tick.q.tolist() == [1, 1, 1, 1] and tick.u_applied.tolist() == [0, 0, 0, 0]
-    assert [(g.vehicle, g.k) for g in tick.delivered] == [(0, 4), (1, 4), (2, 4)] and tick.sid == SID
-    np.testing.assert_array_equal(tick.delivered[1].plan, b[1].plan)
+    assert tick.named == named and tick.sid == SID
+    assert len(raw) < 2 * 8 * 4 + 3 * 12 + 120  # two configurations, the names, the header and the tag
+    real = decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), None, keys=K, sid=SID), run=RUN, vid=2, keys=K)
+    assert real.named is None
     reason, sid = decode_stop(encode_stop(RUN, "done", keys=K, sid=SID), run=RUN, keys=K)
     assert (reason, sid) == ("done", SID)
 
 
-def test_tick_refuses_broadcasts_from_the_future_and_bad_entries() -> None:
-    future = [broadcast_entry(state(k=9).broadcast)]
-    with pytest.raises(BadMessage, match="stamped 9 delivered at sample 5"):
-        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), future, keys=K, sid=SID), run=RUN, vid=2,
-                    horizon=3, keys=K)
-    with pytest.raises(BadMessage, match=r"each entry is \[id, k, q, plan\]"):
-        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [[1, True, b"", b""]], keys=K, sid=SID), run=RUN,
-                    vid=2, horizon=3, keys=K)
+def test_tick_refuses_names_from_the_future_and_bad_names() -> None:
+    with pytest.raises(BadMessage, match=r"\(1, 5\) cannot be delivered at sample 5"):
+        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 5, bytes(8))], keys=K, sid=SID), run=RUN,
+                    vid=2, keys=K)
+    body = msgpack.unpackb(K.open(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 4, bytes(8))], keys=K,
+                                              sid=SID), "supervisor"))
+    for bad in ([1, 4], [1, True, bytes(8)], [1, 2.5, bytes(8)], [1, 4, bytes(7)], [1, 4, 7], "1,4"):
+        with pytest.raises(BadMessage, match="named: expected a flat list"):
+            decode_tick(K.seal(msgpack.packb(body | {"named": bad})), run=RUN, vid=2, keys=K)
+
+
+def test_a_state_says_what_its_agent_received() -> None:
+    msg = StateMessage(state().broadcast, Diagnostics(), received=Received(2, 5, 12345))
+    raw = encode_state(RUN, msg, keys=K, sid=SID)
+    back = decode_state(raw, run=RUN, horizon=3, keys=K, sender=3)
+    assert back.received == Received(2, 5, 12345) and back.digest == raw[-8:]
+    body = msgpack.unpackb(K.open(encode_state(RUN, msg, keys=K, sid=SID), "agent3"))
+    for bad in ([1, 2], [1, 2, -3], [1, 2, True], None):
+        with pytest.raises(BadMessage, match="rx: expected"):
+            decode_state(K.seal(msgpack.packb(body | {"rx": bad})), run=RUN, horizon=3, keys=K, sender=3)
 
 
 def test_only_the_flight_key_speaks() -> None:
@@ -110,7 +126,7 @@ def test_per_process_keys_keep_each_process_to_its_own_voice(tmp_path) -> None:
     with pytest.raises(BadMessage, match="signature does not verify as agent3's"):
         decode_state(encode_state(RUN, state(vid=3), keys=agent2, sid=SID), run=RUN, horizon=3, keys=sup, sender=3)
     with pytest.raises(BadMessage, match="as supervisor's"):
-        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), keys=agent2, sid=SID), run=RUN, vid=2, horizon=3,
+        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), keys=agent2, sid=SID), run=RUN, vid=2,
                     keys=sup)
     with pytest.raises(NotAuthentic):
         sup.open(own, "agent3")
@@ -184,8 +200,9 @@ def test_bad_state_rejected(payload: bytes, reason: str) -> None:
 def test_sender_must_match_key() -> None:
     with pytest.raises(BadMessage, match="does not match the key"):
         decode_state(tamper(id=4), run=RUN, horizon=3, keys=K, sender=3)
-    assert keys.parse_state_key(keys.state(RUN, 4)) == 4
-    assert keys.parse_state_key("ndmpc/r1/vehicle/x/state") is None
+    assert keys.parse_state_key(keys.state(RUN, 4, (3, -2))) == 4 and keys.state(RUN, 4, (3, -2)).endswith('/c3_-2')
+    assert keys.parse_state_key("ndmpc/r1/vehicle/x/state/c0_0") is None
+    assert keys.parse_state_key("ndmpc/r1/vehicle/4/state") is None
     assert keys.parse_alive_key(keys.alive(RUN, "agent", 3, SID)) == ("agent", 3, SID)
     assert keys.parse_alive_key("ndmpc/r1/alive/agent/3") is None
 

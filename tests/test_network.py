@@ -19,13 +19,15 @@ def bcast(vid: int, k: int) -> Broadcast:
     return Broadcast(vid, k, np.zeros(4), np.zeros((3, 4)))
 
 
-def deliveries(net: Network, steps: int, senders: list[int]) -> dict[tuple[int, int], list[tuple[int, int]]]:
+def deliveries(net: Network, steps: int, senders: list[int],
+               positions=lambda k: np.zeros((6, 4))) -> dict[tuple[int, int], list[tuple[int, int]]]:
     """(sender, receiver) -> (stamp, delay) of every copy delivered, each sender sending one
-    broadcast a sample for ``steps`` samples."""
+    broadcast a sample for ``steps`` samples, the vehicles at ``positions(k)`` (all in one
+    place by default: every link within hearing)."""
     got: dict[tuple[int, int], list[tuple[int, int]]] = {}
     for k in range(steps + 60):
         if k < steps:
-            net.send(k, [bcast(v, k) for v in senders])
+            net.send(k, [bcast(v, k) for v in senders], positions(k))
         for r, msgs in net.due(k).items():
             for m in msgs:
                 got.setdefault((m.vehicle, r), []).append((m.k, k - m.k))
@@ -81,6 +83,38 @@ def test_cuts_overrides_duplicates_reorder_and_bursts() -> None:
         for sender, links in net.by_sender.items():
             expected = [net.is_cut(k, *net.links[n]) for n in links]
             assert net._cut_mask(k, sender, links).tolist() == expected
+
+
+def test_a_link_carries_only_within_hearing_or_from_an_ancestor() -> None:
+    """SPEC 8: the paper's chain (V1 follows V0, V(i+1) follows Vi) with a listen radius of 50 m
+    and the two ends apart: V5 flies away along x from sample 100 at 1 m a sample, the rest
+    stay. Its messages reach V1..V4 while the distance is under 50 m, and not after (it is no
+    one's ancestor); theirs reach V5 at any distance (they are its ancestors); the messages not
+    offered are counted apart from losses. The draws are the same as without the radius: what
+    is heard is delivered exactly as before."""
+    sc = make_scenario("paper", network={"tau": 1, "loss": 0.1, "listen_radius_m": 50.0},
+                       options={"formulation": "robust"})
+
+    def away(k: int) -> np.ndarray:
+        q = np.zeros((6, 4))
+        q[5, 0] = max(0, k - 100)  # V5 at x = k - 100 beyond sample 100
+        return q
+
+    net = Network(sc)
+    got = deliveries(net, 300, [0, 1, 2, 3, 4, 5], away)
+    heard_until = 149  # |x| < 50 while k - 100 < 50
+    for other in (1, 2, 3, 4):
+        assert 140 < max(s for s, _ in got[(5, other)]) <= heard_until  # (10 % loss)
+    for ancestor in (0, 1, 2, 3, 4):  # heard at any distance
+        assert max(s for s, _ in got[(ancestor, 5)]) > 250
+    everywhere = deliveries(Network(make_scenario("paper", network={"tau": 1, "loss": 0.1},
+                                                  options={"formulation": "robust"})), 300, [0, 1, 2, 3, 4, 5])
+    for link, msgs in everywhere.items():  # the same fate for every message that was heard
+        heard = [m for m in msgs if link[0] != 5 or m[0] <= heard_until]
+        assert got.get(link, []) == heard, link
+    assert net.report()["out_of_range"] == 150 * 4
+    # the paper's formulation hears every vehicle: its problem has room for all of them
+    assert make_scenario("paper").listen_radius_m == float("inf")
 
 
 def test_network_config_errors_name_the_key() -> None:

@@ -146,6 +146,14 @@ class Network(LinkFaults):
     tau: int = Field(1, ge=1, description="delivery delay of every inter-vehicle message [samples]")
     links: list[LinkOverride] = Field(default_factory=list)
     cuts: list[Cut] = Field(default_factory=list)
+    mode: Literal["emulated", "real"] = Field(
+        "emulated", description="emulated: the supervisor names what each link delivers (the faults above); "
+        "real: no emulation, each agent uses the freshest message that arrived by its tick (ndmpc fly only; "
+        "tau and jitter then only size the agents' fault policy)")
+    listen_radius_m: float | None = Field(
+        None, gt=0, le=1e5, description="a vehicle hears another within this horizontal distance (and its "
+        "ancestors always); None: the collision reach plus the closing of two vehicles over the worst delay "
+        "and a sample (robust), every vehicle (paper formulation)")
 
 
 class Faults(_Strict):
@@ -399,6 +407,20 @@ class Scenario(_Strict):
         horizontal distance is under this [m]: the collision radius plus what both can travel
         within the horizon and the worst delay at their top speed."""
         return self.collision_radius_m + 2.0 * self.speed_xy * (self.horizon + self.worst_delay)
+
+    @property
+    def listen_radius_m(self) -> float:
+        """Who hears whom (SPEC 8) [m]: the emulated network carries a vehicle's broadcast to
+        the vehicles within this horizontal distance of it (and to those it is an ancestor of,
+        at any distance); agents subscribe to the cells that cover it. ``network.listen_radius_m``,
+        else the collision reach plus what two vehicles close over the worst delay and one
+        sample more (so a vehicle is heard before it can enter the collision set), else, with
+        the paper's formulation (whose problem has room for every vehicle), infinite."""
+        if self.network.listen_radius_m is not None:
+            return float(self.network.listen_radius_m)
+        if not self.robust:
+            return math.inf
+        return self.collision_reach_m + 2.0 * self.speed_xy * (self.worst_delay + 1)
 
     @property
     def speed_xy(self) -> float:

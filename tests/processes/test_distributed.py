@@ -19,6 +19,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from ndmpc.bus.auth import HMAC_TAG
+from ndmpc.bus.dataplane import Hearing
 from ndmpc.bus.endpoint import serve
 from ndmpc.bus.session import free_tcp_port, open_session
 from ndmpc.config import load_scenario
@@ -72,7 +73,7 @@ def test_supervisor_and_agent(tmp_path: Path) -> None:
         procs.spawn("agent", "agent", "--config", str(SOLO), "--id", "1", *common_flags(ep, run))
         with open_session(session_options(ep)) as session:
             leader = threading.Thread(target=serve, kwargs=dict(
-                session=session, run=run, vid=0, role="leader", horizon=sc.horizon, step=leader_step(sc),
+                session=session, run=run, vid=0, role="leader", hearing=Hearing.of(sc, 0), step=leader_step(sc),
                 idle_timeout_s=60, auth=TEST_KEYS))
             leader.start()
             assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")

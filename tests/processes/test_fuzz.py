@@ -15,8 +15,8 @@ import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import SCHEMA
-from ndmpc.bus.session import open_session
+from ndmpc.bus.messages import SCHEMA, BadMessage, decode_broadcast
+from ndmpc.bus.session import open_session, wait_for
 from ndmpc.config import parse_scenario
 from ndmpc.control.diagnostics import FIELDS, Diagnostics
 from ndmpc.flight.local import simulate
@@ -37,11 +37,14 @@ from .procs import (
 DIAG = [*(getattr(Diagnostics(solve_ms=0.1, iterations=3, followed=1, leader_age=1), f) for f in FIELDS), 0.1]
 
 
+FAR = (10**5, 10**5)  # a cell no vehicle of the flight comes near
+
+
 def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> bytes:
     """One message of ``kind`` (state, tick) that a receiver must refuse."""
     f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
     good = {"state": {"q": f64(4), "plan": f64(12), "diag": list(DIAG)},
-            "tick": {"q": f64(4), "u": f64(4), "msgs": [[1, 0, f64(4), f64(12)]]}}[kind]
+            "tick": {"q": f64(4), "u": f64(4), "named": [1, 0, bytes(8)]}}[kind]
     base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), "sid": "f" * 32, **good}
     choice = rng.randrange(15)
     if choice == 0:
@@ -77,11 +80,11 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
         mode = FIELDS.index("mode")
         d["diag"] = rng.choice([[*d["diag"][:mode], 9, *d["diag"][mode + 1:]], [0.1], None, "diag"])
     elif choice == 12:
-        d["msgs"] = [[1, d["k"] + 3, f64(4), f64(12)]]  # a broadcast stamped in the future
+        d["named"] = [1, d["k"] + 3, bytes(8)]  # a broadcast stamped in the future
     elif choice == 13:
-        d["msgs"] = [[1, 0, f64(4, float("inf")), f64(12)]]
+        d["named"] = [1, 0, "digest"]
     else:
-        d["msgs"] = [[1, 0, f64(3), f64(12)]]
+        d["named"] = [1, 0]
     return msgpack.packb(d)
 
 
@@ -92,15 +95,20 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
     out = tmp_path / "out"
     rng = random.Random(7)
     sent = {"state": 0, "tick1": 0, "tick2": 0, "tick0": 0}
+    v1_forgeries: list[bytes] = []
     with router() as ep, processes(tmp_path) as procs:
         spawn_pair_flight(procs, ep, run, cfg, out)
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
         with open_session(session_options(ep)) as session:
             captured: list[bytes] = []  # a genuine tick of agent 1, to replay later
+            # REMOTE: the genuine supervisor's, never one of this session's own forgeries below
             spy = session.declare_subscriber(keys.tick(run, 1), lambda s: captured.append(s.payload.to_bytes())
-                                             if not captured else None)
+                                             if not captured else None, allowed_origin=zenoh.Locality.REMOTE)
+            assert wait_for(lambda: bool(captured), 30), "no tick of agent 1 was seen"
             pubs = {
-                "state": [session.declare_publisher(keys.state(run, v), congestion_control=zenoh.CongestionControl.BLOCK)
+                # far from the flight: only the supervisor (every state) and agent 2 (its
+                # leader's, by id) listen there
+                "state": [session.declare_publisher(keys.state(run, v, FAR), congestion_control=zenoh.CongestionControl.BLOCK)
                           for v in (1, 2)],
                 "tick0": session.declare_publisher(keys.tick(run, 0), congestion_control=zenoh.CongestionControl.BLOCK),
                 "tick1": session.declare_publisher(keys.tick(run, 1), congestion_control=zenoh.CongestionControl.BLOCK),
@@ -117,6 +125,8 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
                 # flight's key): both refused, the second by validation (or its session)
                 payload = TEST_KEYS.seal(body) if i % 2 else body
                 (pubs["state"][v - 1] if target == "state" else pubs[target]).put(payload)
+                if target == "state" and v == 1:
+                    v1_forgeries.append(payload)
                 sent[target] += 1
                 if i % 100 == 0:
                     time.sleep(0.005)  # spread over the flight
@@ -134,9 +144,26 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
         logs = {name: json.loads(procs.log(name).strip().splitlines()[-1]) for name in ("agent1", "agent2", "leader")}
     m = json.loads((out / "metrics.json").read_text())
     assert m["distributed"]["bad_messages"] == sent["state"], m["distributed"]["bad_reasons"]
-    assert logs["agent1"]["bad_messages"] == sent["tick1"]
+    assert logs["agent1"]["bad_messages"] == sent["tick1"], logs["agent1"]["bad_reasons"]
     assert logs["agent1"]["stale_ticks"] == 20 and logs["agent2"]["stale_ticks"] == 0
-    assert logs["agent2"]["bad_messages"] == sent["tick2"]
+
+    def count(log: dict, kind: str) -> int:
+        return sum(n for reason, n in log["bad_reasons"].items() if reason.startswith(kind))
+
+    # agent 2 hears its leader's states directly (SPEC 8): V1's forgeries reached it too, and
+    # it refuses each one whose broadcast is bad (the diagnostics, which only the supervisor
+    # records, it does not examine: such a forgery is held under a digest no tick names)
+    def refused_by_a_receiver(payload: bytes) -> bool:
+        try:
+            decode_broadcast(payload, run=run, horizon=3, keys=TEST_KEYS, sender=1, steps=steps)
+        except BadMessage:
+            return True
+        return False
+
+    bad_broadcasts = sum(map(refused_by_a_receiver, v1_forgeries))
+    assert 0 < bad_broadcasts < len(v1_forgeries)
+    assert count(logs["agent2"], "tick") == sent["tick2"] and count(logs["agent2"], "state") == bad_broadcasts
+    assert logs["agent1"]["real_losses"] == logs["agent2"]["real_losses"] == 0
     assert logs["leader"]["bad_messages"] == sent["tick0"]
     assert m["solver"]["deadline_misses"] == 0
     sc = parse_scenario(__import__("yaml").safe_load(Path(cfg).read_text()))

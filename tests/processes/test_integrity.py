@@ -19,6 +19,7 @@ import yaml
 
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, make_shared_key
+from ndmpc.bus.dataplane import Hearing
 from ndmpc.bus.endpoint import serve
 from ndmpc.bus.messages import SCHEMA, StateMessage, encode_tick
 from ndmpc.bus.session import free_tcp_port, open_session
@@ -68,7 +69,7 @@ def test_intruders_without_the_key_change_nothing_and_are_counted(tmp_path: Path
                                                      "sid": "0" * 32, "reason": "forged"}))
                 forged = {"v": SCHEMA, "t": "state", "run": run, "id": 1, "k": k, "sid": "0" * 32,
                           "q": f64([0, 0, 10, 0]), "plan": f64(np.full((3, 4), 9.0)), "diag": []}
-                s.put(keys.state(run, 1), msgpack.packb(forged))
+                s.put(keys.state(run, 1, (0, 0)), msgpack.packb(forged))
                 s.put(keys.tick(run, 1), encode_tick(run, 1, 199, np.zeros(4), np.zeros(4), keys=stranger,
                                                      sid="0" * 32))
                 time.sleep(0.02)
@@ -125,8 +126,8 @@ def test_the_plant_obeys_physics_whoever_asks(tmp_path: Path) -> None:
         procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
         procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(ep, run))
         with open_session(session_options(ep)) as s:
-            stats = serve(s, run=run, vid=2, role="agent", horizon=sc.horizon, step=wild, auth=TEST_KEYS,
-                          steps=sc.steps, idle_timeout_s=60)
+            stats = serve(s, run=run, vid=2, role="agent", hearing=Hearing.of(sc, 2), step=wild, auth=TEST_KEYS,
+                          idle_timeout_s=60)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
     assert stats.samples == 60
     m = json.loads((out / "metrics.json").read_text())

@@ -12,10 +12,11 @@ from pathlib import Path
 
 import pytest
 
+from ndmpc.config import load_scenario
 from ndmpc.flight.local import simulate
 from ndmpc.output.record import FlightRecord
 
-from ..helpers import CONFIGS, assert_same_flight, make_scenario, require_program
+from ..helpers import CONFIGS, ROOT, assert_same_flight, make_scenario, require_program
 from .procs import TEST_KEY_FILE, processes, rrd_verify, wait_for_line
 
 pytestmark = [
@@ -71,6 +72,28 @@ def star_network(tag: str, hosts: list[str]) -> Iterator[dict[str, tuple[str, st
 def in_ns(net: dict[str, tuple[str, str]], host: str) -> list[str]:
     """The command prefix that runs a process on ``host`` (in its namespace)."""
     return ["ip", "netns", "exec", net[host][0]]
+
+
+LOSS = 0.03  # of the packets each end of a link sends and receives
+
+
+def impair(ns: str, dev: str) -> str:
+    """Delay and lose packets on ``dev`` in namespace ``ns``: ``tc netem delay 20ms 10ms loss
+    3%`` where the kernel has netem; where it has not (CONFIG_NET_SCH_NETEM unset, as on this
+    project's CI machines: "Specified qdisc kind is unknown"), a token bucket of 200 kbit/s
+    (packets queue behind the flight's bursts) and iptables' ``statistic`` match dropping 3 %
+    of what comes in and goes out. Returns which was used."""
+    netem = subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem",
+                            "delay", "20ms", "10ms", "loss", f"{LOSS * 100:g}%"], capture_output=True, text=True)
+    if netem.returncode == 0:
+        return "netem"
+    assert "unknown" in netem.stderr, netem.stderr
+    sh("ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", "200kbit", "burst", "3000",
+       "latency", "500ms")
+    for chain, side in (("INPUT", "-i"), ("OUTPUT", "-o")):
+        sh("ip", "netns", "exec", ns, "iptables", "-A", chain, side, dev, "-m", "statistic", "--mode", "random",
+           "--probability", f"{LOSS}", "-j", "DROP")
+    return "tbf+iptables"
 
 
 def spawn_namespaced_flight(procs, net: dict[str, tuple[str, str]], run: str, cfg: str, out: Path,
@@ -158,3 +181,44 @@ def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
     assert agent3["skipped_ticks"] + m["distributed"]["late_messages"] >= 1, agent3
     assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
     assert m["distributed"]["stop_reason"] == "done"
+
+
+@pytest.mark.slow
+def test_real_network_over_lossy_delaying_links_stays_safe_and_converges(tmp_path: Path) -> None:
+    """``network: real`` (SPEC 8): no emulation, every agent uses the freshest state that has
+    arrived by its tick, over veths that delay and lose packets on both ends of every link
+    (:func:`impair`). The record keeps the ages really seen; the flight stays safe (no pair
+    within d_safe, no limit violated) and converges."""
+    import json
+
+    import yaml
+
+    require_program("tc")
+    require_program("iptables")
+    data = yaml.safe_load((ROOT / "configs" / "suite" / "tau1.yaml").read_text())
+    data["network"] = {"mode": "real", "tau": 1, "jitter": 1}
+    data["solver"] = {**data.get("solver", {}), "deadline_ms": 400}
+    cfg = tmp_path / "real.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    sc = load_scenario(cfg)
+    tag = f"nr{os.getpid() % 100000}"
+    run = f"t-nsreal-{os.getpid()}"
+    hosts = ["leader", *[f"a{v}" for v in sc.ids], "sup"]
+    out = tmp_path / "out"
+    with star_network(tag, hosts) as net, processes(tmp_path) as procs:
+        how = {impair(ns, dev) for i, host in enumerate(hosts, start=1)
+               for ns, dev in ((net["router"][0], f"{tag[-6:]}r{i}"), (net[host][0], f"{tag[-6:]}h{i}"))}
+        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "200", "-i", "0.01", "-W", "1", net["a1"][1]],
+                               capture_output=True, text=True)
+        assert " 0% packet loss" not in probe.stdout, probe.stdout  # the link really loses packets
+        spawn_namespaced_flight(procs, net, run, str(cfg), out, sc.ids, "--pace-ms", "150", "--no-rerun")
+        assert procs.wait("supervisor", 400) == 0, procs.log("supervisor")[-3000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["network"]["mode"] == "real" and m["network"]["sent"] == 0  # nothing emulated
+    ages = m["network"]["leader_age"]
+    assert ages["max"] >= 1 and sum(ages["samples_by_age"].values()) > 0, ages
+    assert m["min_separation_m"] >= sc.safety.d_safe_m and m["violations"] == {"box": 0, "rate": 0}
+    for v, e in m["final_error"].items():
+        assert e["position_m"] < 1.0 and abs(e["yaw_rad"]) < 0.1, (v, e)
+    assert m["distributed"]["stop_reason"] == "done"
+    print(f"impaired by {how}; leader ages seen {ages}")

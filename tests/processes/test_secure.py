@@ -77,13 +77,13 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
             second = insider.liveliness().declare_token(keys.alive(run, "agent", 1, "e" * 32))
             wild = StateMessage(Broadcast(1, 0, np.zeros(4), np.full((3, 4), 2.0)))
             for k in range(60, 90):
-                insider.put(keys.state(run, 2), forged_state)
+                insider.put(keys.state(run, 2, (0, 0)), forged_state)
                 insider.put(keys.stop(run), encode_stop(run, "forged", keys=agent1_keys, sid="e" * 32))
                 insider.put(keys.tick(run, 2), b"not msgpack")
                 # signed with agent 1's own key, at every sample it may meet: not its token's session
                 signed = encode_state(run, StateMessage(Broadcast(1, k, wild.broadcast.q, wild.broadcast.plan)),
                                       keys=agent1_keys, sid="e" * 32)
-                insider.put(keys.state(run, 1), signed)
+                insider.put(keys.state(run, 1, (0, 0)), signed)
                 time.sleep(0.01)
             second.undeclare()
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]

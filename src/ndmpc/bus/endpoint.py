@@ -1,5 +1,7 @@
 """The event loop shared by the agent and leader processes: one tick in, one state message
-out per sample, until the supervisor says stop or is gone for good.
+out per sample, until the supervisor says stop or is gone for good. The broadcasts of the
+other vehicles come over the process's own data plane (:mod:`ndmpc.bus.dataplane`): the tick
+only names which of them its links deliver.
 
 Every tick and stop message is authenticated (:mod:`ndmpc.bus.auth`) and must come from the
 session that holds the supervisor's liveliness token; anything else is counted by its reason
@@ -23,6 +25,7 @@ import zenoh
 
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
+from ndmpc.bus.dataplane import DataPlane, Hearing
 from ndmpc.bus.messages import (
     BadMessage,
     StateMessage,
@@ -31,8 +34,11 @@ from ndmpc.bus.messages import (
     decode_tick,
     encode_state,
 )
-from ndmpc.bus.session import publisher
 from ndmpc.formation.information import Broadcast
+from ndmpc.model import step as kinematics_step
+
+IDLE_POLL_S = 0.02  # while waiting for a tick, how often the data plane's subscriptions are emptied
+ARRIVAL_WAIT_S = 0.2  # how long a named broadcast that has not arrived is waited for, before it is asked for
 
 
 @dataclass
@@ -46,12 +52,19 @@ class EndpointStats:
     stale_ticks: int = 0
     skipped_ticks: int = 0  # ticks of samples passed over to catch up with the newest one
     supervisor_absences: int = 0  # times its token went and came back within the window
+    real_losses: int = 0  # named broadcasts that never arrived (the real network's losses)
+    fetched: int = 0  # named broadcasts asked of their sender's history instead
+    subscription_changes: int = 0  # cells listened to and left
+    cells_max: int = 0  # the most cells listened to at once
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def bad(self, reason: str) -> None:
-        """Count a dropped message under the first part of its reason (``tick: q``...)."""
-        self.bad_messages += 1
+        """Count a dropped message under the first part of its reason (``tick: q``...); called
+        from zenoh's threads too."""
         key = ":".join(reason.split(":")[:2]).strip()
-        self.bad_reasons[key] = self.bad_reasons.get(key, 0) + 1
+        with self._lock:
+            self.bad_messages += 1
+            self.bad_reasons[key] = self.bad_reasons.get(key, 0) + 1
 
 
 Step = Callable[[int, np.ndarray, np.ndarray, list[Broadcast]], StateMessage]
@@ -72,7 +85,7 @@ class _Events:
     message, its token coming and going, and SIGTERM/SIGINT; the supervisor's session pinned
     (the one whose token is up) and its messages checked against it."""
 
-    def __init__(self, session: zenoh.Session, *, run: str, vid: int, horizon: int, steps: int | None,
+    def __init__(self, session: zenoh.Session, *, run: str, vid: int, steps: int | None,
                  auth: Keys, stats: EndpointStats) -> None:
         self.stats = stats
         # SimpleQueue: in C, and reentrant (the signal handler puts into it on the main thread)
@@ -85,7 +98,7 @@ class _Events:
             raw = sample.payload.to_bytes()
             stats.bytes_in += len(raw)
             try:
-                self.queue.put(("tick", decode_tick(raw, run=run, vid=vid, horizon=horizon, keys=auth, steps=steps)))
+                self.queue.put(("tick", decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps)))
             except BadMessage as err:
                 stats.bad(f"tick: {err}")
 
@@ -124,17 +137,31 @@ class _Events:
             return False
         return True
 
-    def pending_ticks(self, idle_s: float, reconnect_s: float) -> list[Tick]:
-        """Every tick waiting (at least one: waits up to ``idle_s``), oldest first; raises
-        :class:`_Stop` on an authentic stop, a signal, a silence of ``idle_s``, or a supervisor
-        gone for longer than ``reconnect_s``."""
+    def _next_event(self, timeout: float, while_waiting: Callable[[], None]) -> tuple:
+        """The next event, waiting up to ``timeout`` [s] and calling ``while_waiting`` every
+        :data:`IDLE_POLL_S` meanwhile; raises :class:`queue.Empty` when none came."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return self.queue.get(timeout=max(0.0, min(IDLE_POLL_S, deadline - time.monotonic())))
+            except queue.Empty:
+                while_waiting()
+                if time.monotonic() >= deadline:
+                    raise
+
+    def pending_ticks(self, idle_s: float, reconnect_s: float,
+                      while_waiting: Callable[[], None] = lambda: None) -> list[Tick]:
+        """Every tick waiting (at least one: waits up to ``idle_s``, calling ``while_waiting``
+        every :data:`IDLE_POLL_S` meanwhile), oldest first; raises :class:`_Stop` on an
+        authentic stop, a signal, a silence of ``idle_s``, or a supervisor gone for longer
+        than ``reconnect_s``."""
         ticks: list[Tick] = []
         while not ticks:
             timeout = idle_s
             if self.absent_since is not None:
                 timeout = min(idle_s, max(0.0, self.absent_since + reconnect_s - time.monotonic()))
             try:
-                events = [self.queue.get(timeout=timeout)]
+                events = [self._next_event(timeout, while_waiting)]
             except queue.Empty:
                 if self.absent_since is not None:
                     raise _Stop(f"supervisor gone for {reconnect_s:.0f} s") from None
@@ -183,20 +210,21 @@ def serve(
     run: str,
     vid: int,
     role: str,
-    horizon: int,
+    hearing: Hearing,
     step: Step,
     auth: Keys,
-    steps: int | None = None,
     idle_timeout_s: float = 600.0,
     reconnect_s: float = 60.0,
+    wait_s: float = ARRIVAL_WAIT_S,
 ) -> EndpointStats:
     """Run one vehicle's process until the flight ends.
 
-    For each sample k it waits for its tick (measured configuration, applied input, and what
-    its network links deliver at k), calls ``step(k, q, u_applied, delivered)`` and publishes
-    the returned state, authenticated with ``auth`` and stamped with this process's session.
-    Malformed or unauthentic messages (and samples outside ``0..steps-1``) are counted and
-    dropped; a tick of a sample already flown is counted (``stale_ticks``) and ignored. An
+    For each sample k it waits for its tick (measured configuration, applied input, and which
+    broadcasts its network links deliver at k), takes those broadcasts from its data plane
+    (``hearing``: whom it listens to), calls ``step(k, q, u_applied, delivered)`` and
+    publishes the returned state, authenticated with ``auth`` and stamped with this process's
+    session. Malformed or unauthentic messages (and samples outside the flight) are counted
+    and dropped; a tick of a sample already flown is counted (``stale_ticks``) and ignored. An
     agent that fell behind (a slow solve, a stopped process) solves only the newest sample
     waiting, but keeps what the skipped ticks delivered. It ends on the supervisor's stop
     message, when the supervisor has been gone for ``reconnect_s``, on SIGTERM/SIGINT, or
@@ -204,14 +232,16 @@ def serve(
     """
     stats = EndpointStats()
     sid = new_session_id()
-    events = _Events(session, run=run, vid=vid, horizon=horizon, steps=steps, auth=auth, stats=stats)
-    pub = publisher(session, keys.state(run, vid))
+    plane = DataPlane(session, run=run, vid=vid, hearing=hearing, auth=auth, stats=stats)
+    events = _Events(session, run=run, vid=vid, steps=hearing.steps, auth=auth, stats=stats)
     token = session.liveliness().declare_token(keys.alive(run, role, vid, sid))  # last: we are ready
     done = -1  # the last sample flown
     try:
         while True:
             ticks = []
-            for tick in events.pending_ticks(idle_timeout_s, reconnect_s):
+            # while waiting, the states heard are taken from their subscriptions' ring buffers
+            # (a flood between two ticks is seen, counted, and cannot push out a genuine one)
+            for tick in events.pending_ticks(idle_timeout_s, reconnect_s, plane.drain):
                 if tick.k <= done:
                     stats.stale_ticks += 1  # a sample already flown (a duplicate, a replay): never twice
                 else:
@@ -222,17 +252,25 @@ def serve(
             tick = ticks[-1]
             stats.skipped_ticks += len(ticks) - 1
             t0 = time.perf_counter()
-            out = step(tick.k, tick.q, tick.u_applied, [b for t in ticks for b in t.delivered])
-            payload = encode_state(run, dataclasses.replace(out, step_ms=(time.perf_counter() - t0) * 1e3), keys=auth,
-                                   sid=sid)
+            plane.follow(tick.k, tick.q, tick.q)  # the first tick, or a jump: listen where it is now
+            delivered = [b for t in ticks for b in (plane.freshest(t.k) if t.named is None
+                                                    else plane.named(t.k, t.named, wait_s))]
+            out = step(tick.k, tick.q, tick.u_applied, delivered)
+            out = dataclasses.replace(out, step_ms=(time.perf_counter() - t0) * 1e3, received=plane.received())
+            payload = encode_state(run, out, keys=auth, sid=sid)
             stats.bytes_out += len(payload)
-            pub.put(payload)
+            plane.publish(tick.k, tick.q, payload)
+            # and where its plan takes it next: the next tick's cells are listened to already
+            plane.follow(tick.k, tick.q, kinematics_step(tick.q, out.broadcast.plan[0]))
+            stats.cells_max = max(stats.cells_max, plane.cells)
             stats.samples += 1
             done = tick.k
     except _Stop as stop:
         stats.stop_reason = str(stop)
     finally:
+        stats.real_losses, stats.fetched = plane.real_losses, plane.fetched
+        stats.subscription_changes = plane.subscription_changes
         token.undeclare()
-        pub.undeclare()
+        plane.close()
         events.close()
     return stats

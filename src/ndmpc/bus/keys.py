@@ -1,19 +1,26 @@
 """Key expressions of a flight. Everything lives under ``ndmpc/<run_id>/`` so that two flights
 on one network never mix; the schema version travels in the payload, not in the key.
 
-==============================================  =========================================
-key                                             content (msgpack, see :mod:`.messages`)
-==============================================  =========================================
-``ndmpc/<run>/vehicle/<id>/state``              a vehicle's broadcast of sample k (agent or
-                                                V0 -> supervisor): configuration and plan
-``ndmpc/<run>/supervisor/tick/<id>``            sample k begins: vehicle id's measured
-                                                configuration, the input applied at k-1 and
-                                                the broadcasts its network links deliver at k
-``ndmpc/<run>/supervisor/stop``                 the flight is over (or aborted)
-``ndmpc/<run>/alive/<role>/<id>/<session>``     liveliness tokens (role: agent, leader,
-                                                supervisor; session: the process's random
-                                                session id, :mod:`.auth`)
-==============================================  =========================================
+================================================  =======================================
+key                                               content (msgpack, see :mod:`.messages`)
+================================================  =======================================
+``ndmpc/<run>/vehicle/<id>/state/c<x>_<y>``       a vehicle's broadcast of sample k
+                                                  (configuration and plan), under the key of
+                                                  the spatial cell (x, y) it is in (SPEC 8,
+                                                  :mod:`ndmpc.formation.neighbourhood`): the
+                                                  agents near it and its followers subscribe
+                                                  to it, and the supervisor
+``ndmpc/<run>/vehicle/<id>/history``              a queryable: ``?k=<n>`` answers that
+                                                  vehicle's broadcast of sample n, while it
+                                                  holds it (a receiver's catch-up)
+``ndmpc/<run>/supervisor/tick/<id>``              sample k begins: vehicle id's measured
+                                                  configuration, the input applied at k-1 and
+                                                  which (sender, sample) its links deliver at k
+``ndmpc/<run>/supervisor/stop``                   the flight is over (or aborted)
+``ndmpc/<run>/alive/<role>/<id>/<session>``       liveliness tokens (role: agent, leader,
+                                                  supervisor; session: the process's random
+                                                  session id, :mod:`.auth`)
+================================================  =======================================
 """
 
 from __future__ import annotations
@@ -31,8 +38,18 @@ def check_run_id(run_id: str) -> str:
     return run_id
 
 
-def state(run: str, vid: int | str) -> str:
-    return f"{PREFIX}/{run}/vehicle/{vid}/state"
+def cell_chunk(cell: tuple[int, int] | str) -> str:
+    """A spatial cell as one key chunk (``c3_-2``); ``"*"`` stays the wildcard."""
+    return cell if isinstance(cell, str) else f"c{int(cell[0])}_{int(cell[1])}"
+
+
+def state(run: str, vid: int | str, cell: tuple[int, int] | str) -> str:
+    """Vehicle ``vid``'s state key in ``cell``; ``"*"`` for either: every vehicle, every cell."""
+    return f"{PREFIX}/{run}/vehicle/{vid}/state/{cell_chunk(cell)}"
+
+
+def history(run: str, vid: int | str) -> str:
+    return f"{PREFIX}/{run}/vehicle/{vid}/history"
 
 
 def tick(run: str, vid: int | str) -> str:
@@ -57,8 +74,8 @@ def parse_alive_key(key: str) -> tuple[str, int, str] | None:
 
 
 def parse_state_key(key: str) -> int | None:
-    """The vehicle id of a ``.../vehicle/<id>/state`` key, or None if it is not one."""
+    """The vehicle id of a ``.../vehicle/<id>/state/<cell>`` key, or None if it is not one."""
     parts = key.split("/")
-    if len(parts) == 5 and parts[2] == "vehicle" and parts[4] == "state" and parts[3].isdigit():
+    if len(parts) == 6 and parts[2] == "vehicle" and parts[4] == "state" and parts[3].isdigit():
         return int(parts[3])
     return None

@@ -9,7 +9,7 @@ and raises :class:`BadMessage` naming the problem; a receiver counts and drops s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
@@ -21,8 +21,11 @@ from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.policy import MODES
 from ndmpc.formation.information import Broadcast
 
-SCHEMA = 4  # 4: authenticated, with the sender's session; 3: the robust diagnostics; 2: one tick per vehicle
+# 5: ticks name what the links deliver, states carry what their agent received; 4: authenticated,
+# with the sender's session; 3: the robust diagnostics; 2: one tick per vehicle
+SCHEMA = 5
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
+DIGEST_BYTES = 8  # of a state's tag, named by the ticks that deliver it
 
 
 class BadMessage(ValueError):
@@ -45,19 +48,6 @@ def _array(raw: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
             raise BadMessage(f"{name}: NaN or infinite values")
         raise BadMessage(f"{name}: absurd magnitude (> {MAX_ABS:g})")
     return a
-
-
-def _arrays(raws: list[Any], shape: tuple[int, ...], name: str) -> np.ndarray:
-    """:func:`_array` of many fields of one shape at once: (len(raws), *shape). A tick carries
-    a broadcast of every vehicle its agent hears, so this is what grows with N; the checks and
-    their messages are :func:`_array`'s."""
-    n = math.prod(shape)
-    for raw in raws:
-        if not isinstance(raw, bytes | bytearray):
-            raise BadMessage(f"{name}: expected float64 bytes")
-        if len(raw) != 8 * n:
-            raise BadMessage(f"{name}: {len(raw)} bytes, expected {8 * n} for shape {shape}")
-    return _array(b"".join(raws), (len(raws), *shape), name)
 
 
 def _sample(k: int, steps: int | None) -> int:
@@ -110,16 +100,33 @@ def _unpack(payload: bytes) -> Any:
 
 
 @dataclass(frozen=True)
+class Received:
+    """What the sending process received so far, summed from its start (SPEC 8): the
+    messages its tick named that never arrived by their deadline (``real_losses``: the real
+    network's, apart from the emulated ones), those it fetched from their sender's history
+    instead (``fetched``), and every byte that reached it (``bytes_in``: ticks, states)."""
+
+    real_losses: int = 0
+    fetched: int = 0
+    bytes_in: int = 0
+
+
+@dataclass(frozen=True)
 class StateMessage:
     """A vehicle's broadcast of sample k with its solver's diagnostics (for the supervisor's
-    record; only ``broadcast`` is delivered to other vehicles), ``step_ms``, the process's
-    time from its tick to this message [ms], and ``sid``, the session that sent it (set on
-    decoding)."""
+    record; the other vehicles use only ``broadcast``), ``step_ms``, the process's time from
+    its tick to this message [ms], ``sid``, the session that sent it (set on decoding), and
+    what the process received (:class:`Received`), and its ``digest``: the tail of its tag,
+    which the supervisor names in the ticks that deliver it, so that a receiver takes exactly
+    the message the supervisor accepted (an insider's forgery of the same sample has another
+    tag; without the key a matching one takes 2^64 tries)."""
 
     broadcast: Broadcast
     diagnostics: Diagnostics = Diagnostics()
     step_ms: float = float("nan")
     sid: str = ""
+    received: Received = field(default_factory=Received)
+    digest: bytes = b""  # set on decoding: the last DIGEST_BYTES of its tag (what a tick names)
 
 
 def _typed(kind: type, value: Any) -> bool:
@@ -135,22 +142,41 @@ def encode_state(run: str, msg: StateMessage, *, keys: Keys, sid: str) -> bytes:
     (compact: no key names)."""
     b, d = msg.broadcast, msg.diagnostics
     diag = [diagnostics.TYPES[name](getattr(d, name)) for name in diagnostics.FIELDS] + [float(msg.step_ms)]
+    r = msg.received
     return _sealed(keys, {
         "v": SCHEMA, "t": "state", "run": run, "id": int(b.vehicle), "k": int(b.k), "sid": sid,
         "q": _f64(b.q), "plan": _f64(b.plan), "diag": diag,
+        "rx": [int(r.real_losses), int(r.fetched), int(r.bytes_in)],
     })
 
 
-def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int,
-                 steps: int | None = None) -> StateMessage:
-    """Authenticate as vehicle ``sender``'s (from the key), decode and validate; the id inside
-    must be ``sender``."""
+def _state_body(payload: bytes, run: str, horizon: int, keys: Keys, sender: int,
+                steps: int | None) -> tuple[dict, Broadcast]:
+    """Authenticate as vehicle ``sender``'s (from the key), check the header, the sender and
+    the broadcast (what every receiver needs)."""
     d = _header(_opened(keys, payload, sender_role(sender)), run, "state")
     if d["id"] != sender:
         raise BadMessage(f"sender id {d['id']} does not match the key's vehicle {sender}")
     k = _sample(d["k"], steps)
     q = _array(d.get("q"), (4,), "q")
     plan = _array(d.get("plan"), (horizon, 4), "plan")
+    return d, Broadcast(d["id"], k, q, plan)
+
+
+def decode_broadcast(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int,
+                     steps: int | None = None) -> tuple[Broadcast, bytes]:
+    """What another vehicle takes of a state (SPEC 8): its broadcast, authenticated and
+    validated, and its digest; the diagnostics, which only the supervisor records, are not
+    examined (an agent hears every neighbour every sample: this is its cost per message)."""
+    _, b = _state_body(payload, run, horizon, keys, sender, steps)
+    return b, bytes(payload[-DIGEST_BYTES:])
+
+
+def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int,
+                 steps: int | None = None) -> StateMessage:
+    """Authenticate as vehicle ``sender``'s (from the key), decode and validate everything
+    (the supervisor's view); the id inside must be ``sender``."""
+    d, b = _state_body(payload, run, horizon, keys, sender, steps)
     diag = d.get("diag")
     names = (*diagnostics.FIELDS, "step_ms")
     if not isinstance(diag, list) or len(diag) != len(names):
@@ -162,13 +188,14 @@ def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: 
     values = dict(zip(diagnostics.FIELDS, diag, strict=False))
     if not 0 <= values["mode"] < len(MODES):
         raise BadMessage(f"diagnostics: fault mode {values['mode']} unknown")
-    return StateMessage(Broadcast(d["id"], k, q, plan), Diagnostics(**values), step_ms=diag[-1], sid=d["sid"])
+    rx = d.get("rx")
+    if not (isinstance(rx, list) and len(rx) == 3 and all(_typed(int, x) and 0 <= x < 2**62 for x in rx)):
+        raise BadMessage("rx: expected [real_losses, fetched, bytes_in], counts")
+    return StateMessage(b, Diagnostics(**values), step_ms=diag[-1], sid=d["sid"], received=Received(*rx),
+                        digest=bytes(payload[-DIGEST_BYTES:]))
 
 
-def broadcast_entry(b: Broadcast) -> list:
-    """A broadcast as a tick carries it: ``[id, k, q bytes, plan bytes]`` (encode once, send to
-    every receiver)."""
-    return [int(b.vehicle), int(b.k), _f64(b.q), _f64(b.plan)]
+Named = tuple[int, int, bytes]  # (sender, sample, digest) of a broadcast a tick delivers
 
 
 @dataclass(frozen=True)
@@ -180,41 +207,46 @@ class Tick:
     k : the sample.
     q : (4,) measured configuration at k [earth frame].
     u_applied : (4,) the input applied at k-1 [normalised; body frame].
-    delivered : the broadcasts that reach this vehicle at k (stamped k - tau or older).
+    named : ``(sender, sample, digest)`` of each broadcast its links deliver at k, in the order
+        they were sent (the emulated network, SPEC 8: the agent takes them from what it heard
+        itself, the one whose tag ends in ``digest``: :attr:`StateMessage.digest`); ``None``
+        with a real network (``network.mode: real``): whatever has arrived.
     """
 
     k: int
     q: np.ndarray
     u_applied: np.ndarray
-    delivered: list[Broadcast]
+    named: list[Named] | None
     sid: str = ""  # the supervisor session that sent it
 
 
-def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray, entries: list[list] = (), *,
-                keys: Keys, sid: str) -> bytes:
-    """``entries`` are :func:`broadcast_entry` items."""
+def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray,
+                named: list[Named] | None = (), *, keys: Keys, sid: str) -> bytes:
+    """``named``: :attr:`Tick.named` (a flat list on the wire)."""
+    flat = None if named is None else [x for s, stamp, digest in named for x in (int(s), int(stamp), bytes(digest))]
     return _sealed(keys, {"v": SCHEMA, "t": "tick", "run": run, "id": int(vid), "k": int(k), "sid": sid,
-                          "q": _f64(q), "u": _f64(u_applied), "msgs": list(entries)})
+                          "q": _f64(q), "u": _f64(u_applied), "named": flat})
 
 
-def decode_tick(payload: bytes, *, run: str, vid: int, horizon: int, keys: Keys, steps: int | None = None) -> Tick:
+def decode_tick(payload: bytes, *, run: str, vid: int, keys: Keys, steps: int | None = None) -> Tick:
     """Authenticate as the supervisor's, decode and validate (it must be for vehicle ``vid``)."""
     d = _header(_opened(keys, payload, "supervisor"), run, "tick")
     if d["id"] != vid:
         raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
     k = _sample(d["k"], steps)
     q, u = _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
-    msgs = d.get("msgs")
-    if not isinstance(msgs, list):
-        raise BadMessage("msgs: expected a list")
-    for m in msgs:
-        if not (isinstance(m, list) and len(m) == 4 and all(isinstance(x, int) and not isinstance(x, bool) for x in m[:2])):
-            raise BadMessage("msgs: each entry is [id, k, q, plan]")
-        if m[1] > k:
-            raise BadMessage(f"msgs: a broadcast stamped {m[1]} delivered at sample {k}")
-    qs = _arrays([m[2] for m in msgs], (4,), "msgs q")
-    plans = _arrays([m[3] for m in msgs], (horizon, 4), "msgs plan")
-    return Tick(k, q, u, [Broadcast(m[0], m[1], qs[n], plans[n]) for n, m in enumerate(msgs)], sid=d["sid"])
+    flat = d.get("named", ())
+    if flat is None:
+        return Tick(k, q, u, None, sid=d["sid"])
+    if not (isinstance(flat, list) and len(flat) % 3 == 0
+            and all(_typed(int, x) for x in flat[0::3] + flat[1::3])
+            and all(isinstance(x, bytes) and len(x) == DIGEST_BYTES for x in flat[2::3])):
+        raise BadMessage("named: expected a flat list of (sender, sample, digest)")
+    named = list(zip(flat[0::3], flat[1::3], flat[2::3], strict=True))
+    for sender, stamp, _ in named:
+        if not 0 <= sender <= 10**6 or not 0 <= stamp < k:
+            raise BadMessage(f"named: broadcast ({sender}, {stamp}) cannot be delivered at sample {k}")
+    return Tick(k, q, u, named, sid=d["sid"])
 
 
 def encode_stop(run: str, reason: str, *, keys: Keys, sid: str) -> bytes:

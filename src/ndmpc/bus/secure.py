@@ -90,25 +90,40 @@ def _certificates(out: Path, hosts: list[str]) -> None:
 
 
 def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
-    """What the process of vehicle ``vid`` (agent or leader) may send and receive."""
+    """What the process of vehicle ``vid`` (agent or leader) may send and receive.
+
+    It publishes only its own state (in whichever cell it is) and answers queries only for its
+    own history; it may listen to any vehicle's state and ask any vehicle's history (SPEC 8:
+    which cells and ancestors it needs changes as the formation moves, so the rule names every
+    vehicle's state keys, and nothing else of the flight's but its own tick and the stop)."""
     user = f"{role}{vid}" if role == "agent" else role
     supervisor_alive = keys.alive(run, "supervisor", 0)
+    every_state, every_history = keys.state(run, "*", "*"), keys.history(run, "*")
+    own_state, own_history = keys.state(run, vid, "*"), keys.history(run, vid)
     return [
         {"id": f"{user}-in", "flows": ["ingress"], "permission": "allow",
-         "messages": ["put"], "key_exprs": [keys.state(run, vid)]},
+         "messages": ["put"], "key_exprs": [own_state]},
         {"id": f"{user}-subscribe", "flows": ["ingress"], "permission": "allow",
-         "messages": ["declare_subscriber"], "key_exprs": [keys.tick(run, vid), keys.stop(run)]},
+         "messages": ["declare_subscriber"], "key_exprs": [keys.tick(run, vid), keys.stop(run), every_state]},
+        {"id": f"{user}-history", "flows": ["ingress"], "permission": "allow",
+         "messages": ["declare_queryable", "reply"], "key_exprs": [own_history]},
+        {"id": f"{user}-ask", "flows": ["ingress"], "permission": "allow",
+         "messages": ["query"], "key_exprs": [every_history]},
         {"id": f"{user}-alive", "flows": ["ingress"], "permission": "allow",
          "messages": ["liveliness_token"], "key_exprs": [keys.alive(run, role, vid)]},
         {"id": f"{user}-watch", "flows": ["ingress"], "permission": "allow",
          "messages": ["declare_liveliness_subscriber", "liveliness_query"], "key_exprs": [supervisor_alive]},
         {"id": f"{user}-out", "flows": ["egress"], "permission": "allow",
-         "messages": ["put"], "key_exprs": [keys.tick(run, vid), keys.stop(run)]},
-        # the supervisor's subscription (vehicle/*/state) must reach the process, or its
-        # publisher never sends (zenoh filters at the writer); a rule matches only key
-        # expressions it includes, so the rule names the wildcard
+         "messages": ["put"], "key_exprs": [keys.tick(run, vid), keys.stop(run), every_state]},
+        # the others' subscriptions to its states must reach the process, or its publisher
+        # never sends (zenoh filters at the writer); a rule matches only key expressions it
+        # includes, so the rule names the wildcard
         {"id": f"{user}-out-interest", "flows": ["egress"], "permission": "allow",
-         "messages": ["declare_subscriber"], "key_exprs": [keys.state(run, "*")]},
+         "messages": ["declare_subscriber"], "key_exprs": [every_state]},
+        {"id": f"{user}-out-history", "flows": ["egress"], "permission": "allow",
+         "messages": ["query"], "key_exprs": [own_history]},
+        {"id": f"{user}-out-answers", "flows": ["egress"], "permission": "allow",
+         "messages": ["reply", "declare_queryable"], "key_exprs": [every_history]},
         {"id": f"{user}-out-alive", "flows": ["egress"], "permission": "allow",
          "messages": ["liveliness_token", "reply"], "key_exprs": [supervisor_alive]},
     ]

@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from ndmpc.bus.auth import Keys
+from ndmpc.bus.dataplane import Hearing
 from ndmpc.bus.endpoint import EndpointStats, serve
 from ndmpc.bus.messages import StateMessage
 from ndmpc.bus.session import SessionOptions, open_session
@@ -40,8 +41,8 @@ def run(scenario: Scenario, vid: int, session: SessionOptions, *, run_id: str, a
 
     cpu0 = time.process_time()
     with open_session(session) as zs:
-        stats = serve(zs, run=run_id, vid=vid, role="agent", horizon=scenario.horizon, step=step,
-                      steps=scenario.steps, auth=auth, reconnect_s=reconnect_s)
+        stats = serve(zs, run=run_id, vid=vid, role="agent", hearing=Hearing.of(scenario, vid), step=step,
+                      auth=auth, reconnect_s=reconnect_s)
     print(json.dumps(agent_report(agent, stats, time.process_time() - cpu0)), file=sys.stderr)
     return 0
 
@@ -54,6 +55,8 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
             "solver_statuses": c.statuses, "bad_messages": stats.bad_messages, "bad_reasons": stats.bad_reasons,
             "modes": c.modes, "switches": c.switches, "stale_ticks": stats.stale_ticks,
             "skipped_ticks": stats.skipped_ticks, "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
-            "supervisor_absences": stats.supervisor_absences,
+            "supervisor_absences": stats.supervisor_absences, "real_losses": stats.real_losses,
+            "fetched": stats.fetched, "subscription_changes": stats.subscription_changes,
+            "cells_max": stats.cells_max,
             "solve_ms_total": float(sum(c.solve_ms)), "cpu_s_flight": cpu_s,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from ndmpc.bus.auth import Keys
+from ndmpc.bus.dataplane import Hearing
 from ndmpc.bus.endpoint import Step, serve
 from ndmpc.bus.messages import StateMessage
 from ndmpc.bus.session import SessionOptions, open_session
@@ -32,8 +33,8 @@ def leader_step(scenario: Scenario) -> Step:
 def run(scenario: Scenario, session: SessionOptions, *, run_id: str, auth: Keys, reconnect_s: float = 60.0) -> int:
     cpu0 = time.process_time()
     with open_session(session) as zs:
-        stats = serve(zs, run=run_id, vid=VIRTUAL_LEADER_ID, role="leader", horizon=scenario.horizon,
-                      step=leader_step(scenario), steps=scenario.steps, auth=auth, reconnect_s=reconnect_s)
+        stats = serve(zs, run=run_id, vid=VIRTUAL_LEADER_ID, role="leader", hearing=Hearing.of(scenario, VIRTUAL_LEADER_ID),
+                      step=leader_step(scenario), auth=auth, reconnect_s=reconnect_s)
     print(json.dumps({"leader": 0, "stop_reason": stats.stop_reason, "samples": stats.samples,
                       "bad_messages": stats.bad_messages, "bad_reasons": stats.bad_reasons,
                       "cpu_s_flight": time.process_time() - cpu0}), file=sys.stderr)

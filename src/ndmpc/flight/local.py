@@ -19,6 +19,7 @@ import numpy as np
 
 from ndmpc.config import Scenario
 from ndmpc.control.agent import Agent, make_agents
+from ndmpc.errors import UserError
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.reference import VirtualLeader
 from ndmpc.model import fallback_plan
@@ -46,6 +47,9 @@ def simulate(
     agents : the agents to fly (default :func:`~ndmpc.control.agent.make_agents`; benchmarks
         pass their own to watch the solvers).
     """
+    if scenario.network.mode == "real":
+        raise UserError(f"scenario {scenario.name!r}: network mode 'real' uses whatever the real network "
+                        "delivers; fly it with ndmpc fly (simulate emulates the network: mode 'emulated')")
     K = scenario.steps
     agents = agents if agents is not None else make_agents(scenario)  # dead agents' are never asked
     world = World(scenario)
@@ -77,7 +81,7 @@ def simulate(
             u[n] = rec.plans[k, n, 0]
         last_plan = rec.plans[k].copy()
         net.send(k, [Broadcast(vid, k, world.q[n].copy(), rec.plans[k, n].copy()) for n, vid in enumerate(world.ids)
-                     if vid not in dead])
+                     if vid not in dead], world.q)
         rec.u[k] = u
         world.apply(u)
         rec.q[k + 1] = world.q

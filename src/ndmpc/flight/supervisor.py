@@ -38,16 +38,14 @@ from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.messages import (
     BadMessage,
+    Received,
     StateMessage,
-    broadcast_entry,
     decode_state,
     encode_stop,
     encode_tick,
 )
 from ndmpc.bus.session import alive_tokens, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
-from ndmpc.formation.information import Broadcast
-from ndmpc.formation.topology import listens_to
 from ndmpc.model import clip_to_limits, fallback_plan
 from ndmpc.output.record import FlightRecord
 from ndmpc.plant.network import Network
@@ -117,8 +115,6 @@ class Supervisor:
         self.journal = journal
         self.world = World(scenario)
         self.net = Network(scenario)
-        self.sources = {vid: listens_to(scenario, vid) for vid in scenario.ids}
-        self.sources[VIRTUAL_LEADER_ID] = []
         self.dead = set(scenario.faults.dead_agents)  # agents that never run (faults.dead_agents)
         self.gone: set[int] = set(self.dead)  # vehicles whose process is gone (read by the clock thread)
         self.peers = Peers()
@@ -145,7 +141,11 @@ class Supervisor:
         # carried from sample to sample by fly
         self._u_applied = np.zeros_like(self.world.q)  # (N + 1, 4) the inputs applied at k-1
         self._last_plan = np.zeros((len(self.world.ids), scenario.horizon, 4))
-        self._newest: dict[int, Broadcast] = {}  # the newest broadcast of each vehicle delivered to anyone
+        self._newest: dict[int, int] = {}  # the newest sample of each vehicle delivered to anyone
+        self._digests: dict[tuple[int, int], bytes] = {}  # (vehicle, sample) -> the accepted state's digest
+        # how long a digest is kept: a message is due at most tau + 2 jitter + 2 after it was sent
+        self._digest_window = int((self.net.tau + 2 * self.net.jitter).max(initial=1)) + 12
+        self.received: dict[int, Received] = {}  # what each agent says it received, the latest
         self._rejoining: set[int] = set()
 
     # -- bus --------------------------------------------------------------------------------
@@ -173,7 +173,7 @@ class Supervisor:
     def open(self, startup_timeout_s: float) -> None:
         t0 = time.monotonic()
         s = self.session
-        self._sub = s.declare_subscriber(f"{keys.PREFIX}/{self.run}/vehicle/*/state", self._on_state)
+        self._sub = s.declare_subscriber(keys.state(self.run, "*", "*"), self._on_state)
         self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids if vid not in self.dead}
         self._stop = publisher(s, keys.stop(self.run))
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0, self.sid))
@@ -325,27 +325,34 @@ class Supervisor:
         return self.sc.steps
 
     def _send_ticks(self, k: int) -> set[int]:
-        """Publish every present vehicle's tick of sample k (what its links deliver at k);
-        returns the vehicles whose state is now awaited."""
+        """Publish every present vehicle's tick of sample k: its configuration, the input
+        applied at k-1, and which broadcasts its links deliver at k (names only: the agent
+        has heard them itself, SPEC 8; with a real network, none); returns the vehicles whose
+        state is now awaited."""
         world = self.world
-        due = self.net.due(k)
-        # the N^2 deliveries carry at most a few broadcasts per sender: work on those
-        distinct = {id(b): b for msgs in due.values() for b in msgs}
-        for b in distinct.values():
-            if b.vehicle not in self._newest or self._newest[b.vehicle].k < b.k:
-                self._newest[b.vehicle] = b
-        entries = {key: broadcast_entry(b) for key, b in distinct.items()}  # encoded once, sent to many
+        real = self.sc.network.mode == "real"
+        due = {} if real else self.net.due(k)
+        if k % self._digest_window == 0:
+            self._digests = {key: d for key, d in self._digests.items()
+                             if key[1] >= k - self._digest_window or self._newest.get(key[0]) == key[1]}
+        for msgs in due.values():
+            for b in msgs:
+                if self._newest.get(b.vehicle, -1) < b.k:
+                    self._newest[b.vehicle] = b.k
         expected = set()
         for n, vid in enumerate(world.ids):
             msgs = due.get(vid, [])
             if vid in self.gone:
                 self.net.stats.undeliverable += len(msgs)  # its process is gone
                 continue
+            named = None if real else [(b.vehicle, b.k, self._digests[(b.vehicle, b.k)]) for b in msgs]
             if vid in self._rejoining:  # catch up: the newest data of every vehicle it listens to
-                msgs = [self._newest[s] for s in self.sources[vid] if s in self._newest] + msgs
+                if named is not None:
+                    heard = self.net.audible(vid, world.q)
+                    named = [(s, self._newest[s], self._digests[(s, self._newest[s])]) for s in heard
+                             if s in self._newest] + named
                 self._rejoining.discard(vid)
-            items = [entries[id(b)] if id(b) in entries else broadcast_entry(b) for b in msgs]
-            payload = encode_tick(self.run, vid, k, world.q[n], self._u_applied[n], items, keys=self.auth,
+            payload = encode_tick(self.run, vid, k, world.q[n], self._u_applied[n], named, keys=self.auth,
                                   sid=self.sid)
             self._ticks[vid].put(payload)
             self.bytes_ticks += len(payload)
@@ -390,6 +397,8 @@ class Supervisor:
         first = got.get(vid)
         if first is None:
             got[vid] = msg
+            self.received[vid] = msg.received
+            self._digests[(vid, msg.broadcast.k)] = msg.digest
         elif not (np.array_equal(first.broadcast.q, msg.broadcast.q)
                   and np.array_equal(first.broadcast.plan, msg.broadcast.plan)):
             self.conflicting_states += 1
@@ -425,7 +434,8 @@ class Supervisor:
                 rec.clipped[k, n - 1] = True
             rec.plans[k, n] = plan
             self._last_plan[n] = plan
-        self.net.send(k, sent)
+        if sc.network.mode != "real":
+            self.net.send(k, sent, world.q)
         rec.u[k] = u
         world.apply(u)
         rec.q[k + 1] = world.q

@@ -20,7 +20,7 @@ import numpy as np
 
 from ndmpc.bus.auth import Keys
 from ndmpc.bus.session import SessionOptions, open_session
-from ndmpc.config import Scenario
+from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.errors import UserError
 from ndmpc.flight.supervisor import PROGRESS_EVERY, StartupError, Supervisor
 from ndmpc.output.artefacts import write_artefacts
@@ -139,7 +139,7 @@ def _write_outputs(sup: Supervisor, recorder, out: Path, flown: int, fly_s: floa
     """Metrics, trajectories and figures of the samples flown, then the finished recording."""
     sc = sup.sc
     rec = sup.record if flown == sc.steps else sup.record.truncated(flown)
-    extra = {"network": sup.net.report(), "recording": recorder.drain(),
+    extra = {"network": network_metrics(sup), "recording": recorder.drain(),
              "distributed": distributed_metrics(sup, sc, rec, flown, fly_s, reason, sup.run)}
     metrics = write_artefacts(rec, sc, out, wall_s=wall_s, extra=extra)
     recorder.finish(metrics)
@@ -147,6 +147,26 @@ def _write_outputs(sup: Supervisor, recorder, out: Path, flown: int, fly_s: floa
         print(f"ndmpc supervisor: the recording lost {metrics['recording']['errors']} samples "
               f"({metrics['recording']['last_error']})", file=sys.stderr)
     return metrics
+
+
+def network_metrics(sup: Supervisor) -> dict:
+    """The ``network`` block: the emulated network's report (:meth:`Network.report`), its mode,
+    and what the real one lost beneath it as the agents counted it (SPEC 8): named broadcasts
+    that never arrived (``real_losses``), those fetched from their sender's history instead,
+    and the ages of the leader's data the agents actually used (``leader_age``: with a real
+    network, what it delivered; emulated, what the emulation named)."""
+    agents = {vid: r for vid, r in sup.received.items() if vid != VIRTUAL_LEADER_ID}
+    ages = sup.record.leader_age[sup.record.leader_age >= 0]  # -1: no data, or not flown
+    values, counts = np.unique(ages, return_counts=True)
+    return sup.net.report() | {
+        "mode": sup.sc.network.mode,
+        "real_losses": sum(r.real_losses for r in agents.values()),
+        "fetched": sum(r.fetched for r in agents.values()),
+        "real_losses_by_agent": {str(v): r.real_losses for v, r in sorted(agents.items()) if r.real_losses},
+        "leader_age": {"p50": float(np.median(ages)) if ages.size else None,
+                       "max": int(ages.max()) if ages.size else None,
+                       "samples_by_age": {str(int(a)): int(c) for a, c in zip(values, counts, strict=True)}},
+    }
 
 
 def exit_code(reason: str) -> int:
@@ -186,6 +206,9 @@ def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, 
                         reason: str, run_id: str) -> dict:
     """The ``distributed`` block of ``metrics.json``."""
     wait = np.asarray(sup.wait_s[:flown])
+    agents = [vid for vid in scenario.ids if vid not in sup.dead]
+    n_agents = max(1, len(agents))
+    received_bytes = sum(sup.received[vid].bytes_in for vid in agents if vid in sup.received)
     compute = np.asarray(sup.compute_s[:flown])
     n_veh = len(scenario.vehicles) + 1
     return {
@@ -211,8 +234,10 @@ def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, 
         "leader_lost_samples": sup.leader_lost_samples,
         # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
         "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
-        # what one vehicle receives a sample: its tick, which carries the broadcasts its links
-        # deliver (each agent listens to every other vehicle and its ancestors)
-        "bytes_received_per_vehicle_sample": sup.bytes_ticks / max(1, flown * n_veh),
+        # what one agent receives a sample (its tick, the states of the cells and ancestors it
+        # listens to, what it fetched), as the agents count it (SPEC 8: bounded by density)
+        "bytes_received_per_agent_sample": received_bytes / max(1, flown * n_agents),
+        # of which its tick (names only: no broadcast travels in a supervisor's message)
+        "tick_bytes_per_vehicle_sample": sup.bytes_ticks / max(1, flown * n_veh),
         "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
     }

@@ -1,6 +1,8 @@
 """The emulated inter-vehicle network: one directed link per (sender, receiver) pair, each
 with its own delay, jitter, loss, burst loss, duplication, reordering and scheduled cuts
-(``network`` in the scenario, :class:`ndmpc.config.Network`).
+(``network`` in the scenario, :class:`ndmpc.config.Network`). A link carries a message only
+while its two vehicles are within the listen radius of each other at the sample it is sent,
+or the sender is an ancestor of the receiver (:mod:`ndmpc.formation.neighbourhood`).
 
 Determinism: the fate of every message on every link is drawn from a generator seeded by
 ``(scenario.seed, k)`` for the sample ``k`` it was sent, the same number of draws for every
@@ -16,9 +18,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ndmpc.config import LinkFaults, Scenario
+from ndmpc.config import VIRTUAL_LEADER_ID, LinkFaults, Scenario
 from ndmpc.formation.information import Broadcast
-from ndmpc.formation.topology import listens_to
+from ndmpc.formation.neighbourhood import within_listen_radius
+from ndmpc.formation.topology import ancestors, listens_to
 
 _STREAM = 0x6E6574  # "net": keeps these draws apart from any other use of the seed
 _DRAWS = 6  # per link and sample: burst, loss, jitter, reorder, duplicate, the copy's jitter
@@ -28,7 +31,8 @@ _DRAWS = 6  # per link and sample: burst, loss, jitter, reorder, duplicate, the 
 class NetworkStats:
     """What the network did, summed over links (``metrics.json``: ``network``)."""
 
-    sent: int = 0  # messages offered to a link
+    sent: int = 0  # messages offered to a link (its two vehicles within hearing)
+    out_of_range: int = 0  # messages not offered: the receiver was beyond the listen radius
     delivered: int = 0
     lost: int = 0  # Bernoulli and burst losses
     cut: int = 0
@@ -58,14 +62,21 @@ def _link_params(scenario: Scenario, sender: int, receiver: int) -> LinkFaults:
 class Network:
     """Delivers each broadcast to each receiver that listens to its sender, per link.
 
-    ``send(k, broadcasts)`` once per sample with every broadcast of k that reached the network
-    (a vehicle that missed its deadline sent none); ``due(k)`` the messages each receiver gets
-    at k. Receivers are the agents (V0 listens to no one).
+    ``send(k, broadcasts, positions)`` once per sample with every broadcast of k that reached
+    the network (a vehicle that missed its deadline sent none) and every vehicle's true
+    configuration at k; ``due(k)`` the messages each receiver gets at k. Receivers are the
+    agents (V0 listens to no one).
     """
 
     def __init__(self, scenario: Scenario) -> None:
         self.seed = scenario.seed
         self.links: list[tuple[int, int]] = [(s, r) for r in scenario.ids for s in listens_to(scenario, r)]
+        self.listen_radius_m = scenario.listen_radius_m
+        row = {vid: n for n, vid in enumerate([VIRTUAL_LEADER_ID, *scenario.ids])}  # the World's rows
+        self.sender_row = np.array([row[s] for s, _ in self.links], dtype=int)
+        self.receiver_row = np.array([row[r] for _, r in self.links], dtype=int)
+        lineage = {r: set(ancestors(scenario, r)) for r in scenario.ids}
+        self.always = np.array([s in lineage[r] for s, r in self.links], dtype=bool)  # leaders: at any distance
         params = [_link_params(scenario, s, r) for s, r in self.links]
         self.tau = np.array([p.tau for p in params])
         self.jitter = np.array([p.jitter for p in params])
@@ -117,20 +128,28 @@ class Network:
         self.bad = (self.bad | enter) & ~leave
         return u
 
-    def send(self, k: int, broadcasts: list[Broadcast]) -> None:
-        """Offer every broadcast of sample k to the links of its sender (all links of all
-        senders in one array pass: the supervisor offers N^2 messages a sample)."""
-        u = self._draws(k)
+    def send(self, k: int, broadcasts: list[Broadcast], positions: np.ndarray) -> None:
+        """Offer every broadcast of sample k to the links of its sender that are within hearing
+        (all links of all senders in one array pass).
+
+        ``positions`` : (N + 1, 4) every vehicle's true configuration at k, in the World's rows
+        (V0 first, then the scenario's vehicles) [m, rad; earth frame].
+        """
+        u = self._draws(k)  # every link's draws, heard or not: the network stays a function of the config
         sending = [b for b in broadcasts if b.vehicle in self.by_sender]
         if not sending:
             return
         per_sender = [self.by_sender[b.vehicle] for b in sending]
         links = np.concatenate(per_sender)
+        heard = self.always[links] | within_listen_radius(np.asarray(positions), self.sender_row[links],
+                                                          self.receiver_row[links], self.listen_radius_m)
+        self.stats.out_of_range += int(links.size - heard.sum())
         owner = np.repeat(np.arange(len(sending)), [ls.size for ls in per_sender])
         if any(a <= k < b for a, b, _, _ in self.cuts):
             cut = np.concatenate([self._cut_mask(k, b.vehicle, ls) for b, ls in zip(sending, per_sender, strict=True)])
         else:
             cut = np.zeros(links.size, bool)
+        links, owner, cut = links[heard], owner[heard], cut[heard]
         ul = u[links]
         lost = ~cut & (self.bad[links] | (ul[:, 1] < self.loss[links]))
         sent = ~cut & ~lost
@@ -157,6 +176,13 @@ class Network:
             pending[delay[j]][receivers[j]].append(b)
             if j in copies:
                 pending[copy_at[j]][receivers[j]].append(b)
+
+    def audible(self, receiver: int, positions: np.ndarray) -> list[int]:
+        """The senders ``receiver`` hears with the vehicles at ``positions`` (:meth:`send`'s)."""
+        links = np.flatnonzero(self.receiver == receiver)
+        heard = self.always[links] | within_listen_radius(np.asarray(positions), self.sender_row[links],
+                                                          self.receiver_row[links], self.listen_radius_m)
+        return [self.links[n][0] for n in links[heard]]
 
     def due(self, k: int) -> dict[int, list[Broadcast]]:
         """Receiver id -> the messages it gets at sample k, in the order they were sent."""
