@@ -89,7 +89,7 @@ def test_supervisor_and_agent(tmp_path: Path) -> None:
     schema = str(RrdReader(str(out / "flight.rrd")).store().schema())
     for entity in ("/world/vehicles", "/world/headings", "/world/trails/V1", "/world/links", "/world/plans/V1",
                    "/world/reference", "/displacement/x/V1", "/displacement/psi/V1_desired",
-                   "/solver/solve_ms/V1", "/network/message_age/V1", "/summary"):
+                   "/solver/solve_ms/V1", "/network/message_age/V1", "/modes/fault/V1", "/summary"):
         assert f"Entity path: {entity}\n" in schema, entity
     assert "timeline:step" in schema and "timeline:time" in schema
     replay_serves_web_viewer(out / "flight.rrd", tmp_path)

@@ -5,17 +5,30 @@ queue, so it stays out of the lock-step loop (each ``log`` call costs 30-100 us)
 
 Entities (timelines ``step`` = k and ``time`` = k Ts):
 
+- ``world`` (static): Z up (``ViewCoordinates``, the earth frame of SPEC 1) and the
+  ``AnnotationContext`` that gives each vehicle its label and its colour (:func:`colour`),
+  the same in the 3D scene and in every plot;
 - ``world/vehicles`` points and ``world/headings`` arrows of V0..VN, ``world/trails/Vi``,
   ``world/links`` leader-follower segments, ``world/plans/Vi`` each agent's predicted path,
   ``world/reference`` V0's whole reference path (static);
-- ``displacement/{x,y,z,psi}/Vi`` and ``.../Vi_desired``: Fig. 4 as time series;
+- ``displacement/{x,y,z,psi}/Vi`` (a line) and ``.../Vi_desired`` (dots every
+  :data:`DESIRED_EVERY` samples in the same colour: Rerun 0.41 draws no dashed lines): Fig. 4
+  as time series;
 - ``solver/solve_ms/Vi``, ``network/message_age/Vi`` (age of the freshest data from the own
   leader at k [samples]), ``safety/min_separation_m``;
-- ``robust/kind/Vi`` (robust formulation: 0 nominal, 1 (25d) relaxed, 2 recovery, 3 last resort,
-  -1 process gone) and ``robust/events``, a text log line whenever an agent leaves nominal;
-- ``faults/mode/Vi`` (0 nominal, 1 predict, 2 hold, 3 reparent, -1 process gone) and
-  ``faults/events``, a text log line at every switch of mode or of the vehicle followed, and
-  whenever a process is lost or rejoins.
+- ``modes/fault/Vi``: the fault mode as a state timeline (``StateChange`` at each switch:
+  nominal, predict, hold, reparent, gone) and, with the robust formulation, ``modes/solve/Vi``
+  (nominal, relaxed, recovery, last resort, gone);
+- ``events``: one text log, a line at every switch of mode or of the vehicle followed, when a
+  process is lost or rejoins, and when a robust solve leaves nominal;
+- ``summary``: the flight's metrics as a text document, at the end.
+
+One blueprint (:func:`blueprint`), sent once as the recording's default: the 3D scene with the
+event log and the summary beside it, the four displacement plots, the solver, age and
+separation plots, the state timelines; every plot shows the whole flight; legends are hidden
+(each vehicle's colour is its label's in the 3D scene). Rows are batched into chunks of up to
+:data:`CHUNK_ROWS` rows or one second (``ChunkBatcherConfig``), so a flight's recording holds
+a few chunks per entity instead of one per sample.
 """
 
 from __future__ import annotations
@@ -39,28 +52,67 @@ from ndmpc.output.record import FlightRecord
 APPLICATION_ID = "ndmpc"
 TRAIL = 80  # samples of trail behind each vehicle
 COMPONENTS = ("x", "y", "z", "psi")
+UNITS = {"x": "m", "y": "m", "z": "m", "psi": "rad"}
+DESIRED_EVERY = 4  # samples between two dots of a desired value
+CHUNK_ROWS = 512  # rows per chunk at most (a chunk is also closed after a second)
+V0_COLOUR = (235, 235, 235)  # the virtual leader: white on the viewer's dark background
+# one colour per vehicle V1, V2, ... (matplotlib's tab10 without its grey), repeated beyond 9
+PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+           (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207))
+FAULT_STATES = {"nominal": (44, 160, 44), "predict": (255, 200, 40), "hold": (255, 127, 14),
+                "reparent": (148, 103, 189), "gone": (214, 39, 40)}
+SOLVE_STATES = {"nominal": (44, 160, 44), "relaxed (25d)": (255, 200, 40), "recovery": (255, 127, 14),
+                "last resort": (214, 39, 40), "gone": (110, 110, 110)}
 
 
-def blueprint(ids: list[int]) -> rrb.Blueprint:
-    followers = [f"V{v}" for v in ids]
+def colour(vid: int) -> tuple[int, int, int]:
+    """The colour of vehicle ``vid`` (RGB, 0-255) everywhere in the recording."""
+    return V0_COLOUR if vid == 0 else PALETTE[(vid - 1) % len(PALETTE)]
+
+
+def _whole_flight() -> list[rrb.VisibleTimeRange]:
+    """Both timelines (``step``, ``time``) shown from the first sample to the last."""
+    every = rrb.TimeRangeBoundary.infinite()
+    return [rrb.VisibleTimeRange(t, start=every, end=every) for t in ("step", "time")]
+
+
+def _plot(name: str, origin: str) -> rrb.TimeSeriesView:
+    # the data of the whole flight, and an X axis over all of it (not a window at the cursor)
+    every = rrb.TimeRangeBoundary.infinite()
+    axis = rrb.archetypes.TimeAxis(view_range=rrb.TimeRange(start=every, end=every),
+                                   link=rrb.components.LinkAxis.Independent)
+    return rrb.TimeSeriesView(name=name, origin=origin, plot_legend=rrb.PlotLegend(visible=False),
+                              time_ranges=_whole_flight(), axis_x=axis)
+
+
+def blueprint(ids: list[int], *, robust: bool = False) -> rrb.Blueprint:
+    """The layout of a flight of vehicles ``ids`` (its followers; no view without one)."""
+    if not ids:
+        return rrb.Blueprint()
+    timelines = [rrb.StateTimelineView(name="fault mode", origin="modes/fault", time_ranges=_whole_flight())]
+    if robust:
+        timelines.append(rrb.StateTimelineView(name="robust solve", origin="modes/solve", time_ranges=_whole_flight()))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="formation", origin="world"),
             rrb.Vertical(
-                rrb.Grid(*[rrb.TimeSeriesView(name=f"d_{c}", origin=f"displacement/{c}") for c in COMPONENTS]),
-                rrb.Horizontal(
-                    rrb.TimeSeriesView(name="solve time [ms]", origin="solver"),
-                    rrb.TimeSeriesView(name="message age [samples]", origin="network"),
-                    rrb.TimeSeriesView(name="fault mode", origin="faults/mode"),
-                    rrb.TimeSeriesView(name="solve kind", origin="robust/kind"),
-                    rrb.TimeSeriesView(name="min separation [m]", origin="safety"),
-                ),
+                rrb.Spatial3DView(name="formation (Z up; colours as in every plot)", origin="world"),
+                rrb.Tabs(rrb.TextLogView(name="events", origin="events"),
+                         rrb.TextDocumentView(name="summary", origin="summary")),
                 row_shares=[3, 1],
+            ),
+            rrb.Vertical(
+                rrb.Grid(*[_plot(f"d_{c} [{UNITS[c]}] (dots: desired)", f"displacement/{c}") for c in COMPONENTS]),
+                rrb.Horizontal(_plot("solve [ms]", "solver"), _plot("data age [k]", "network"),
+                               _plot("min sep. [m]", "safety")),
+                rrb.Horizontal(*timelines),
+                row_shares=[4, 2, 2],
             ),
             column_shares=[3, 2],
         ),
-        collapse_panels=True,
-    ) if followers else rrb.Blueprint()
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
+    )
 
 
 class Recorder:
@@ -80,29 +132,46 @@ class Recorder:
         self.last_error = ""
         if not enabled:
             return
-        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{run_id}-{scenario.name}-{scenario.seed}")
+        batching = rr.ChunkBatcherConfig(flush_tick=1.0, flush_num_rows=CHUNK_ROWS)
+        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{run_id}-{scenario.name}-{scenario.seed}",
+                                         batcher_config=batching)
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         if connect:
             sinks.append(rr.GrpcSink(connect))
-        bp = blueprint(scenario.ids)
+        bp = blueprint(scenario.ids, robust=scenario.robust)
         if spawn:
             self.stream.spawn(connect=False)
             sinks.append(rr.GrpcSink())
-        self.stream.set_sinks(*sinks, default_blueprint=bp)
-        self.stream.send_blueprint(bp)
+        self.stream.set_sinks(*sinks, default_blueprint=bp)  # the only blueprint sent
         self._static()
         self._thread = threading.Thread(target=self._run, name="rerun-recorder", daemon=True)
         self._thread.start()
 
     def _static(self) -> None:
         s = self.stream
+        ids = [0, *self.sc.ids]
+        s.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        s.log("world", rr.AnnotationContext([rr.AnnotationInfo(id=n, label=f"V{v}", color=colour(v))
+                                             for n, v in enumerate(ids)]), static=True)
         q0, _ = reference_trajectory(self.sc, self.sc.steps)
         s.log("world/reference", rr.LineStrips3D([q0[:, :3]], colors=[[160, 160, 160]], radii=0.05), static=True)
         for v in self.sc.vehicles:
+            c = colour(v.id)
             for comp in COMPONENTS:
                 s.log(f"displacement/{comp}/V{v.id}_desired",
-                      rr.SeriesLines(colors=[[0, 0, 0]], names=f"V{v.id} desired", widths=1.0), static=True)
-                s.log(f"displacement/{comp}/V{v.id}", rr.SeriesLines(names=f"V{v.id} from V{v.leader}"), static=True)
+                      rr.SeriesPoints(colors=[c], names=f"V{v.id} desired", markers="circle", marker_sizes=1.5),
+                      static=True)
+                s.log(f"displacement/{comp}/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id} from V{v.leader}",
+                                                                      widths=1.5), static=True)
+            s.log(f"solver/solve_ms/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id}"), static=True)
+            s.log(f"network/message_age/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id}"), static=True)
+            s.log(f"modes/fault/V{v.id}", rr.StateConfiguration(values=list(FAULT_STATES), labels=list(FAULT_STATES),
+                                                               colors=list(FAULT_STATES.values())), static=True)
+            if self.sc.robust:
+                s.log(f"modes/solve/V{v.id}", rr.StateConfiguration(
+                    values=list(SOLVE_STATES), labels=list(SOLVE_STATES), colors=list(SOLVE_STATES.values())),
+                    static=True)
+        s.log("safety/min_separation_m", rr.SeriesLines(colors=[V0_COLOUR], names="min separation"), static=True)
 
     # -- producer side (supervisor loop) ---------------------------------------------------
     def sample(self, k: int, record: FlightRecord) -> None:
@@ -153,24 +222,27 @@ class Recorder:
         for n, v in enumerate(sc.vehicles):
             for c, comp in enumerate(COMPONENTS):
                 s.log(f"displacement/{comp}/V{v.id}", rr.Scalars(d[n, c]))
-                s.log(f"displacement/{comp}/V{v.id}_desired", rr.Scalars(v.offset[c]))
+                if k % DESIRED_EVERY == 0:
+                    s.log(f"displacement/{comp}/V{v.id}_desired", rr.Scalars(v.offset[c]))
             if np.isfinite(solve_ms[n]):
                 s.log(f"solver/solve_ms/V{v.id}", rr.Scalars(solve_ms[n]))
             mode, followed, age, lost, kind = faults[:, n]
             if age >= 0:
                 s.log(f"network/message_age/V{v.id}", rr.Scalars(age))
-            shown = -1 if lost else mode
-            s.log(f"faults/mode/V{v.id}", rr.Scalars(shown))
+            shown = -1 if lost else int(mode)
             before = self._state.get(v.id)
-            now = (int(shown), int(followed))
+            now = (shown, int(followed))
+            if before is None or before[0] != shown:  # a state timeline holds changes only
+                s.log(f"modes/fault/V{v.id}", rr.StateChange(state="gone" if shown < 0 else MODES[shown]))
             if before is not None and before != now:
-                s.log("faults/events", rr.TextLog(_switch_text(v.id, before, now, age), level="WARN"))
+                s.log("events", rr.TextLog(_switch_text(v.id, before, now, age), level="WARN"))
             self._state[v.id] = now
             if sc.robust:
                 shown_kind = -1 if lost else int(kind)
-                s.log(f"robust/kind/V{v.id}", rr.Scalars(shown_kind))
-                if shown_kind != self._kind.get(v.id, 0) and shown_kind > 0:
-                    s.log("robust/events", rr.TextLog(f"V{v.id}: {SOLVE_KINDS[shown_kind]}", level="WARN"))
+                if self._kind.get(v.id) != shown_kind:
+                    s.log(f"modes/solve/V{v.id}", rr.StateChange(state=list(SOLVE_STATES)[shown_kind]))
+                    if shown_kind > 0:
+                        s.log("events", rr.TextLog(f"V{v.id}: {SOLVE_KINDS[shown_kind]}", level="WARN"))
                 self._kind[v.id] = shown_kind
         if len(sc.ids) > 1:
             s.log("safety/min_separation_m", rr.Scalars(horizontal_separations(q_k[1:]).min()))
