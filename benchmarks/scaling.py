@@ -38,7 +38,7 @@ def fly_once(cfg: Path, out: Path, n: int) -> dict:
     m = json.loads((out / "metrics.json").read_text())
     agents = [json.loads(log.read_text().strip().splitlines()[-1]) for log in sorted((out / "logs").glob("agent_*.log"))]
     return {"metrics": m, "peak_rss_mib": [a["peak_rss_mib"] for a in agents],
-            "agent_cpu_s": [a["cpu_s_flight"] for a in agents], "cpu_s": flight_cpu_s(out, m)}
+            "agent_cpu_s": [a["cpu_s_flying"] for a in agents], "cpu_s": flight_cpu_s(out, m)}
 
 
 def main() -> int:
@@ -70,6 +70,7 @@ def main() -> int:
                 "bytes_sent_per_vehicle_sample": d["bytes_sent_per_vehicle_sample"],
                 "bytes_received_per_agent_sample": d["bytes_received_per_agent_sample"],
                 "tick_bytes_per_vehicle_sample": d["tick_bytes_per_vehicle_sample"],
+                # from its first tick to its end (its start-up, waiting for N others, excluded)
                 "agent_cpu_ms_per_sample": float(np.median(r["agent_cpu_s"])) / sc.steps * 1e3,
                 "collision_set_max": m["robust"]["collision_set"]["max"],
                 "collision_set_median": m["robust"]["collision_set"]["median"],

@@ -64,8 +64,10 @@ def chromium(width: int = 1600, height: int = 900) -> Iterator[Page]:
     exe = require_program("chromium")
     profile = Path(tempfile.mkdtemp(prefix="ndmpc-chromium-"))
     proc = subprocess.Popen(
-        [exe, "--headless=new", "--no-sandbox", "--disable-gpu-sandbox", "--use-angle=swiftshader",
-         "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--no-first-run", "--no-default-browser-check",
+        # --disable-dev-shm-usage: a container's /dev/shm (64 MB) is too small for the viewer
+        [exe, "--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--disable-gpu-sandbox",
+         "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--ignore-gpu-blocklist", "--no-first-run",
+         "--no-default-browser-check",
          f"--window-size={width},{height}", "--remote-debugging-port=0", f"--user-data-dir={profile}",
          "about:blank"],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)

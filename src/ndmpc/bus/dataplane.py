@@ -51,7 +51,7 @@ HISTORY_SAMPLES = 256  # own broadcasts kept for receivers that missed them (a r
 HELD_SAMPLES = 64  # received broadcasts kept this many samples behind the newest tick
 FETCH_TIMEOUT_S = 0.25  # how long a missing broadcast is asked of its sender
 MAX_COPIES = 4  # different states held for one (sender, sample): the genuine one and a few forgeries
-RING = 8192  # states a subscription keeps until they are taken (emptied every 20 ms while waiting, and at
+RING = 8192  # states a subscription keeps until they are taken (emptied every 0.1 s while waiting, and at
 # each tick: a flood of more than this in between would push out the oldest, a genuine one then fetched)
 POLL_S = 0.0005  # while a named broadcast is missing, how often the subscriptions are looked at again
 

@@ -37,7 +37,9 @@ from ndmpc.bus.messages import (
 from ndmpc.formation.information import Broadcast
 from ndmpc.model import step as kinematics_step
 
-IDLE_POLL_S = 0.02  # while waiting for a tick, how often the data plane's subscriptions are emptied
+# while waiting for a tick, how often the data plane's subscriptions are emptied: often enough
+# that a flood cannot fill their ring buffers, seldom enough that 100 waiting agents cost nothing
+IDLE_POLL_S = 0.1
 ARRIVAL_WAIT_S = 0.2  # how long a named broadcast that has not arrived is waited for, before it is asked for
 
 
@@ -56,6 +58,7 @@ class EndpointStats:
     fetched: int = 0  # named broadcasts asked of their sender's history instead
     subscription_changes: int = 0  # cells listened to and left
     cells_max: int = 0  # the most cells listened to at once
+    cpu_s_flying: float = 0.0  # the process's CPU from its first tick to its end [s] (start-up excluded)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def bad(self, reason: str) -> None:
@@ -236,6 +239,7 @@ def serve(
     events = _Events(session, run=run, vid=vid, steps=hearing.steps, auth=auth, stats=stats)
     token = session.liveliness().declare_token(keys.alive(run, role, vid, sid))  # last: we are ready
     done = -1  # the last sample flown
+    cpu_first_tick: float | None = None
     try:
         while True:
             ticks = []
@@ -251,6 +255,8 @@ def serve(
             ticks.sort(key=lambda t: t.k)
             tick = ticks[-1]
             stats.skipped_ticks += len(ticks) - 1
+            if cpu_first_tick is None:
+                cpu_first_tick = time.process_time()
             t0 = time.perf_counter()
             plane.follow(tick.k, tick.q, tick.q)  # the first tick, or a jump: listen where it is now
             delivered = [b for t in ticks for b in (plane.freshest(t.k) if t.named is None
@@ -270,6 +276,8 @@ def serve(
     finally:
         stats.real_losses, stats.fetched = plane.real_losses, plane.fetched
         stats.subscription_changes = plane.subscription_changes
+        if cpu_first_tick is not None:
+            stats.cpu_s_flying = time.process_time() - cpu_first_tick
         token.undeclare()
         plane.close()
         events.close()

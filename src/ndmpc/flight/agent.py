@@ -58,5 +58,5 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
             "supervisor_absences": stats.supervisor_absences, "real_losses": stats.real_losses,
             "fetched": stats.fetched, "subscription_changes": stats.subscription_changes,
             "cells_max": stats.cells_max,
-            "solve_ms_total": float(sum(c.solve_ms)), "cpu_s_flight": cpu_s,
+            "solve_ms_total": float(sum(c.solve_ms)), "cpu_s_flight": cpu_s, "cpu_s_flying": stats.cpu_s_flying,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
