@@ -7,10 +7,12 @@ supervisor's tick, each encoded (msgpack + tag) and decoded (authenticate, unpac
 this run under the two schemes of :mod:`ndmpc.bus.auth`: ``hmac`` (HMAC-SHA256 with the shared
 flight key, what ``fly`` and compose use) and ``ed25519`` (a signature per process, what
 ``secure-config`` writes). The baseline, in the same run, is the bare msgpack round trip of the
-same body, and the scheme's own seal/open of it: what authentication adds. The tick carries one broadcast (the
-leader's, as the supervisor relays it). Prints the median [us] per message, the bytes on the
-wire, and what one sample of the paper's flight pays in all (the supervisor encodes 5 ticks and
-decodes 5 states; each of the 5 agents decodes its tick and encodes its state).
+same body, and the scheme's own seal/open of it: what authentication adds. The tick names the
+five broadcasts an agent of the paper's flight uses (SPEC 8: (sender, sample, digest)), and a
+receiver's decode of another vehicle's state (``decode_broadcast``: its broadcast, not its
+diagnostics) is timed apart. Prints the median [us] per message, the bytes on the wire, and
+what one sample of the paper's flight pays in all (the supervisor encodes 5 ticks and decodes 5
+states; each of the 5 agents decodes its tick and the 5 states it hears, and encodes its own).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from benchmarks.common import ROOT, machine, table, write_json
 from ndmpc.bus.auth import Keys, make_shared_key
 from ndmpc.bus.messages import (
     StateMessage,
-    broadcast_entry,
+    decode_broadcast,
     decode_state,
     decode_tick,
     encode_state,
@@ -70,7 +72,7 @@ def measure(scheme: str, horizon: int, repeat: int) -> dict:
     rng = np.random.default_rng(0)
     msg = StateMessage(Broadcast(1, 7, rng.normal(size=4), rng.normal(size=(horizon, 4))), Diagnostics())
     state = encode_state("bench", msg, keys=send, sid=sid)
-    entries = [broadcast_entry(msg.broadcast)]
+    entries = [(v, 6, bytes(range(v, v + 8))) for v in (0, 2, 3, 4, 5)]  # the five it hears
     tick = encode_tick("bench", 1, 7, rng.normal(size=4), rng.normal(size=4), entries, keys=send, sid=sid)
     body = msgpack.packb(msgpack.unpackb(state[:-send.tag_bytes]))
     return {
@@ -82,8 +84,9 @@ def measure(scheme: str, horizon: int, repeat: int) -> dict:
         "tick_bytes": len(tick),
         "tick_encode_us": median_us(lambda: encode_tick("bench", 1, 7, msg.broadcast.q, msg.broadcast.q, entries,
                                                         keys=send, sid=sid), repeat),
-        "tick_decode_us": median_us(lambda: decode_tick(tick, run="bench", vid=1, horizon=horizon, keys=recv),
-                                    repeat),
+        "tick_decode_us": median_us(lambda: decode_tick(tick, run="bench", vid=1, keys=recv), repeat),
+        "broadcast_decode_us": median_us(lambda: decode_broadcast(state, run="bench", horizon=horizon, keys=recv,
+                                                                  sender=1), repeat),
         # what the scheme itself costs on the state's body, of the figures above
         "seal_us": median_us(lambda: send.seal(body), repeat),
         "open_us": median_us(lambda: recv.open(state, "agent1"), repeat),
@@ -104,12 +107,12 @@ def main(argv: list[str] | None = None) -> int:
             # one paper sample: the supervisor's 5 ticks out and 5 states in, each agent's tick
             # in and state out
             r["paper_sample_us"] = 5 * (r["tick_encode_us"] + r["state_decode_us"] + r["tick_decode_us"]
-                                        + r["state_encode_us"])
+                                        + r["state_encode_us"] + 5 * r["broadcast_decode_us"])
             results["cases"][f"{scheme}/h{horizon}"] = r
             rows.append([scheme, horizon, r["state_bytes"], r["state_encode_us"], r["state_decode_us"],
-                         r["tick_encode_us"], r["tick_decode_us"], r["seal_us"], r["open_us"], r["msgpack_roundtrip_us"],
-                         r["paper_sample_us"]])
-    print(table(rows, ["scheme", "horizon", "state B", "state enc us", "state dec us", "tick enc us",
+                         r["broadcast_decode_us"], r["tick_encode_us"], r["tick_decode_us"], r["seal_us"],
+                         r["open_us"], r["msgpack_roundtrip_us"], r["paper_sample_us"]])
+    print(table(rows, ["scheme", "horizon", "state B", "state enc us", "state dec us", "heard dec us", "tick enc us",
                        "tick dec us", "seal us", "open us", "msgpack only us", "paper sample us"]))
     write_json(args.out, results)
     print(f"wrote {args.out}")
