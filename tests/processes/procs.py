@@ -132,6 +132,15 @@ def wait_for_line(log: Path, text: str, *, timeout: float = 120, proc: subproces
         time.sleep(0.02)
 
 
+def fly(cfg: str | Path, out: Path, *flags: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """``ndmpc fly CFG --out OUT FLAGS`` to its end, which must be a success (the tail of its
+    output otherwise)."""
+    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), *flags],
+                         capture_output=True, text=True, timeout=timeout)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    return res
+
+
 def pair_config(tmp_path: Path, steps: int, **sections: dict) -> str:
     """``configs/pair.yaml`` lengthened to ``steps`` samples, with sections replaced
     (``solver={"deadline_ms": 100}``)."""

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -25,7 +23,7 @@ from ndmpc.bus.messages import (
     decode_tick,
     encode_state,
 )
-from ndmpc.bus.session import open_session
+from ndmpc.bus.session import open_session, wait_for
 from ndmpc.config import load_scenario
 from ndmpc.flight.local import simulate
 from ndmpc.formation.information import Broadcast
@@ -34,6 +32,7 @@ from ndmpc.output.record import FlightRecord
 from ..helpers import ROOT, assert_same_flight, make_scenario
 from .procs import (
     TEST_KEYS,
+    fly,
     pair_config,
     processes,
     router,
@@ -127,13 +126,53 @@ def test_named_messages_are_heard_fetched_or_really_lost() -> None:
             p2.publish(3, here + [5.0, 0.0, 0.0, 0.0], near)
             p2.publish(4, far_q, far)
             got = p1.named(5, [(2, 3, d_near)], wait_s=2.0)
-            assert [(b.vehicle, b.k) for b in got] == [(2, 3)] and p1.fetched == 0 and p1.real_losses == 0
+            assert [(b.vehicle, b.k) for b in got] == [(2, 3)] and stats1.fetched == 0 and stats1.real_losses == 0
             got = p1.named(5, [(2, 4, d_far)], wait_s=0.2)
-            assert [(b.vehicle, b.k) for b in got] == [(2, 4)] and p1.fetched == 1 and p1.real_losses == 0
+            assert [(b.vehicle, b.k) for b in got] == [(2, 4)] and stats1.fetched == 1 and stats1.real_losses == 0
             np.testing.assert_array_equal(got[0].q, far_q)
             got = p1.named(6, [(2, 5, b"\x00" * 8), (2, 4, b"\x01" * 8)], wait_s=0.2)
-            assert got == [] and p1.real_losses == 2 and p1.fetched == 1
+            assert got == [] and stats1.real_losses == 2 and stats1.fetched == 1
             assert p1.received().real_losses == 2 and stats1.bad_messages == 0
+            assert stats1.states_dropped == {}
+            p1.close()
+            p2.close()
+        finally:
+            s1.close()
+            s2.close()
+
+
+def test_states_not_kept_are_counted(monkeypatch) -> None:
+    """What the data plane does not keep of authentic states is counted by why: beyond
+    MAX_COPIES different states of one sender and sample, a state older than what it holds,
+    and a subscription found full (a flood between two looks; the ring here made small)."""
+    import ndmpc.bus.dataplane as dataplane
+
+    monkeypatch.setattr(dataplane, "RING", 16)
+    sc = make_scenario("pair", network={"listen_radius_m": 30.0})
+    here = np.array(sc.vehicle(1).start, float)
+    with router() as endpoint:
+        s1, s2 = open_session(session_options(endpoint)), open_session(session_options(endpoint))
+        try:
+            stats1 = EndpointStats()
+            p1 = DataPlane(s1, run="t-rl", vid=1, hearing=Hearing.of(sc, 1), auth=TEST_KEYS, stats=stats1)
+            p2 = DataPlane(s2, run="t-rl", vid=2, hearing=Hearing.of(sc, 2), auth=TEST_KEYS, stats=EndpointStats())
+            p1.follow(0, here, here)
+            time.sleep(0.5)  # the subscriptions reach the router
+            # six different states of V2 at sample 3 (an insider's): four kept, two not
+            for j in range(6):
+                p2.publish(3, here + [5.0, 0.1 * j, 0.0, 0.0], _state(sc, 2, 3, here + [5.0, 0.1 * j, 0.0, 0.0])[0])
+            assert wait_for(lambda: (p1.drain() or stats1.states_dropped.get("too many copies", 0)) >= 2, 5)
+            assert stats1.states_dropped == {"too many copies": 2}
+            p1.named(100, [], wait_s=0.0)  # now it holds samples from 36 on
+            p2.publish(5, here, _state(sc, 2, 5, here)[0])
+            assert wait_for(lambda: (p1.drain() or stats1.states_dropped.get("too old", 0)) >= 1, 5)
+            # a flood of 40 between two looks fills the ring of 16
+            for j in range(40):
+                p2.publish(40 + j, here, _state(sc, 2, 40 + j, here)[0])
+            time.sleep(1.0)
+            p1.drain()
+            assert stats1.states_dropped.get("ring full", 0) == 1, stats1.states_dropped
+            assert stats1.bad_messages == 0
             p1.close()
             p2.close()
         finally:
@@ -148,9 +187,7 @@ def test_subscriptions_follow_the_formation(tmp_path: Path) -> None:
     single-process one."""
     cfg = ROOT / "configs" / "suite" / "tau1.yaml"
     out = tmp_path / "fly"
-    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    fly(cfg, out, "--no-rerun")
     sc = load_scenario(cfg)
     assert sc.robust and np.isfinite(sc.listen_radius_m)
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))

@@ -32,6 +32,7 @@ from ..helpers import CONFIGS, ROOT, assert_same_flight, make_scenario, require_
 from .procs import (
     TEST_KEYS,
     common_flags,
+    fly,
     leftover,
     pair_config,
     processes,
@@ -145,9 +146,7 @@ def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
     """``ndmpc fly`` (8 OS processes) gives the single-process trajectories, to 1e-9."""
     run = f"t-fly-{os.getpid()}"
     out = tmp_path / "fly"
-    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out),
-                          "--run-id", run], capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout + res.stderr
+    fly(CONFIGS / "paper.yaml", out, "--run-id", run)
     assert leftover(run) == []
     ref = simulate(make_scenario("paper"))
     rec = FlightRecord.load(out / "trajectories.npz")
@@ -267,9 +266,7 @@ def test_fly_equals_simulate_on_the_robust_default(tmp_path: Path) -> None:
     flight's trajectories to 1e-9, the same robust counts, the dead vehicle lost throughout."""
     cfg = ROOT / "configs" / "suite" / "dead_agent.yaml"
     out = tmp_path / "fly"
-    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    fly(cfg, out, "--no-rerun")
     sc = load_scenario(cfg)
     assert sc.robust and sc.faults.dead_agents == [6]
     ref = simulate(sc)

@@ -5,7 +5,9 @@ iproute2's ``ip`` and iputils' ``ping`` (a failure, not a skip, when they are mi
 from __future__ import annotations
 
 import os
+import re
 import subprocess
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -208,9 +210,16 @@ def test_real_network_over_lossy_delaying_links_stays_safe_and_converges(tmp_pat
     with star_network(tag, hosts) as net, processes(tmp_path) as procs:
         how = {impair(ns, dev) for i, host in enumerate(hosts, start=1)
                for ns, dev in ((net["router"][0], f"{tag[-6:]}r{i}"), (net[host][0], f"{tag[-6:]}h{i}"))}
-        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "200", "-i", "0.01", "-W", "1", net["a1"][1]],
-                               capture_output=True, text=True)
-        assert " 0% packet loss" not in probe.stdout, probe.stdout  # the link really loses packets
+        if how != {"netem"}:  # a fallback, reported: this kernel cannot delay packets one by one
+            warnings.warn(f"the kernel has no netem: links impaired by {', '.join(sorted(how))} instead",
+                          stacklevel=1)
+        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "200", "-i", "0.01", "-s", "1000", "-W", "1",
+                                net["a1"][1]], capture_output=True, text=True)
+        # the link really loses packets, and really delays them (netem: 20 +- 10 ms at each end;
+        # the token bucket: a 1 kB packet takes 41 ms at 200 kbit/s, and they queue)
+        assert " 0% packet loss" not in probe.stdout, probe.stdout
+        rtt = re.search(r"rtt min/avg/max/mdev = [\d.]+/[\d.]+/([\d.]+)/", probe.stdout)
+        assert rtt and float(rtt.group(1)) >= 20.0, probe.stdout
         spawn_namespaced_flight(procs, net, run, str(cfg), out, sc.ids, "--pace-ms", "150", "--no-rerun")
         assert procs.wait("supervisor", 400) == 0, procs.log("supervisor")[-3000:]
     m = json.loads((out / "metrics.json").read_text())

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -19,7 +17,7 @@ from ndmpc.output.recording import colour
 
 from ..browser import chromium, colour_pixels, wait_for_screen
 from ..helpers import CONFIGS, ROOT
-from .procs import processes, wait_for_line
+from .procs import fly, processes, wait_for_line
 
 WIDTH, HEIGHT = 1600, 900
 # the 3D view: the left three fifths of the window, below the viewer's top bar, above the event log
@@ -54,9 +52,7 @@ def _replay(procs, rrd: Path | None, name: str) -> tuple[int, int]:
 @pytest.mark.slow
 def test_a_replayed_flight_is_drawn_in_a_browser(tmp_path: Path) -> None:
     out = tmp_path / "fly"
-    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out)],
-                         capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    fly(CONFIGS / "paper.yaml", out)
     ids = load_scenario(CONFIGS / "paper.yaml").ids
     with processes(tmp_path) as procs:
         port, _ = _replay(procs, out / "flight.rrd", "replay")

@@ -96,8 +96,9 @@ class Hearing:
 class DataPlane:
     """One process's own broadcasts out, the others' in (module docstring).
 
-    ``stats`` is the process's :class:`ndmpc.bus.endpoint.EndpointStats`: bad messages are
-    counted there by reason, and :meth:`received` reads its byte count.
+    ``stats`` is the process's :class:`ndmpc.bus.endpoint.EndpointStats`: what this plane
+    counts is counted there (bad messages by reason, bytes in, real losses, fetches,
+    subscription changes, states not kept), and :meth:`received` reads it.
     """
 
     def __init__(self, session: zenoh.Session, *, run: str, vid: int, hearing: Hearing, auth: Keys, stats) -> None:
@@ -105,9 +106,6 @@ class DataPlane:
         self._held: dict[tuple[int, int], dict[bytes, Broadcast]] = {}  # (sender, sample) -> digest -> it
         self._newest: dict[int, int] = {}  # sender -> newest sample held
         self._floor = 0  # broadcasts older than this are not kept
-        self.real_losses = 0
-        self.fetched = 0
-        self.subscription_changes = 0  # cells subscribed and left over the flight
         self._subs: dict[str, zenoh.Subscriber] = {}
         self._cells: dict[str, int] = {}  # cell key -> last sample it was needed
         self._history: OrderedDict[int, bytes] = OrderedDict()
@@ -131,10 +129,16 @@ class DataPlane:
                                                           allowed_origin=zenoh.Locality.REMOTE)
 
     def drain(self) -> None:
-        """Take every state waiting in the subscriptions."""
+        """Take every state waiting in the subscriptions. A subscription found holding
+        :data:`RING` states was full: older ones may have been pushed out (Zenoh's ring does
+        not say), counted as ``ring full`` in the states not kept."""
         for sub in self._subs.values():
+            taken = 0
             while (sample := sub.try_recv()) is not None:
                 self._on_state(sample)
+                taken += 1
+            if taken >= RING:
+                self.stats.dropped("ring full")
 
     def follow(self, k: int, q_now: np.ndarray, q_next: np.ndarray) -> None:
         """Listen to the cells within the radius of ``q_now`` and ``q_next`` (4,) [m; earth
@@ -149,19 +153,24 @@ class DataPlane:
             key = keys.state(self.run, "*", cell)
             if key not in self._cells:
                 self._subscribe(key)
-                self.subscription_changes += 1
+                self.stats.subscription_changes += 1
             self._cells[key] = k
-        for key, last in list(self._cells.items()):
-            if k - last > KEEP_CELL_SAMPLES:
-                self.drain()  # what the cell's subscription holds still counts
-                self._subs.pop(key).undeclare()
-                del self._cells[key]
-                self.subscription_changes += 1
+        left = [key for key, last in self._cells.items() if k - last > KEEP_CELL_SAMPLES]
+        if left:
+            self.drain()  # what the cells' subscriptions hold still counts
+        for key in left:
+            self._subs.pop(key).undeclare()
+            del self._cells[key]
+            self.stats.subscription_changes += 1
 
     @property
     def cells(self) -> int:
         """How many cells it listens to now."""
         return len(self._cells)
+
+    def _decode(self, raw: bytes, sender: int) -> tuple[Broadcast, bytes]:
+        return decode_broadcast(raw, run=self.run, horizon=self.hearing.horizon, keys=self.auth, sender=sender,
+                                steps=self.hearing.steps)
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
@@ -169,23 +178,29 @@ class DataPlane:
         try:
             if sender is None:
                 raise BadMessage(f"key {sample.key_expr} is no vehicle's state")
-            b, digest = decode_broadcast(raw, run=self.run, horizon=self.hearing.horizon, keys=self.auth,
-                                         sender=sender, steps=self.hearing.steps)
+            b, digest = self._decode(raw, sender)
         except BadMessage as err:
-            self.stats.bytes_in += len(raw)
+            self.stats.received(len(raw))
             self.stats.bad(f"state: {err}")
             return
         if self._hold(b, digest):
             # counted once: a state that matches two of its subscriptions (an ancestor's, in a
             # cell it listens to) crosses the network once and is handed to both
-            self.stats.bytes_in += len(raw)
+            self.stats.received(len(raw))
 
     def _hold(self, b: Broadcast, digest: bytes, *, named: bool = False) -> bool:
         """Keep ``b`` by (sender, sample, digest); returns whether it was new. Beyond
         :data:`MAX_COPIES` different states of one sender and sample only a ``named`` one
-        (fetched for a tick) is kept: forgeries cannot crowd out the genuine one."""
+        (fetched for a tick) is kept: forgeries cannot crowd out the genuine one. What is not
+        kept, but for a second copy of one held, is counted (``too old``, ``too many copies``)."""
+        if b.k < self._floor:
+            self.stats.dropped("too old")
+            return False
         copies = self._held.setdefault((b.vehicle, b.k), {})
-        if b.k < self._floor or digest in copies or (len(copies) >= MAX_COPIES and not named):
+        if digest in copies:
+            return False
+        if len(copies) >= MAX_COPIES and not named:
+            self.stats.dropped("too many copies")
             return False
         copies[digest] = b
         if b.k > self._newest.get(b.vehicle, -1):
@@ -216,9 +231,9 @@ class DataPlane:
         for name in missing:
             b = self._fetch(name)
             if b is None:
-                self.real_losses += 1
+                self.stats.real_losses += 1
             else:
-                self.fetched += 1
+                self.stats.fetched += 1
                 self._hold(b, name[2], named=True)
         found = [self._find(n) for n in names]
         return [b for b in found if b is not None]
@@ -245,10 +260,9 @@ class DataPlane:
                 if reply.ok is None:
                     continue
                 raw = reply.ok.payload.to_bytes()
-                self.stats.bytes_in += len(raw)
+                self.stats.received(len(raw))
                 try:
-                    b, got = decode_broadcast(raw, run=self.run, horizon=self.hearing.horizon, keys=self.auth,
-                                              sender=sender, steps=self.hearing.steps)
+                    b, got = self._decode(raw, sender)
                 except BadMessage as err:
                     self.stats.bad(f"history: {err}")
                     continue
@@ -259,7 +273,8 @@ class DataPlane:
         return None
 
     def received(self) -> Received:
-        return Received(self.real_losses, self.fetched, self.stats.bytes_in)
+        s = self.stats
+        return Received(s.real_losses, s.fetched, s.bytes_in)
 
     # -- publishing ------------------------------------------------------------------------
     def publish(self, k: int, q: np.ndarray, payload: bytes) -> None:

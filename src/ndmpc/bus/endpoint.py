@@ -59,7 +59,17 @@ class EndpointStats:
     subscription_changes: int = 0  # cells listened to and left
     cells_max: int = 0  # the most cells listened to at once
     cpu_s_flying: float = 0.0  # the process's CPU from its first tick to its end [s] (start-up excluded)
+    states_dropped: dict[str, int] = field(default_factory=dict)  # authentic states not kept, by why
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def received(self, n: int) -> None:
+        """Count ``n`` bytes that reached the process (from zenoh's threads and the main one)."""
+        with self._lock:
+            self.bytes_in += n
+
+    def dropped(self, why: str) -> None:
+        """Count an authentic state that was not kept, by why."""
+        self.states_dropped[why] = self.states_dropped.get(why, 0) + 1
 
     def bad(self, reason: str) -> None:
         """Count a dropped message under the first part of its reason (``tick: q``...); called
@@ -99,7 +109,7 @@ class _Events:
 
         def on_tick(sample: zenoh.Sample) -> None:
             raw = sample.payload.to_bytes()
-            stats.bytes_in += len(raw)
+            stats.received(len(raw))
             try:
                 self.queue.put(("tick", decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps)))
             except BadMessage as err:
@@ -274,8 +284,6 @@ def serve(
     except _Stop as stop:
         stats.stop_reason = str(stop)
     finally:
-        stats.real_losses, stats.fetched = plane.real_losses, plane.fetched
-        stats.subscription_changes = plane.subscription_changes
         if cpu_first_tick is not None:
             stats.cpu_s_flying = time.process_time() - cpu_first_tick
         token.undeclare()

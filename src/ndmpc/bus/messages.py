@@ -150,6 +150,11 @@ def encode_state(run: str, msg: StateMessage, *, keys: Keys, sid: str) -> bytes:
     })
 
 
+def _digest(payload: bytes) -> bytes:
+    """What a tick names of a state: the last :data:`DIGEST_BYTES` of its tag."""
+    return bytes(payload[-DIGEST_BYTES:])
+
+
 def _state_body(payload: bytes, run: str, horizon: int, keys: Keys, sender: int,
                 steps: int | None) -> tuple[dict, Broadcast]:
     """Authenticate as vehicle ``sender``'s (from the key), check the header, the sender and
@@ -169,7 +174,7 @@ def decode_broadcast(payload: bytes, *, run: str, horizon: int, keys: Keys, send
     validated, and its digest; the diagnostics, which only the supervisor records, are not
     examined (an agent hears every neighbour every sample: this is its cost per message)."""
     _, b = _state_body(payload, run, horizon, keys, sender, steps)
-    return b, bytes(payload[-DIGEST_BYTES:])
+    return b, _digest(payload)
 
 
 def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int,
@@ -192,7 +197,7 @@ def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: 
     if not (isinstance(rx, list) and len(rx) == 3 and all(_typed(int, x) and 0 <= x < 2**62 for x in rx)):
         raise BadMessage("rx: expected [real_losses, fetched, bytes_in], counts")
     return StateMessage(b, Diagnostics(**values), step_ms=diag[-1], sid=d["sid"], received=Received(*rx),
-                        digest=bytes(payload[-DIGEST_BYTES:]))
+                        digest=_digest(payload))
 
 
 Named = tuple[int, int, bytes]  # (sender, sample, digest) of a broadcast a tick delivers

@@ -57,6 +57,6 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
             "skipped_ticks": stats.skipped_ticks, "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
             "supervisor_absences": stats.supervisor_absences, "real_losses": stats.real_losses,
             "fetched": stats.fetched, "subscription_changes": stats.subscription_changes,
-            "cells_max": stats.cells_max,
+            "cells_max": stats.cells_max, "states_dropped": stats.states_dropped,
             "solve_ms_total": float(sum(c.solve_ms)), "cpu_s_flight": cpu_s, "cpu_s_flying": stats.cpu_s_flying,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}

@@ -141,8 +141,7 @@ class Network:
             return
         per_sender = [self.by_sender[b.vehicle] for b in sending]
         links = np.concatenate(per_sender)
-        heard = self.always[links] | within_listen_radius(np.asarray(positions), self.sender_row[links],
-                                                          self.receiver_row[links], self.listen_radius_m)
+        heard = self._heard(links, positions)
         self.stats.out_of_range += int(links.size - heard.sum())
         owner = np.repeat(np.arange(len(sending)), [ls.size for ls in per_sender])
         if any(a <= k < b for a, b, _, _ in self.cuts):
@@ -177,12 +176,16 @@ class Network:
             if j in copies:
                 pending[copy_at[j]][receivers[j]].append(b)
 
+    def _heard(self, links: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """Whether each of ``links`` carries a message sent with the vehicles at ``positions``
+        (:meth:`send`'s): its sender is an ancestor of its receiver, or within the radius."""
+        return self.always[links] | within_listen_radius(np.asarray(positions), self.sender_row[links],
+                                                         self.receiver_row[links], self.listen_radius_m)
+
     def audible(self, receiver: int, positions: np.ndarray) -> list[int]:
         """The senders ``receiver`` hears with the vehicles at ``positions`` (:meth:`send`'s)."""
         links = np.flatnonzero(self.receiver == receiver)
-        heard = self.always[links] | within_listen_radius(np.asarray(positions), self.sender_row[links],
-                                                          self.receiver_row[links], self.listen_radius_m)
-        return [self.links[n][0] for n in links[heard]]
+        return [self.links[n][0] for n in links[self._heard(links, positions)]]
 
     def due(self, k: int) -> dict[int, list[Broadcast]]:
         """Receiver id -> the messages it gets at sample k, in the order they were sent."""
