@@ -147,3 +147,25 @@ def test_failed_sqp_is_rescued_by_ipopt_and_counted() -> None:
     assert ctrl.stats.rescues == 1 and ctrl.stats.failures == 0 and ctrl.stats.fallbacks == 0
     assert ctrl.stats.statuses.get("rescue:Solve_Succeeded") == 1
     assert np.all(np.abs(dec.plan) <= ctrl.u_max + 1e-12)  # clipped to the box, if it had to be
+
+
+def test_a_vehicle_silent_since_it_left_hearing_is_no_obstacle() -> None:
+    """SPEC 8 without losses: a vehicle within two samples' travel of the listen radius's edge
+    at its last stamp, silent for more than the worst delay and a sample, is beyond the
+    collision reach now (left out, counted); one deep inside, or silent for less, stands."""
+    sc = make_scenario("pair", network={"listen_radius_m": 30.0})
+    ctrl = AgentController(sc, 1)
+    own = np.array(sc.vehicle(1).start, float)
+    ctrl._own_q[5] = own
+    edge = 30.0 - 2.0 * sc.speed_xy
+    at = lambda d: Broadcast(2, 5, own + [d, 0.0, 0.0, 0.0], np.zeros((sc.horizon, 4)))  # noqa: E731
+    late = 5 + sc.worst_delay + 2
+    assert ctrl._out_of_hearing(late, at(edge + 0.01))
+    assert not ctrl._out_of_hearing(late, at(edge - 0.01))  # its silence is a loss: it stands
+    assert not ctrl._out_of_hearing(late - 1, at(edge + 0.01))  # not silent long enough to tell
+    never = Broadcast(2, -1, np.array(sc.vehicle(2).start, float), np.zeros((sc.horizon, 4)))  # the prior
+    far_start = np.hypot(*(np.array(sc.vehicle(2).start)[:2] - own[:2])) >= edge
+    assert ctrl._out_of_hearing(late, never) == far_start
+    everyone = AgentController(make_scenario("paper"), 1)  # the paper's formulation: R infinite
+    everyone._own_q[5] = own
+    assert not everyone._out_of_hearing(late, at(1e4))

@@ -6,6 +6,7 @@ simulation and the agent process, so both compute bit-identical inputs from iden
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -60,6 +61,7 @@ class ControllerStats:
     recoveries: int = 0  # robust: separation restored by the recovery solve
     last_resorts: int = 0  # robust: every solve failed, the vehicle braked
     dropped: int = 0  # robust: collision-set members left out for want of slots, summed over samples
+    unheard: int = 0  # robust: others left out as beyond hearing (silent since they left it), over samples
     statuses: dict[str, int] = field(default_factory=dict)
     modes: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MODES, 0))  # samples in each
     switches: int = 0  # changes of fault mode or of the vehicle followed
@@ -191,6 +193,27 @@ class AgentController:
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self.stats = ControllerStats()
+        # own configuration by sample (the prior's stamp, -1: the start), to judge who left its hearing
+        self._own_q: dict[int, np.ndarray] = {-1: np.asarray(scenario.vehicle(vehicle_id).start, dtype=float)}
+
+    def _out_of_hearing(self, k: int, b: Broadcast) -> bool:
+        """Whether vehicle ``b.vehicle``, silent since ``b``, fell silent because it is beyond
+        this vehicle's hearing (SPEC 8: the listen radius R), and so cannot be near now.
+
+        Without losses, a vehicle within R at a sample is heard within the worst delay; silent
+        for more than the worst delay and a sample, it was beyond R at every sample since, and
+        is now beyond R less what both close over the worst delay and a sample: beyond the
+        collision reach (the radius's definition). It can have been beyond R by the sample
+        after ``b`` only if it was within two samples' travel of R's edge at ``b``'s stamp
+        (from this vehicle's own configuration then); otherwise its silence is a loss, and
+        what is known of it stands. Without this, the last known place of a vehicle no longer
+        heard (or its start, never heard) stays an obstacle the formation runs into."""
+        sc = self.scenario
+        radius = sc.listen_radius_m
+        own = self._own_q.get(b.k)
+        if not math.isfinite(radius) or own is None or k - b.k <= sc.worst_delay + 1:
+            return False
+        return float(np.hypot(*(own[:2] - b.q[:2]))) >= radius - 2.0 * sc.speed_xy
 
     def parameters(
         self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast], choice: LeaderChoice
@@ -211,8 +234,10 @@ class AgentController:
         common = dict(d0=displacement(q_lead, q_own), d_des=choice.d_des, u_leader=u_lead, u_applied=u_applied,
                       u_prev_plan=self.plan[1:])
         if self.robust:
-            ahead = others_ahead(self.scenario, self.problem.shape.n_others, k, q_own,
-                                 [news[vid] for vid in self.others if vid in news], self.hold_age,
+            self._own_q[k] = q_own.copy()
+            known = [news[vid] for vid in self.others if vid in news and not self._out_of_hearing(k, news[vid])]
+            self.stats.unheard += sum(vid in news for vid in self.others) - len(known)
+            ahead = others_ahead(self.scenario, self.problem.shape.n_others, k, q_own, known, self.hold_age,
                                  own_velocity=u_applied[:2])
             return self.problem.pack(**common, others_pos=ahead.pos, others_r=ahead.radius,
                                      others_active=ahead.active, root=self._root(k, q_own, news, choice)), ahead

@@ -53,7 +53,7 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
     return {"agent": agent.id, "stop_reason": stats.stop_reason, "samples": stats.samples, "solves": c.solves,
             "failures": c.failures, "fallbacks": c.fallbacks, "rescues": c.rescues, "clipped": c.clipped,
             "solver_statuses": c.statuses, "bad_messages": stats.bad_messages, "bad_reasons": stats.bad_reasons,
-            "modes": c.modes, "switches": c.switches, "stale_ticks": stats.stale_ticks,
+            "modes": c.modes, "switches": c.switches, "unheard": c.unheard, "stale_ticks": stats.stale_ticks,
             "skipped_ticks": stats.skipped_ticks, "bytes_out": stats.bytes_out, "bytes_in": stats.bytes_in,
             "supervisor_absences": stats.supervisor_absences, "real_losses": stats.real_losses,
             "fetched": stats.fetched, "subscription_changes": stats.subscription_changes,
