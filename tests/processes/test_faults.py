@@ -122,7 +122,9 @@ def test_virtual_leader_lost_formation_holds(tmp_path: Path) -> None:
 def test_sigterm_at_random_moments_leaves_verified_recordings(tmp_path: Path) -> None:
     """``ndmpc fly`` stopped by SIGTERM at seeded random moments, start-up included: every
     recording written passes ``rerun rrd verify`` and the metrics cover exactly the samples
-    that ran."""
+    that ran. Two trials stop it at a moment after launch (often in start-up, however long
+    that takes on the machine); three at a moment after its flight began (so that at least
+    three recordings are written whatever the machine's load)."""
     cfg = write_config(tmp_path, "pair")
     rng = random.Random(5)
     written = 0
@@ -130,7 +132,12 @@ def test_sigterm_at_random_moments_leaves_verified_recordings(tmp_path: Path) ->
         out = tmp_path / f"out{trial}"
         proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--pace-ms", "5"],
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        time.sleep(rng.uniform(0.5, 4.0))
+        if trial % 2:
+            time.sleep(rng.uniform(0.5, 4.0))
+        else:
+            # the supervisor says "flying" once every process is up, as its first sample starts
+            wait_for_line(out / "logs" / "supervisor.log", "flying", timeout=120, proc=proc)
+            time.sleep(rng.uniform(0.05, 0.3))
         os.kill(proc.pid, signal.SIGTERM)
         assert proc.wait(timeout=60) in (0, 130)
         rrd = out / "flight.rrd"
