@@ -14,6 +14,7 @@ from ndmpc.config import Scenario, load_scenario
 from ndmpc.control.agent import make_agents
 from ndmpc.control.solver import NlpSolver
 from ndmpc.flight.local import simulate
+from ndmpc.provenance import environment
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -79,7 +80,7 @@ def machine() -> dict:
     import os
 
     return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "processor": platform.processor() or platform.machine()}
+            "processor": platform.processor() or platform.machine(), "environment": environment()}
 
 
 def write_json(path: Path, data: dict) -> None:

@@ -9,14 +9,16 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ndmpc.control.controller import AgentController
+from ndmpc.control.controller import AgentController, auxiliary_warm_start
 from ndmpc.control.last_resort import (
     braking_plans,
     clearance,
     last_resort_plan,
+    lookahead_distance,
     own_track,
 )
 from ndmpc.control.problem import build_problem, formation_error
+from ndmpc.control.problem import lookahead_distance as problem_lookahead_distance
 from ndmpc.control.robust import others_ahead, pass_on_the_right
 from ndmpc.control.solver import NlpSolver
 from ndmpc.formation.information import Broadcast, held_steps, uncertainty_m
@@ -79,6 +81,87 @@ def test_the_segment_between_samples_is_kept_clear() -> None:
     assert gap[1] < 0  # ...but the segment from 3 m to 6 m passes 0.3 m from it
     dense = np.linspace(track[1], track[2], 1001)
     assert np.min(np.hypot(*(dense - other[0, 0]).T)) >= (gap[1] + 1.0) - 1e-9  # a lower bound, as claimed
+
+
+def test_the_look_ahead_distance_is_the_closest_approach_of_the_straight_relative_path() -> None:
+    start = np.array([[10.0, 2.0], [10.0, 2.0], [10.0, 2.0], [3.0, 4.0], [3.0, 4.0]])
+    step = np.array([[-1.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, 0.0], [-0.6, -0.8]])
+    samples = np.array([20, 5, 20, 20, 20])
+    # passes 2 m abeam; stops short of abeam after 5 samples (sqrt(5^2 + 2^2)); moving away and
+    # flying alongside keep the start's distance; heading straight at it: 0
+    expected = [2.0, np.sqrt(29.0), np.hypot(10, 2), 5.0, 0.0]
+    got = [lookahead_distance(start[i : i + 1], step[i : i + 1], int(samples[i]))[0] for i in range(5)]
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+    a, b = ca.SX.sym("a", 2), ca.SX.sym("b", 2)
+    f = ca.Function("f", [a, b], [problem_lookahead_distance(a, b, 7)])
+    rng = np.random.default_rng(3)
+    for _ in range(50):  # the problem's row is the same function, smoothed (sqrt(|v|^2 + 1e-6): 1e-3 m at most)
+        x, v = rng.normal(size=2) * 10, rng.normal(size=2) * 3
+        assert float(f(x, v)) == pytest.approx(lookahead_distance(x[None], v[None], 7)[0], abs=1e-3)
+
+
+def test_a_collision_course_beyond_the_horizon_is_left_before_it_binds() -> None:
+    """Vehicle 2 ahead of the paper's robust V at rest, vehicle 3 flying straight at it from 16 m
+    at 2 m a sample: within the horizon (3 samples, 6 m of closing) no row binds; the look-ahead
+    sees the course (row < 0 for the plan that ignores it) and the plan leaves it within the rate
+    limits. Without the look-ahead, the plan ignores it."""
+    plans = {}
+    for lookahead in (0, 5):
+        sc = robust(solver__jit=False, options__lookahead_samples=lookahead)
+        ctrl = AgentController(sc, 2)
+        k = 5
+        q_own = np.array([0.0, 0.0, 10.0, 0.0])
+        place = q_own + np.r_[sc.vehicle(2).offset[:2], 0.0, 0.0]  # V1 where vehicle 2 is in place
+        news = {v: Broadcast(v, k - 1, np.array([1000.0 * v, -1000.0, 10.0, 0.0]), np.zeros((3, 4))) for v in (4, 5)}
+        news[0] = Broadcast(0, k - 1, place, np.zeros((3, 4)))
+        news[1] = Broadcast(1, k - 1, place, np.zeros((3, 4)))
+        # 3 is 18 m ahead at k - 1, flying at it (-x, its heading pi: +x body is -x earth)
+        news[3] = Broadcast(3, k - 1, np.array([18.0, 0.3, 10.0, np.pi]), np.tile([2.0, 0.0, 0.0, 0.0], (3, 1)))
+        dec = ctrl.decide(k, q_own, np.zeros(4), news)
+        assert dec.diagnostics.success and not dec.diagnostics.recovery and not dec.diagnostics.last_resort
+        ahead = others_ahead(sc, ctrl.problem.shape.n_others, k, q_own, [news[v] for v in ctrl.others],
+                             ctrl.hold_age, own_velocity=np.zeros(2))
+        assert clearance(dec.plan, ahead.pos, ahead.radius, ahead.active).min() > 0  # the horizon is clear
+        plans[lookahead] = (dec.plan, clearance(dec.plan, ahead.pos, ahead.radius, ahead.active, 5)[-1])
+    hover, gap_hover = plans[0]
+    moved, gap_moved = plans[5]
+    assert np.abs(hover[:, :2]).max() < 1e-6 and gap_hover < 0  # at rest in its place: on the course
+    assert gap_moved >= -1e-6 and np.abs(moved[:, :2]).max() > 0.1  # it moves: the course is left
+
+
+def test_the_warm_start_measures_the_error_the_robust_problem_measures() -> None:
+    """A vehicle in its place but turned by pi + 0.35 rad, everything at rest: the formation's
+    frame sees no error, so (25d) is slack and a starts at its floor; the follower's frame would
+    see 2 |offset| sin(psi / 2) (28 m for the paper's 14.1 m offset), and a start with |a| that
+    large and s near 0 is a valley neither SQP nor Ipopt left within its budget (headon8: 16
+    samples of braking in a row, a vehicle 11 m from anyone)."""
+    sc = robust(solver__jit=False)
+    ctrl = AgentController(sc, 2)
+    k, psi = 5, np.pi + 0.35
+    q_lead = np.array([50.0, 20.0, 10.0, 0.0])
+    offset = np.asarray(sc.vehicle(2).offset)
+    q_own = q_lead - np.r_[offset[:3], 0.0]
+    q_own[3] = psi
+    news = {v: Broadcast(v, k - 1, np.array([1000.0 * v, -1000.0, 10.0, 0.0]), np.zeros((3, 4))) for v in (3, 4, 5)}
+    news[0] = Broadcast(0, k - 1, q_lead, np.zeros((3, 4)))
+    news[1] = Broadcast(1, k - 1, q_lead, np.zeros((3, 4)))
+    choice = ctrl._choose(k, news)
+    params, _ = ctrl.parameters(k, q_own, np.zeros(4), news, choice)
+    sl, p = ctrl.problem.slices, sc.horizon
+    plan = np.zeros((p, 4))
+    args = (params[sl["d0"]], choice.d_des, plan, params[sl["u_leader"]].reshape(p, 4), sc.safety.d_contraction_m,
+            sc.safety.s_max)
+    frame = (params[sl["root_d0"]], params[sl["root_des"]], params[sl["u_root"]].reshape(p, 4))
+    a, s = auxiliary_warm_start(*args, frame=frame)
+    np.testing.assert_allclose(a, [1e-3, 0, 0, 0])
+    np.testing.assert_allclose(s, np.full(4, sc.safety.s_max / 2))
+    a_follower, _ = auxiliary_warm_start(*args)
+    follower_error = 2 * np.linalg.norm(offset[:2]) * abs(np.sin(psi / 2))
+    assert np.linalg.norm(a_follower) >= follower_error - sc.safety.d_contraction_m
+    # the start meets the robust problem's contraction rows (t = 0)
+    x0 = np.concatenate([plan.ravel(), a, s, np.zeros(p)])
+    g = np.asarray(ca.Function("g", [ctrl.problem.x, ctrl.problem.p], [ctrl.problem.g])(x0, params)).ravel()
+    assert np.all(g[4 * p : 5 * p] <= 0)
 
 
 def test_formation_error_is_the_papers_at_the_desired_heading_and_ignores_headings() -> None:

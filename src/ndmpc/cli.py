@@ -91,11 +91,16 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _run_suite(jobs: list, args: argparse.Namespace) -> int:
-    """Fly the jobs on the chosen engine with a progress bar (a line per flight when stderr is
-    not a terminal), write the report, print the table's verdict; exit 1 when any failed."""
+    """Fly the jobs (each with its ``--perturb`` variants) on the chosen engine with a progress
+    bar (a line per flight when stderr is not a terminal), write the report, print each
+    scenario's verdict over its variants; exit 1 when any failed."""
+    from ndmpc.suite.perturb import perturbed_jobs
     from ndmpc.suite.report import write_report
     from ndmpc.suite.runner import run_jobs
 
+    if args.perturb < 0:
+        raise UserError(f"--perturb {args.perturb}: the number of variants cannot be negative")
+    jobs = perturbed_jobs(jobs, args.perturb, seed=args.perturb_seed)
     out = output_folder(args.out)
     bar = None
     if sys.stderr.isatty():
@@ -119,10 +124,13 @@ def _run_suite(jobs: list, args: argparse.Namespace) -> int:
     summary = write_report(rows, out)
     for row in rows:
         flag = "ok  " if row["passed"] else "FAIL"
-        print(f"{flag} {row['scenario']:24s} N={row['N']:<4d} min sep {row['min_separation_m']:7.2f} m, worst final "
-              f"{row['worst_final_position_m']:.3f} m / {row['worst_final_yaw_rad']:.3f} rad, last resorts "
-              f"{row['last_resorts']}, recoveries {row['recoveries']}, lost {row['lost_vehicles']}")
-    print(f"ndmpc suite: {summary['passed']} of {summary['scenarios']} passed; report in {out}/")
+        reform = "never" if row["reform_s"] is None else f"{row['reform_s']:.0f} s"
+        print(f"{flag} {row['scenario']:24s} N={row['N']:<4d} min sep {row['min_separation_m']:7.2f} m, at the end "
+              f"{row['worst_end_position_m']:.3f} m / {row['worst_end_yaw_rad']:.3f} rad, re-formed {reform}, "
+              f"last resorts {row['last_resorts']}, recoveries {row['recoveries']}, lost {row['lost_vehicles']}")
+    print(f"ndmpc suite: {summary['passed']} of {summary['scenarios']} passed "
+          f"({summary['flights_passed']} of {summary['flights']} flights, {args.perturb} perturbed variants "
+          f"each); report in {out}/")
     return 0 if not summary["failed"] else 1
 
 
@@ -352,6 +360,10 @@ def _suite_args(p: argparse.ArgumentParser) -> None:
                    help="local worker processes, or a Dask cluster (pip install 'ndmpc[dask]')")
     p.add_argument("--scheduler", metavar="ADDRESS",
                    help="with --engine dask: an existing scheduler, e.g. tcp://10.0.0.1:8786 (default: a local cluster)")
+    p.add_argument("--perturb", type=int, default=0, metavar="K",
+                   help="also fly K variants of each scenario (starts moved by micrometres to a centimetre, "
+                   "another seed where the network is random); a scenario passes when every variant passes")
+    p.add_argument("--perturb-seed", type=int, default=0, metavar="S", help="seed of the variants' perturbations")
 
 
 def _config_option(p: argparse.ArgumentParser) -> None:

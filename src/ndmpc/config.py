@@ -211,6 +211,11 @@ class Options(_Strict):
     passing_bias_m: float = Field(
         1.0, ge=0, description="robust: vehicles closing on each other head-on shift the other's predicted "
         "path this far to their left, so both pass on the right (no symmetric deadlock)")
+    lookahead_samples: int = Field(
+        5, ge=0, le=50, description="robust: beyond the horizon, each other vehicle and this one are "
+        "extrapolated at their last predicted velocities for this many samples, and that straight "
+        "relative path is kept clear too: a short horizon sees a collision course before it can no "
+        "longer be left within the rate limits (0: off)")
     uncertainty_cap_m: float = Field(
         2.0, ge=0, description="robust: the most the collision margin grows for what is not known (a "
         "plan held past its end) [m]; the worst case grows faster than a formation's spacing can absorb "

@@ -12,8 +12,9 @@ and 0.2 rad in yaw. V0 flies straight, turns by 0.005 rad/s for the middle third
 straight again, ramping its speed and yaw rate at a tenth of the vehicles' limits.
 
 The suite's scenarios (:func:`suite_scenarios`, shipped in ``configs/suite/``) are built here
-too: long chains, a binary tree, grids, vehicles that must cross, two groups head-on, a dead
-agent in the path, and the paper's V over delays, jitter and losses.
+too: long chains, a binary tree, grids, vehicles that must cross, the encounters
+(:func:`encounter_scenarios`: head-on groups of 2 to 10 a side, crossings at several angles,
+swaps of places), a dead agent in the path, and the paper's V over delays, jitter and losses.
 """
 
 from __future__ import annotations
@@ -185,6 +186,81 @@ def head_on_scenario(per_group: int = 4, *, gap_m: float = 80.0, steps: int = 25
                           vehicles=_vehicles_at(targets, leaders, starts)))
 
 
+def crossing_angle_scenario(angle_deg: float, per_group: int = 3, *, half_m: float = 40.0, steps: int = 250,
+                            seed: int = 0) -> dict[str, Any]:
+    """Two groups whose paths cross at ``angle_deg`` (180: head-on, 90: at right angles): group
+    A flies from ``half_m`` ahead of the crossing point to ``half_m`` behind it (in V0's frame),
+    group B along A's direction turned by the angle; each a line abreast, 12 m apart, centred on
+    the crossing point, which is V1's place (V1 leads both from V0's). At small angles the two
+    lines would start on top of each other: ``half_m`` grows until they start 12 m apart."""
+    if not 0 < angle_deg <= 180:
+        raise ValueError(f"angle_deg {angle_deg}: a crossing's angle is in (0, 180] degrees")
+    rng = np.random.default_rng(seed)
+    lanes = 12.0 * (np.arange(per_group) - (per_group - 1) / 2)
+    half_m = max(half_m, (lanes[-1] + 12.0) / np.sin(np.radians(angle_deg) / 2))
+    targets, starts, leaders = {1: (0.0, 0.0)}, {1: _perturbed(rng, -2.0, 0.0)}, {1: 0}
+    for group, turn in enumerate((0.0, np.radians(angle_deg))):
+        heading = np.array([-np.cos(turn), -np.sin(turn)])  # the direction of travel
+        side = np.array([-heading[1], heading[0]])
+        for j, lane in enumerate(lanes):
+            vid = 2 + group * per_group + j
+            start, target = -half_m * heading + lane * side, half_m * heading + lane * side
+            targets[vid] = (float(target[0]), float(target[1]))
+            starts[vid] = _perturbed(rng, float(start[0]), float(start[1]))
+            leaders[vid] = 1
+    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
+    return _checked(_base(f"cross{int(round(angle_deg))}x{per_group}", steps=steps, seed=seed, reference=reference,
+                          vehicles=_vehicles_at(targets, leaders, starts)))
+
+
+SWAPS = ("pairs", "rotate", "reverse")
+
+
+def swap_scenario(kind: str, n: int = 6, *, spacing_m: float = 14.0, steps: int = 250,
+                  seed: int = 0) -> dict[str, Any]:
+    """A line abreast of ``n`` followers behind V1 whose vehicles start in each other's places:
+    ``pairs`` (neighbours swap: head-on encounters 14 m apart), ``rotate`` (each starts in the
+    next one's place, the last in the first's: one long crossing against many short ones),
+    ``reverse`` (the line mirrored: every vehicle crosses the centre)."""
+    if kind not in SWAPS:
+        raise ValueError(f"swap {kind!r}: one of {', '.join(SWAPS)}")
+    rng = np.random.default_rng(seed)
+    ys = spacing_m * (np.arange(n) - (n - 1) / 2)
+    places = list(range(n))
+    if kind == "pairs":
+        start_of = [j ^ 1 if (j ^ 1) < n else j for j in places]
+    elif kind == "rotate":
+        start_of = [(j + 1) % n for j in places]
+    else:
+        start_of = places[::-1]
+    targets, starts, leaders = {1: (0.0, 0.0)}, {1: _perturbed(rng, -2.0, 0.0)}, {1: 0}
+    for j in places:
+        vid = j + 2
+        targets[vid] = (-15.0, float(ys[j]))
+        starts[vid] = _perturbed(rng, -15.0, float(ys[start_of[j]]))
+        leaders[vid] = 1
+    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
+    return _checked(_base(f"swap_{kind}{n}", steps=steps, seed=seed, reference=reference,
+                          vehicles=_vehicles_at(targets, leaders, starts)))
+
+
+def encounter_scenarios() -> dict[str, dict[str, Any]]:
+    """The encounters of the suite, each kind over its sizes and angles: head-on groups of 2 to
+    10 a side, crossings at 45, 90 and 135 degrees, swaps of places in a line abreast."""
+    out: dict[str, dict[str, Any]] = {}
+    for per_group in range(2, 11):
+        sc = head_on_scenario(per_group)
+        out[sc["name"]] = sc
+    for angle in (45, 90, 135):
+        for per_group in (2, 4):
+            sc = crossing_angle_scenario(angle, per_group)
+            out[sc["name"]] = sc
+    for kind in SWAPS:
+        sc = swap_scenario(kind)
+        out[sc["name"]] = sc
+    return out
+
+
 def dead_agent_scenario(*, steps: int = 300, seed: int = 0) -> dict[str, Any]:
     """The paper's V, and a sixth vehicle whose agent is dead (``faults.dead_agents``): it hovers
     80 m ahead of V0 in the formation's path, sends nothing, and the V must pass it by."""
@@ -220,7 +296,7 @@ def suite_scenarios() -> dict[str, dict[str, Any]]:
     for n in (25, 50, 100):
         out[f"grid{n}"] = grid_scenario(n, steps=360)  # the last 100 samples well after the turn (120-240)
     out["crossing6"] = crossing_scenario(6)
-    out["headon8"] = head_on_scenario(4)
+    out.update(encounter_scenarios())  # headon8 among them
     out["dead_agent"] = dead_agent_scenario()
     for tau in range(1, 6):
         out[f"tau{tau}"] = network_scenario(f"tau{tau}", {"tau": tau, "jitter": 1 if tau < 3 else 2})

@@ -14,7 +14,6 @@ import fcntl
 import hashlib
 import os
 import subprocess
-import sysconfig
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,9 @@ import casadi as ca
 
 from ndmpc import env
 from ndmpc.control.problem import LocalProblem
+from ndmpc.provenance import C_FLAGS, c_compiler
+
+FLAGS_TAG = hashlib.sha256(" ".join(C_FLAGS).encode()).hexdigest()[:8]  # in every artefact's name
 
 
 def cache_dir() -> Path:
@@ -45,6 +47,7 @@ def compile_cached(stem: str, generate: Callable[[str], None], link: list[str]) 
     flight) compile it once between them, and the library appears atomically.
     """
     root = cache_dir()
+    stem = f"{stem}_{FLAGS_TAG}"  # a library built with other flags is another artefact
     library = root / f"{stem}.so"
     if library.exists():
         return library
@@ -64,8 +67,7 @@ def compile_cached(stem: str, generate: Callable[[str], None], link: list[str]) 
         finally:
             os.chdir(cwd)
         tmp = root / f"{stem}_{os.getpid()}.so"
-        cc = os.environ.get("CC") or sysconfig.get_config_var("CC") or "cc"
-        cmd = [cc.split()[0], "-O2", "-fPIC", "-shared", str(source), "-o", str(tmp), *link, "-lm"]
+        cmd = [c_compiler(), *C_FLAGS, str(source), "-o", str(tmp), *link, "-lm"]
         try:
             subprocess.run(cmd, check=True, capture_output=True, text=True)
         except (OSError, subprocess.CalledProcessError) as err:

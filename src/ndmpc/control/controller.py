@@ -103,6 +103,7 @@ def auxiliary_warm_start(
     u_leader: np.ndarray,
     d_contraction: float,
     s_max: float,
+    frame: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A feasible, near-optimal start for the auxiliary vector ``a`` and the diagonal ``s``.
 
@@ -120,20 +121,38 @@ def auxiliary_warm_start(
     the two solvers reached costs 1e-6 to 1e-3 apart on 1 % of the paper's problems; from the
     canonical start they agree (``tests/test_fast_path.py``).
 
+    The error is the one the problem constrains: ``d - d~`` in the paper's formulation, the
+    formation's frame (:func:`ndmpc.control.problem.formation_error`) in the robust one, given
+    ``frame``. They part when the vehicle's heading is far from the formation's: a vehicle in its
+    place but turned by pi sees ``|d - d~|`` of twice its offset's length, and a start with
+    ``|a|`` that large (and ``s`` near 0) is a valley neither SQP nor Ipopt leaves within its
+    iteration budget.
+
     Parameters
     ----------
     d0, d_des : (4,) displacement at k and its desired value [follower frame].
     plan, u_leader : (p, 4) the warm-start plan and the leader's inputs.
+    frame : robust: ``(root_d0 (4,), root_des (4,), u_root (p, 4))``, V0's displacement at k,
+        its composed offset and V0's inputs, which give the formation's frame at each step
+        (:func:`ndmpc.control.problem.formation_angles`); None: the follower's frame.
 
     Returns
     -------
     a : (4,), s : (4,)
     """
     d = np.asarray(d0, dtype=float)
+    d_des = np.asarray(d_des, dtype=float)
+    root = None if frame is None else np.asarray(frame[0], dtype=float)
     need = np.empty(plan.shape[0])
     for h in range(plan.shape[0]):
         d = formation_update(d, plan[h], u_leader[h])
-        need[h] = np.linalg.norm((d - d_des)[:3]) - d_contraction
+        err = d - d_des
+        if frame is not None:
+            root = formation_update(root, plan[h], frame[2][h])
+            angle = frame[1][3] - root[3]
+            c, s = math.cos(angle), math.sin(angle)
+            err[:2] = (c * d[0] - s * d[1] - d_des[0], s * d[0] + c * d[1] - d_des[1])
+        need[h] = np.linalg.norm(err[:3]) - d_contraction
     floor = 1e-3  # keep |a| off zero, where the constraint's gradient in a vanishes
     a, s = np.zeros(4), np.full(4, 0.5 * s_max)
     if np.all(need <= 0):
@@ -322,6 +341,8 @@ class AgentController:
             params[sl["u_leader"]].reshape(p, 4),
             self.scenario.safety.d_contraction_m,
             self.scenario.safety.s_max,
+            frame=(params[sl["root_d0"]], params[sl["root_des"]], params[sl["u_root"]].reshape(p, 4))
+            if self.robust else None,
         )
         if "t" in xs:
             x0[xs["t"]] = 0.0
@@ -348,7 +369,8 @@ class AgentController:
             return res, False, False
         p = self.horizon
         # the recovery problem's start: the nominal start, sigma just large enough for it
-        gap = clearance(x0[: 4 * p].reshape(p, 4), ahead.pos, ahead.radius, ahead.active)
+        gap = clearance(x0[: 4 * p].reshape(p, 4), ahead.pos, ahead.radius, ahead.active,
+                        self.scenario.options.lookahead_samples)
         sigma0 = np.where(np.isfinite(gap), np.maximum(0.0, -gap), 0.0) + SLACK_START
         xr = np.concatenate([x0, sigma0])
         res = self.recovery.solve(params, xr)
@@ -395,7 +417,7 @@ class AgentController:
         self.stats.fallbacks += 1
         self.stats.last_resorts += 1
         name, plan = last_resort_plan(self.plan, u_applied, self.u_max, self.du_max, ahead.pos, ahead.radius,
-                                      ahead.active)
+                                      ahead.active, self.scenario.options.lookahead_samples)
         self.stats.status(f"last_resort:{name}")
         return self._replan(plan)
 

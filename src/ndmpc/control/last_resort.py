@@ -25,9 +25,12 @@ def own_track(plan: np.ndarray) -> np.ndarray:
     return np.vstack([np.zeros(2), np.cumsum(steps, axis=0)])
 
 
-def clearance(plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray) -> np.ndarray:
+def clearance(plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray,
+              lookahead: int = 0) -> np.ndarray:
     """Per step h = 1..p, the least ``|M| - L/2 - r`` over the active others (module docstring;
-    ``>= 0``: the segment is clear); +inf where there is no active other.
+    ``>= 0``: the segment is clear); +inf where there is no active other. With ``lookahead``
+    samples, the last step's entry also holds the look-ahead row's clearance
+    (:func:`ndmpc.control.problem.lookahead_distance`), whichever is less.
 
     Parameters
     ----------
@@ -35,6 +38,7 @@ def clearance(plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, ac
     others_pos : (n, p+1, 2) the others' predicted positions [m; own frame at k].
     others_r : (n, p) radii [m].
     active : (n,) 1 for a vehicle of the collision set.
+    lookahead : ``options.lookahead_samples`` (0: no look-ahead).
     """
     p = plan.shape[0]
     on = np.asarray(active) > 0.5
@@ -44,7 +48,19 @@ def clearance(plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, ac
     mid = 0.5 * (rel[:, 1:] + rel[:, :-1])
     chord = rel[:, 1:] - rel[:, :-1]
     gap = np.linalg.norm(mid, axis=-1) - 0.5 * np.linalg.norm(chord, axis=-1) - others_r[on]
-    return gap.min(axis=0)
+    gap = gap.min(axis=0)
+    if lookahead:
+        ahead = lookahead_distance(rel[:, -1], chord[:, -1], lookahead) - others_r[on][:, -1]
+        gap[-1] = min(gap[-1], float(ahead.min()))
+    return gap
+
+
+def lookahead_distance(start: np.ndarray, step: np.ndarray, samples: int) -> np.ndarray:
+    """:func:`ndmpc.control.problem.lookahead_distance` in numpy, for ``start``, ``step``
+    (n, 2): (n,) least distances [m] (without its smoothing)."""
+    chord = samples * np.asarray(step, dtype=float)
+    t = np.clip(-np.einsum("ij,ij->i", start, chord) / np.maximum(np.einsum("ij,ij->i", chord, chord), 1e-300), 0, 1)
+    return np.linalg.norm(start + t[:, None] * chord, axis=-1)
 
 
 def braking_plans(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray,
@@ -67,10 +83,12 @@ def braking_plans(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.nd
 
 
 def last_resort_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray,
-                     others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray) -> tuple[str, np.ndarray]:
+                     others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray,
+                     lookahead: int = 0) -> tuple[str, np.ndarray]:
     """The braking plan that stays clearest of the others (the first of :func:`braking_plans`
-    whose every segment is clear, else the one with the largest least clearance)."""
-    scored = [(name, plan, float(clearance(plan, others_pos, others_r, active).min()))
+    whose every segment, and look-ahead (:func:`clearance`), is clear, else the one with the
+    largest least clearance)."""
+    scored = [(name, plan, float(clearance(plan, others_pos, others_r, active, lookahead).min()))
               for name, plan in braking_plans(previous_plan, u_applied, u_max, du_max)]
     clear = [(name, plan) for name, plan, gap in scored if gap >= 0]
     if clear:

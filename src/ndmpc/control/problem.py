@@ -47,7 +47,12 @@ so that a transient is not passed on, amplified, from leader to follower down a 
 A robust collision row keeps the whole straight segment between two samples clear, not only
 its ends: with ``A, B`` the relative positions at h-1 and h, ``M`` their midpoint and ``L =
 |B - A|``, every point P of the segment has ``|P| >= |M| - L/2``, so ``|M| - L/2 >= r`` (one
-smooth row per step) keeps the vehicles ``r`` apart in between samples too.
+smooth row per step) keeps the vehicles ``r`` apart in between samples too. One more row per
+other vehicle looks past the horizon (``options.lookahead_samples``, :func:`lookahead_distance`):
+both extrapolated at their last velocities, the relative path stays ``r`` clear. A horizon of
+p = 3 samples alone lets two vehicles converge at a speed they can no longer shed within the
+rate limits by the time a row of the horizon binds (seen: groups crossing at 30 degrees came
+within 0.11 m, with d_safe 0.75 m).
 """
 
 from __future__ import annotations
@@ -401,6 +406,7 @@ def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par
     radius = ca.reshape(par("others_r"), p_h, n)
     active = par("others_active")
     own = own_positions(U)
+    lookahead = scenario.options.lookahead_samples
     rows = []
     for l in range(n):
         rel = [pos[2 * h : 2 * h + 2, l] - own[h] for h in range(p_h + 1)]
@@ -411,7 +417,22 @@ def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par
             if sigma is not None:
                 row = row + sigma[h - 1]
             rows.append(active[l] * row)
+        if lookahead:
+            row = lookahead_distance(rel[p_h], rel[p_h] - rel[p_h - 1], lookahead) - radius[p_h - 1, l]
+            if sigma is not None:
+                row = row + sigma[p_h - 1]
+            rows.append(active[l] * row)
     return rows
+
+
+def lookahead_distance(start: ca.SX, step: ca.SX, samples: int) -> ca.SX:
+    """The least distance over the straight relative path ``start + t step``, ``0 <= t <=
+    samples`` (the other seen from this vehicle at the horizon's end, ``start`` (2,), moving by
+    ``step`` (2,) a sample: both extrapolated at their last velocities): the exact distance from
+    the origin to that segment, smoothed at 0 like the other rows (module docstring)."""
+    chord = samples * step
+    t = ca.fmin(1, ca.fmax(0, -ca.dot(start, chord) / (ca.sumsqr(chord) + _DIST_EPS)))
+    return ca.sqrt(ca.sumsqr(start + t * chord) + _DIST_EPS)
 
 
 def _rot2(psi: ca.SX, v: ca.SX) -> ca.SX:

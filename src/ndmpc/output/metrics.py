@@ -12,8 +12,12 @@ from ndmpc.config import Scenario
 from ndmpc.control.policy import MODES
 from ndmpc.model import horizontal_separations, wrap_angle
 from ndmpc.output.record import FlightRecord
+from ndmpc.provenance import environment
 
-FINAL_WINDOW = 100  # samples over which final errors are taken
+FINAL_WINDOW = 100  # samples over which final errors are taken (the paper's figures' "final")
+END_WINDOW = 10  # samples that make "the end of the flight": a vehicle in place there is settled
+IN_PLACE_POSITION_M = 0.5  # a follower this close to its place (and IN_PLACE_YAW_RAD) is in place
+IN_PLACE_YAW_RAD = 0.3
 VIOLATION_TOL = 1e-9
 
 
@@ -34,6 +38,17 @@ def count_violations(u: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> di
     return {"box": box, "rate": rate}
 
 
+def reform_step(position_m: np.ndarray, yaw_rad: np.ndarray) -> int | None:
+    """The first sample from which a follower stays in place (:data:`IN_PLACE_POSITION_M`,
+    :data:`IN_PLACE_YAW_RAD`) to the end of the flight, from its errors (K+1,) [m], [rad];
+    None when it is not in place at the end."""
+    inside = (np.asarray(position_m) < IN_PLACE_POSITION_M) & (np.asarray(yaw_rad) < IN_PLACE_YAW_RAD)
+    if inside.size == 0 or not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    return 0 if outside.size == 0 else int(outside[-1] + 1)
+
+
 def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) -> dict[str, Any]:
     """The figures of ``metrics.json`` (see the README for each key)."""
     K = record.steps
@@ -43,14 +58,21 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
     e = d - record.d_des[None]
     e[..., 3] = wrap_angle(e[..., 3])
     window = slice(max(0, K + 1 - FINAL_WINDOW), K + 1)
-    e0 = np.linalg.norm(e[0, :, :3], axis=-1)
+    end = slice(max(0, K + 1 - END_WINDOW), K + 1)
+    e_pos = np.linalg.norm(e[..., :3], axis=-1)  # (K+1, N)
+    e_yaw = np.abs(e[..., 3])
     final = {}
     for n, vid in enumerate(record.ids[1:]):
+        step = reform_step(e_pos[:, n], e_yaw[:, n])
         final[str(int(vid))] = {
             "leader": int(record.leaders[n + 1]),
-            "position_m": float(np.max(np.linalg.norm(e[window, n, :3], axis=-1))),
-            "yaw_rad": float(np.max(np.abs(e[window, n, 3]))),
-            "initial_position_m": float(e0[n]),
+            "position_m": float(np.max(e_pos[window, n])),
+            "yaw_rad": float(np.max(e_yaw[window, n])),
+            "end_position_m": float(np.max(e_pos[end, n])),
+            "end_yaw_rad": float(np.max(e_yaw[end, n])),
+            "initial_position_m": float(e_pos[0, n]),
+            "reform_step": step,
+            "reform_s": None if step is None else float(step * record.sample_time_s),
         }
     u_veh = record.u[:, 1:, :]
     psi0 = q[:, 0, 3]
@@ -78,6 +100,7 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
                              if record.clipped[:, n].any()}},
         "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
         "wall_s": float(wall_s),
+        "environment": environment(),
     }
 
 
@@ -148,10 +171,16 @@ def summary(metrics: dict, out: Path) -> str:
     s = metrics["solver"]
     worst_pos = max(v["position_m"] for v in metrics["final_error"].values())
     worst_yaw = max(v["yaw_rad"] for v in metrics["final_error"].values())
+    end_pos = max(v["end_position_m"] for v in metrics["final_error"].values())
+    end_yaw = max(v["end_yaw_rad"] for v in metrics["final_error"].values())
+    reform = [v["reform_s"] for v in metrics["final_error"].values()]
+    reformed = (f"every follower in place from {max(reform):.0f} s on" if None not in reform
+                else f"{reform.count(None)} follower(s) not in place at the end")
     return (
         f"{metrics['scenario']}: {metrics['steps']} samples, {metrics['vehicles']} vehicles, "
         f"{metrics['wall_s']:.1f} s\n"
         f"  final error (last 100 samples, worst follower): {worst_pos:.3f} m, {worst_yaw:.3f} rad\n"
+        f"  at the end (last {END_WINDOW} samples): {end_pos:.3f} m, {end_yaw:.3f} rad; {reformed}\n"
         f"  min separation {metrics['min_separation_m']:.2f} m; violations box {metrics['violations']['box']}, "
         f"rate {metrics['violations']['rate']}\n"
         f"  solves {s['solves']}, failures {s['failures']}, fallbacks {s['fallbacks']}, "

@@ -3,8 +3,11 @@ from its metrics and record: one function per question, and :func:`judge` for al
 
 - **safe**: the minimum horizontal separation over the flight is at least ``d_safe``;
 - **no vehicle lost**: every follower (a dead agent's vehicle excepted: it hovers by design)
-  ends within 0.5 m and 0.3 rad of its place, over the last 100 samples, or, over a faulty
-  network, within a tenth of its initial position error;
+  is back in its place by the end of the flight: within 0.5 m and 0.3 rad over its last 10
+  samples (:data:`ndmpc.output.metrics.END_WINDOW`), or, over a faulty network, within a tenth
+  of its initial position error. How long it took is a figure of its own (``reform_s``: from
+  when every follower stayed in place), reported, not judged: a vehicle that re-forms late
+  but re-forms is not lost, and a verdict on the edge of a window would flip on round-off;
 - **within limits**: no box or rate violation in the applied inputs;
 - **rarely desperate**: under 1 % of the solves end in the last resort.
 """
@@ -16,10 +19,11 @@ from typing import Any
 import numpy as np
 
 from ndmpc.config import Scenario
+from ndmpc.output.metrics import IN_PLACE_POSITION_M, IN_PLACE_YAW_RAD
 from ndmpc.output.record import FlightRecord
 
-FINAL_POSITION_M = 0.5
-FINAL_YAW_RAD = 0.3
+FINAL_POSITION_M = IN_PLACE_POSITION_M
+FINAL_YAW_RAD = IN_PLACE_YAW_RAD
 FAULTY_FRACTION = 0.1  # of the initial error, over a faulty network
 LAST_RESORT_FRACTION = 0.01
 
@@ -38,8 +42,9 @@ def lost_vehicles(metrics: dict[str, Any], scenario: Scenario) -> list[int]:
     for vid, e in metrics["final_error"].items():
         if int(vid) in scenario.faults.dead_agents:
             continue
-        near = e["position_m"] < FINAL_POSITION_M or (faulty and e["position_m"] < FAULTY_FRACTION * e["initial_position_m"])
-        if not (near and e["yaw_rad"] < FINAL_YAW_RAD):
+        pos = e["end_position_m"]
+        near = pos < FINAL_POSITION_M or (faulty and pos < FAULTY_FRACTION * e["initial_position_m"])
+        if not (near and e["end_yaw_rad"] < FINAL_YAW_RAD):
             lost.append(int(vid))
     return lost
 
@@ -54,6 +59,13 @@ def judge(metrics: dict[str, Any], scenario: Scenario) -> dict[str, Any]:
         "rarely_desperate": metrics["robust"]["last_resort_fraction"] < LAST_RESORT_FRACTION,
     }
     return {**checks, "lost_vehicles": lost, "passed": all(checks.values())}
+
+
+def reform_s(metrics: dict[str, Any], scenario: Scenario) -> float | None:
+    """When the formation re-formed for good: the latest ``reform_s`` over the followers (dead
+    agents excepted) [s]; None when one is not in place at the end."""
+    times = [e["reform_s"] for vid, e in metrics["final_error"].items() if int(vid) not in scenario.faults.dead_agents]
+    return None if None in times else max(times, default=0.0)
 
 
 def along_the_tree(record: FlightRecord) -> list[dict[str, Any]]:

@@ -15,23 +15,33 @@ matplotlib.use("Agg")  # files only
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-COLUMNS = ("scenario", "formulation", "N", "tau", "jitter", "loss", "burst", "min_separation_m",
-           "worst_final_position_m", "worst_final_yaw_rad", "solves", "failures", "relaxations", "recoveries",
-           "last_resorts", "lost_vehicles", "violations", "solve_ms_p50", "solve_ms_p99", "wall_s", "passed")
+from ndmpc.output.metrics import strict_json  # noqa: E402
+from ndmpc.suite.perturb import base_name, scenario_verdicts  # noqa: E402
+
+COLUMNS = ("scenario", "variant", "formulation", "N", "tau", "jitter", "loss", "burst", "min_separation_m",
+           "worst_final_position_m", "worst_final_yaw_rad", "worst_end_position_m", "worst_end_yaw_rad", "reform_s",
+           "solves", "failures", "relaxations", "recoveries", "last_resorts", "lost_vehicles", "violations",
+           "solve_ms_p50", "solve_ms_p99", "wall_s", "passed")
+SCENARIO_COLUMNS = ("scenario", "variants", "variants_passed", "failed_variants", "passed", "min_separation_m",
+                    "worst_end_position_m", "reform_s", "last_resorts_max", "lost_vehicles_max")
 STRING_DEPTH = 5  # formations with a leader chain at least this deep get a string-stability plot
 
 
 def write_report(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
-    """Write the table, the map and the string-stability plot; returns the summary."""
+    """Write the tables (``suite.csv``: a row per flight, each variant its own;
+    ``scenarios.csv``: a row per scenario over its variants), the map and the string-stability
+    plot; returns the summary: a scenario passed when every variant of it passed
+    (:func:`ndmpc.suite.perturb.scenario_verdicts`)."""
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "suite.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: _cell(row[k]) for k in COLUMNS})
-    summary = {"scenarios": len(rows), "passed": sum(r["passed"] for r in rows),
-               "failed": [r["scenario"] for r in rows if not r["passed"]]}
-    (out / "suite.json").write_text(json.dumps({"summary": summary, "rows": rows}, indent=2) + "\n")
+    rows = [{**r, "variant": base_name(r["scenario"])[1]} for r in rows]
+    _write_csv(out / "suite.csv", COLUMNS, rows)
+    verdicts = scenario_verdicts(rows)
+    _write_csv(out / "scenarios.csv", SCENARIO_COLUMNS, verdicts)
+    summary = {"scenarios": len(verdicts), "passed": sum(v["passed"] for v in verdicts),
+               "failed": [v["scenario"] for v in verdicts if not v["passed"]],
+               "flights": len(rows), "flights_passed": sum(bool(r["passed"]) for r in rows)}
+    report = {"summary": summary, "scenarios": verdicts, "rows": rows}
+    (out / "suite.json").write_text(json.dumps(strict_json(report), indent=2, allow_nan=False) + "\n")
     robustness_map(rows, out / "robustness_map.png")
     deep = [r for r in rows if max((v["depth"] for v in r["along_the_tree"]), default=0) >= STRING_DEPTH]
     if deep:
@@ -39,7 +49,17 @@ def write_report(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
     return summary
 
 
+def _write_csv(path: Path, columns: tuple[str, ...], rows: list[dict[str, Any]]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _cell(row[k]) for k in columns})
+
+
 def _cell(value: Any) -> Any:
+    if isinstance(value, list):
+        return " ".join(str(v) for v in value)
     return f"{value:.4g}" if isinstance(value, float) else value
 
 

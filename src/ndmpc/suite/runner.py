@@ -22,7 +22,7 @@ from ndmpc.config import parse_scenario
 from ndmpc.errors import UserError
 from ndmpc.flight.local import simulate
 from ndmpc.output.metrics import compute_metrics
-from ndmpc.suite.criteria import along_the_tree, faulty_network, judge
+from ndmpc.suite.criteria import along_the_tree, faulty_network, judge, reform_s
 
 ENGINES = ("local", "dask")
 
@@ -59,6 +59,9 @@ def run_job(job: Job) -> dict[str, Any]:
         "min_separation_m": m["min_separation_m"],
         "worst_final_position_m": max((e["position_m"] for e in followers.values()), default=0.0),
         "worst_final_yaw_rad": max((e["yaw_rad"] for e in followers.values()), default=0.0),
+        "worst_end_position_m": max((e["end_position_m"] for e in followers.values()), default=0.0),
+        "worst_end_yaw_rad": max((e["end_yaw_rad"] for e in followers.values()), default=0.0),
+        "reform_s": reform_s(m, sc),
         "solves": s["solves"],
         "failures": s["failures"],
         "relaxations": r["relaxations"],
