@@ -90,11 +90,11 @@ def robustness_map(rows: list[dict[str, Any]], path: Path) -> None:
     passed = [np.mean([r["passed"] for r in rows if r["N"] == n]) for n in sizes]
     ax_n.bar([str(n) for n in sizes], passed, color=["tab:green" if p == 1 else "tab:red" for p in passed])
     for x, (n, p) in enumerate(zip(sizes, passed, strict=True)):
-        ax_n.text(x, p + 0.02, f"{sum(r['N'] == n for r in rows)} flights", ha="center", fontsize=8)
+        ax_n.text(x, p + 0.02, str(sum(r["N"] == n for r in rows)), ha="center", fontsize=7)
     ax_n.set_ylim(0, 1.15)
     ax_n.set_xlabel("vehicles N")
     ax_n.set_ylabel("fraction passed")
-    ax_n.set_title("flights passed, by size")
+    ax_n.set_title("flights passed, by size (the number: flights of that size)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
