@@ -74,19 +74,22 @@ def measure(scheme: str, horizon: int, repeat: int) -> dict:
     state = encode_state("bench", msg, keys=send, sid=sid)
     entries = [(v, 6, bytes(range(v, v + 8))) for v in (0, 2, 3, 4, 5)]  # the five it hears
     tick = encode_tick("bench", 1, 7, rng.normal(size=4), rng.normal(size=4), entries, keys=send, sid=sid)
-    body = msgpack.packb(msgpack.unpackb(state[:-send.tag_bytes]))
+    body = msgpack.packb(msgpack.unpackb(state[: -send.tag_bytes]))
     return {
         "state_bytes": len(state),
         "tag_bytes": send.tag_bytes,
         "state_encode_us": median_us(lambda: encode_state("bench", msg, keys=send, sid=sid), repeat),
-        "state_decode_us": median_us(lambda: decode_state(state, run="bench", horizon=horizon, keys=recv, sender=1),
-                                     repeat),
+        "state_decode_us": median_us(
+            lambda: decode_state(state, run="bench", horizon=horizon, keys=recv, sender=1), repeat
+        ),
         "tick_bytes": len(tick),
-        "tick_encode_us": median_us(lambda: encode_tick("bench", 1, 7, msg.broadcast.q, msg.broadcast.q, entries,
-                                                        keys=send, sid=sid), repeat),
+        "tick_encode_us": median_us(
+            lambda: encode_tick("bench", 1, 7, msg.broadcast.q, msg.broadcast.q, entries, keys=send, sid=sid), repeat
+        ),
         "tick_decode_us": median_us(lambda: decode_tick(tick, run="bench", vid=1, keys=recv), repeat),
-        "broadcast_decode_us": median_us(lambda: decode_broadcast(state, run="bench", horizon=horizon, keys=recv,
-                                                                  sender=1), repeat),
+        "broadcast_decode_us": median_us(
+            lambda: decode_broadcast(state, run="bench", horizon=horizon, keys=recv, sender=1), repeat
+        ),
         # what the scheme itself costs on the state's body, of the figures above
         "seal_us": median_us(lambda: send.seal(body), repeat),
         "open_us": median_us(lambda: recv.open(state, "agent1"), repeat),
@@ -106,14 +109,49 @@ def main(argv: list[str] | None = None) -> int:
             r = measure(scheme, horizon, args.repeat)
             # one paper sample: the supervisor's 5 ticks out and 5 states in, each agent's tick
             # in and state out
-            r["paper_sample_us"] = 5 * (r["tick_encode_us"] + r["state_decode_us"] + r["tick_decode_us"]
-                                        + r["state_encode_us"] + 5 * r["broadcast_decode_us"])
+            r["paper_sample_us"] = 5 * (
+                r["tick_encode_us"]
+                + r["state_decode_us"]
+                + r["tick_decode_us"]
+                + r["state_encode_us"]
+                + 5 * r["broadcast_decode_us"]
+            )
             results["cases"][f"{scheme}/h{horizon}"] = r
-            rows.append([scheme, horizon, r["state_bytes"], r["state_encode_us"], r["state_decode_us"],
-                         r["broadcast_decode_us"], r["tick_encode_us"], r["tick_decode_us"], r["seal_us"],
-                         r["open_us"], r["msgpack_roundtrip_us"], r["paper_sample_us"]])
-    print(table(rows, ["scheme", "horizon", "state B", "state enc us", "state dec us", "heard dec us", "tick enc us",
-                       "tick dec us", "seal us", "open us", "msgpack only us", "paper sample us"]))
+            rows.append(
+                [
+                    scheme,
+                    horizon,
+                    r["state_bytes"],
+                    r["state_encode_us"],
+                    r["state_decode_us"],
+                    r["broadcast_decode_us"],
+                    r["tick_encode_us"],
+                    r["tick_decode_us"],
+                    r["seal_us"],
+                    r["open_us"],
+                    r["msgpack_roundtrip_us"],
+                    r["paper_sample_us"],
+                ]
+            )
+    print(
+        table(
+            rows,
+            [
+                "scheme",
+                "horizon",
+                "state B",
+                "state enc us",
+                "state dec us",
+                "heard dec us",
+                "tick enc us",
+                "tick dec us",
+                "seal us",
+                "open us",
+                "msgpack only us",
+                "paper sample us",
+            ],
+        )
+    )
     write_json(args.out, results)
     print(f"wrote {args.out}")
     return 0

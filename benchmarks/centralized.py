@@ -133,7 +133,8 @@ def fly_centralised(sc: Scenario) -> dict:
             d0 = displacement(q[j], q[i + 1])
             x0[i, : 4 * p] = shifted[i].ravel()
             x0[i, 4 * p : 4 * p + 4], x0[i, 4 * p + 4 :] = auxiliary_warm_start(
-                d0, np.asarray(v.offset), shifted[i], lead_plan, sc.safety.d_contraction_m, sc.safety.s_max)
+                d0, np.asarray(v.offset), shifted[i], lead_plan, sc.safety.d_contraction_m, sc.safety.s_max
+            )
         x0 = x0.ravel()
         t_w, t_c = time.perf_counter(), time.process_time()
         res = fast.solve(params, x0, lam_x, lam_g)
@@ -149,14 +150,25 @@ def fly_centralised(sc: Scenario) -> dict:
             failures += 1
             plans = np.stack([fallback_plan(plans[i], ua[i], sc.u_max, sc.du_max) for i in range(n)])
             lam_x = lam_g = None
-        u = np.vstack([u0_all[k], np.clip(plans[:, 0], np.maximum(-sc.u_max, ua - sc.du_max),
-                                          np.minimum(sc.u_max, ua + sc.du_max))])
+        u = np.vstack(
+            [
+                u0_all[k],
+                np.clip(plans[:, 0], np.maximum(-sc.u_max, ua - sc.du_max), np.minimum(sc.u_max, ua + sc.du_max)),
+            ]
+        )
         applied.append(u[1:])
         q = step(q, u)
         qs.append(q.copy())
         ua = u[1:]
-    return {"wall_ms": wall, "cpu_ms": cpu, "failures": failures, "rescues": rescues, "q": np.asarray(qs),
-            "u": np.asarray(applied), "build_s": build_s}
+    return {
+        "wall_ms": wall,
+        "cpu_ms": cpu,
+        "failures": failures,
+        "rescues": rescues,
+        "q": np.asarray(qs),
+        "u": np.asarray(applied),
+        "build_s": build_s,
+    }
 
 
 def outcome(sc: Scenario, q: np.ndarray, u: np.ndarray) -> dict:
@@ -167,8 +179,11 @@ def outcome(sc: Scenario, q: np.ndarray, u: np.ndarray) -> dict:
     e[..., 3] = wrap_angle(e[..., 3])
     window = slice(max(0, len(q) - 50), len(q))
     sep = min(horizontal_separations(qk[1:]).min() for qk in q) if len(sc.vehicles) > 1 else float("inf")
-    return {"final_position_m": float(np.max(np.linalg.norm(e[window, :, :3], axis=-1))),
-            "min_separation_m": float(sep), "violations": count_violations(u, sc.u_max, sc.du_max)}
+    return {
+        "final_position_m": float(np.max(np.linalg.norm(e[window, :, :3], axis=-1))),
+        "min_separation_m": float(sep),
+        "violations": count_violations(u, sc.u_max, sc.du_max),
+    }
 
 
 def main() -> int:
@@ -201,15 +216,35 @@ def main() -> int:
             "outcome_decentralized": o_d,
         }
         results.append(r)
-        rows.append([n, r["centralised_ms_p50"], r["decentralized_total_cpu_ms_p50"], r["decentralized_parallel_ms_p50"],
-                     r["centralised_ms_p50"] / r["decentralized_parallel_ms_p50"],
-                     f"{o_c['final_position_m']:.3f} / {o_d['final_position_m']:.3f}",
-                     f"{o_c['min_separation_m']:.2f} / {o_d['min_separation_m']:.2f}",
-                     f"{cen['failures']} / {r['decentralized_failures']}"])
+        rows.append(
+            [
+                n,
+                r["centralised_ms_p50"],
+                r["decentralized_total_cpu_ms_p50"],
+                r["decentralized_parallel_ms_p50"],
+                r["centralised_ms_p50"] / r["decentralized_parallel_ms_p50"],
+                f"{o_c['final_position_m']:.3f} / {o_d['final_position_m']:.3f}",
+                f"{o_c['min_separation_m']:.2f} / {o_d['min_separation_m']:.2f}",
+                f"{cen['failures']} / {r['decentralized_failures']}",
+            ]
+        )
         print(f"N={n} done", file=sys.stderr)
     print(f"generated grid formations, {args.steps} samples; per-sample medians; centralised / decentralized")
-    print(table(rows, ["N", "central ms", "decentr. total CPU ms", "decentr. slowest agent ms", "central / parallel",
-                       "final err m (c / d)", "min sep m (c / d)", "failures (c / d)"]))
+    print(
+        table(
+            rows,
+            [
+                "N",
+                "central ms",
+                "decentr. total CPU ms",
+                "decentr. slowest agent ms",
+                "central / parallel",
+                "final err m (c / d)",
+                "min sep m (c / d)",
+                "failures (c / d)",
+            ],
+        )
+    )
     write_json(args.out, {"machine": machine(), "steps": args.steps, "results": results})
     return 0
 

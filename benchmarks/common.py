@@ -42,9 +42,16 @@ def record_problems(scenario: Scenario) -> tuple[list[RecordedSolve], dict]:
 
         def wrapped(params, x0, lam_x0=None, lam_g0=None, _solve=solve, _vid=vid):
             res = _solve(params, x0, lam_x0, lam_g0)
-            recorded.append(RecordedSolve(_vid, params.copy(), x0.copy(),
-                                          None if lam_x0 is None else lam_x0.copy(),
-                                          None if lam_g0 is None else lam_g0.copy(), res.f))
+            recorded.append(
+                RecordedSolve(
+                    _vid,
+                    params.copy(),
+                    x0.copy(),
+                    None if lam_x0 is None else lam_x0.copy(),
+                    None if lam_g0 is None else lam_g0.copy(),
+                    res.f,
+                )
+            )
             return res
 
         solver.solve = wrapped
@@ -62,8 +69,15 @@ def time_solves(solver: NlpSolver, problems: list[RecordedSolve], *, warm_duals:
         ok.append(bool(res.success))
         costs.append(res.f)
     a = np.asarray(ms)
-    return {"p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
-            "success": int(sum(ok)), "solves": len(problems), "costs": costs, "ok": ok}
+    return {
+        "p50_ms": float(np.median(a)),
+        "p99_ms": float(np.percentile(a, 99)),
+        "max_ms": float(a.max()),
+        "success": int(sum(ok)),
+        "solves": len(problems),
+        "costs": costs,
+        "ok": ok,
+    }
 
 
 def flight_cpu_s(out: Path, metrics: dict) -> float:
@@ -79,8 +93,13 @@ def flight_cpu_s(out: Path, metrics: dict) -> float:
 def machine() -> dict:
     import os
 
-    return {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "processor": platform.processor() or platform.machine(), "environment": environment()}
+    return {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "processor": platform.processor() or platform.machine(),
+        "environment": environment(),
+    }
 
 
 def write_json(path: Path, data: dict) -> None:

@@ -55,15 +55,22 @@ class DoMpcAgent:
         e = d - d_des
         err = rho[0] * e[0] ** 2 + rho[1] * e[1] ** 2 + rho[2] * e[2] ** 2 + rho[3] * ca.sin(e[3] / 2) ** 2
         model.set_expression("err", err)
-        model.set_expression("effort", w.mu * ca.sumsqr(u) + w.sigma * ca.sumsqr(u - u_last)
-                             + w.lambda_ * w_prev * ca.sumsqr(u - u_prev))
+        model.set_expression(
+            "effort", w.mu * ca.sumsqr(u) + w.sigma * ca.sumsqr(u - u_last) + w.lambda_ * w_prev * ca.sumsqr(u - u_prev)
+        )
         r2 = scenario.collision_radius_m**2
-        model.set_expression("collision", first * (r2 - ca.sum2((others - ca.repmat(u[:2].T, others.shape[0], 1)) ** 2)))
+        model.set_expression(
+            "collision", first * (r2 - ca.sum2((others - ca.repmat(u[:2].T, others.shape[0], 1)) ** 2))
+        )
         model.set_expression("rate", u - u_last)
         model.setup()
         mpc = do_mpc.controller.MPC(model)
-        mpc.set_param(n_horizon=p, t_step=1.0, store_full_solution=False,
-                      nlpsol_opts={"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0})
+        mpc.set_param(
+            n_horizon=p,
+            t_step=1.0,
+            store_full_solution=False,
+            nlpsol_opts={"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0},
+        )
         # the stage cost at step 0 includes e(d[k]), a constant: it shifts the cost, not the optimum
         mpc.set_objective(lterm=model.aux["err"] + model.aux["effort"], mterm=model.aux["err"])
         mpc.bounds["lower", "_u", "u"] = -scenario.u_max

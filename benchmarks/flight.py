@@ -47,8 +47,22 @@ def main() -> int:
         simulate(sc)
         sim_s.append(time.perf_counter() - t0)
         with tempfile.TemporaryDirectory() as tmp:
-            res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(args.config), "--out", tmp,
-                                  "--run-id", f"bench-{r}", "--no-rerun"], capture_output=True, text=True)
+            res = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "ndmpc",
+                    "fly",
+                    str(args.config),
+                    "--out",
+                    tmp,
+                    "--run-id",
+                    f"bench-{r}",
+                    "--no-rerun",
+                ],
+                capture_output=True,
+                text=True,
+            )
             if res.returncode != 0:
                 print(res.stdout + res.stderr, file=sys.stderr)
                 return 1
@@ -58,10 +72,23 @@ def main() -> int:
             cores.append(cpu_ms[-1] / (d["fly_s"] / sc.steps * 1e3))
         if args.baseline is not None:
             with tempfile.TemporaryDirectory() as tmp:
-                res = subprocess.run([str(args.baseline / ".venv" / "bin" / "python"), "-m", "ndmpc", "fly",
-                                      str(args.baseline / "configs" / args.config.name), "--out", tmp,
-                                      "--run-id", f"base-{r}", "--no-rerun"], capture_output=True, text=True,
-                                     cwd=args.baseline)
+                res = subprocess.run(
+                    [
+                        str(args.baseline / ".venv" / "bin" / "python"),
+                        "-m",
+                        "ndmpc",
+                        "fly",
+                        str(args.baseline / "configs" / args.config.name),
+                        "--out",
+                        tmp,
+                        "--run-id",
+                        f"base-{r}",
+                        "--no-rerun",
+                    ],
+                    capture_output=True,
+                    text=True,
+                    cwd=args.baseline,
+                )
                 if res.returncode != 0:
                     print(res.stdout + res.stderr, file=sys.stderr)
                     return 1
@@ -76,23 +103,46 @@ def main() -> int:
         sample_ms.append(d["sample_ms_p50"])
         sent_b.append(d["bytes_sent_per_vehicle_sample"])
         recv_b.append(d["bytes_received_per_agent_sample"])
-    med = {k: float(np.median(v)) for k, v in dict(simulate_s=sim_s, fly_s=fly_s, launch_to_first_sample_s=launch_s,
-                                                    messaging_ms_per_sample=msg_ms, compute_ms_per_sample=comp_ms,
-                                                    sample_ms=sample_ms,
-                                                    bytes_sent_per_vehicle_sample=sent_b,
-                                                    bytes_received_per_agent_sample=recv_b,
-                                                    cpu_ms_per_sample=cpu_ms, cores_busy=cores).items()}
+    med = {
+        k: float(np.median(v))
+        for k, v in dict(
+            simulate_s=sim_s,
+            fly_s=fly_s,
+            launch_to_first_sample_s=launch_s,
+            messaging_ms_per_sample=msg_ms,
+            compute_ms_per_sample=comp_ms,
+            sample_ms=sample_ms,
+            bytes_sent_per_vehicle_sample=sent_b,
+            bytes_received_per_agent_sample=recv_b,
+            cpu_ms_per_sample=cpu_ms,
+            cores_busy=cores,
+        ).items()
+    }
     med["fly_over_simulate"] = med["fly_s"] / med["simulate_s"]
     if base_fly_s:
-        med |= {"baseline_fly_s": float(np.median(base_fly_s)), "baseline_sample_ms": float(np.median(base_sample_ms)),
-                "baseline_cpu_ms_per_sample": float(np.median(base_cpu_ms))}
+        med |= {
+            "baseline_fly_s": float(np.median(base_fly_s)),
+            "baseline_sample_ms": float(np.median(base_sample_ms)),
+            "baseline_cpu_ms_per_sample": float(np.median(base_cpu_ms)),
+        }
         med["fly_over_baseline"] = med["fly_s"] / med["baseline_fly_s"]
-    print(f"{sc.name}: {sc.steps} samples, {len(sc.vehicles)} agents; medians of {args.repeats} repeats "
-          "(fly without the Rerun recording)")
+    print(
+        f"{sc.name}: {sc.steps} samples, {len(sc.vehicles)} agents; medians of {args.repeats} repeats "
+        "(fly without the Rerun recording)"
+    )
     print(table([[k, v] for k, v in med.items()], ["figure", "value"]))
-    write_json(args.out, {"machine": machine(), "config": str(args.config.name), "repeats": args.repeats,
-                          "median": med, "raw": dict(simulate_s=sim_s, fly_s=fly_s, launch_s=launch_s,
-                                                     messaging_ms=msg_ms, baseline_fly_s=base_fly_s)})
+    write_json(
+        args.out,
+        {
+            "machine": machine(),
+            "config": str(args.config.name),
+            "repeats": args.repeats,
+            "median": med,
+            "raw": dict(
+                simulate_s=sim_s, fly_s=fly_s, launch_s=launch_s, messaging_ms=msg_ms, baseline_fly_s=base_fly_s
+            ),
+        },
+    )
     return 0
 
 

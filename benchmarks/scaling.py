@@ -31,14 +31,24 @@ from ndmpc.scenarios import grid_scenario
 
 
 def fly_once(cfg: Path, out: Path, n: int) -> dict:
-    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
-                         capture_output=True, text=True, timeout=3600)
+    res = subprocess.run(
+        [sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
     if res.returncode != 0:
         raise RuntimeError(f"fly N={n} failed:\n{res.stdout[-3000:]}{res.stderr[-3000:]}")
     m = json.loads((out / "metrics.json").read_text())
-    agents = [json.loads(log.read_text().strip().splitlines()[-1]) for log in sorted((out / "logs").glob("agent_*.log"))]
-    return {"metrics": m, "peak_rss_mib": [a["peak_rss_mib"] for a in agents],
-            "agent_cpu_s": [a["cpu_s_flying"] for a in agents], "cpu_s": flight_cpu_s(out, m)}
+    agents = [
+        json.loads(log.read_text().strip().splitlines()[-1]) for log in sorted((out / "logs").glob("agent_*.log"))
+    ]
+    return {
+        "metrics": m,
+        "peak_rss_mib": [a["peak_rss_mib"] for a in agents],
+        "agent_cpu_s": [a["cpu_s_flying"] for a in agents],
+        "cpu_s": flight_cpu_s(out, m),
+    }
 
 
 def main() -> int:
@@ -83,27 +93,62 @@ def main() -> int:
             }
             row["cores_busy"] = row["cpu_ms_per_sample"] / row["fly_ms_per_sample"]
             results.append(row)
-            rows.append([n, row["simulate_ms_per_sample"], row["fly_ms_per_sample"], row["messaging_ms_per_sample"],
-                         row["launch_to_first_sample_s"], row["peak_rss_mib_per_agent"],
-                         row["agent_cpu_ms_per_sample"], f"{row['collision_set_max']}/{row['collision_set_median']:g}",
-                         row["bytes_sent_per_vehicle_sample"], row["bytes_received_per_agent_sample"],
-                         row["tick_bytes_per_vehicle_sample"], row["cpu_ms_per_sample"], row["cores_busy"],
-                         f"{row['solver_failures']}/{row['deadline_misses']}"])
+            rows.append(
+                [
+                    n,
+                    row["simulate_ms_per_sample"],
+                    row["fly_ms_per_sample"],
+                    row["messaging_ms_per_sample"],
+                    row["launch_to_first_sample_s"],
+                    row["peak_rss_mib_per_agent"],
+                    row["agent_cpu_ms_per_sample"],
+                    f"{row['collision_set_max']}/{row['collision_set_median']:g}",
+                    row["bytes_sent_per_vehicle_sample"],
+                    row["bytes_received_per_agent_sample"],
+                    row["tick_bytes_per_vehicle_sample"],
+                    row["cpu_ms_per_sample"],
+                    row["cores_busy"],
+                    f"{row['solver_failures']}/{row['deadline_misses']}",
+                ]
+            )
             print(f"N={n} done", file=sys.stderr)
     print(f"generated grid formations, {args.steps} samples each; fly without recording")
-    print(table(rows, ["N", "simulate ms/sample", "fly ms/sample", "messaging ms", "launch s", "RSS MiB/agent",
-                       "agent CPU ms/sample", "coll. set max/med", "B sent/veh", "B recv/agent", "tick B",
-                       "CPU ms/sample", "cores busy", "failures/misses"]))
+    print(
+        table(
+            rows,
+            [
+                "N",
+                "simulate ms/sample",
+                "fly ms/sample",
+                "messaging ms",
+                "launch s",
+                "RSS MiB/agent",
+                "agent CPU ms/sample",
+                "coll. set max/med",
+                "B sent/veh",
+                "B recv/agent",
+                "tick B",
+                "CPU ms/sample",
+                "cores busy",
+                "failures/misses",
+            ],
+        )
+    )
     by_n = {r["n"]: r for r in results}
-    for key, a, b, what in (("agent_cpu_ms_per_sample", 10, 100, "CPU per agent per sample"),
-                            ("bytes_received_per_agent_sample", 25, 100, "bytes an agent receives per sample"),
-                            ("tick_bytes_per_vehicle_sample", 5, 50, "tick size")):
+    for key, a, b, what in (
+        ("agent_cpu_ms_per_sample", 10, 100, "CPU per agent per sample"),
+        ("bytes_received_per_agent_sample", 25, 100, "bytes an agent receives per sample"),
+        ("tick_bytes_per_vehicle_sample", 5, 50, "tick size"),
+    ):
         if a in by_n and b in by_n:
             print(f"{what}: N = {b} / N = {a} = {by_n[b][key] / by_n[a][key]:.2f}")
     ns = np.array([r["n"] for r in results], float)
     if len(ns) >= 2:
-        for key, what in (("fly_ms_per_sample", "fly per-sample time"), ("simulate_ms_per_sample", "simulate per-sample time"),
-                          ("cpu_ms_per_sample", "fly CPU per sample")):
+        for key, what in (
+            ("fly_ms_per_sample", "fly per-sample time"),
+            ("simulate_ms_per_sample", "simulate per-sample time"),
+            ("cpu_ms_per_sample", "fly CPU per sample"),
+        ):
             slope = np.polyfit(np.log(ns), np.log([r[key] for r in results]), 1)[0]
             print(f"{what} grows as N^{slope:.2f} over N = {int(ns[0])}..{int(ns[-1])}")
     write_json(args.out, {"machine": machine(), "steps": args.steps, "results": results})

@@ -71,11 +71,18 @@ class Slsqp:
             J = np.asarray(ca.densify(self.gj(x, params)[1]))
             return np.vstack([J[fin_lo], -J[fin_hi]])
 
-        bounds = [(a if np.isfinite(a) else None, b if np.isfinite(b) else None)
-                  for a, b in zip(pr.lbx, pr.ubx, strict=True)]
-        res = self.minimize(f, np.clip(x0, pr.lbx, pr.ubx), jac=True, method="SLSQP", bounds=bounds,
-                            constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
-                            options={"maxiter": 200, "ftol": 1e-10})
+        bounds = [
+            (a if np.isfinite(a) else None, b if np.isfinite(b) else None) for a, b in zip(pr.lbx, pr.ubx, strict=True)
+        ]
+        res = self.minimize(
+            f,
+            np.clip(x0, pr.lbx, pr.ubx),
+            jac=True,
+            method="SLSQP",
+            bounds=bounds,
+            constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac}],
+            options={"maxiter": 200, "ftol": 1e-10},
+        )
         return bool(res.success), float(res.fun)
 
 
@@ -87,8 +94,15 @@ def main() -> int:
     sc = paper()
     problems, ctrls = record_problems(sc)
     problem = next(iter(ctrls.values())).problem
-    tuned = {"ipopt": {"warm_start_init_point": "yes", "mu_init": 1e-3, "warm_start_bound_push": 1e-6,
-                       "warm_start_mult_bound_push": 1e-6, "tol": 1e-8}}
+    tuned = {
+        "ipopt": {
+            "warm_start_init_point": "yes",
+            "mu_init": 1e-3,
+            "warm_start_bound_push": 1e-6,
+            "warm_start_mult_bound_push": 1e-6,
+            "tol": 1e-8,
+        }
+    }
     solvers = {
         "fast path (sqp+daqp as C, ctypes)": (CompiledSqp(problem, sc.solver.max_iter), True),
         "sqp+daqp in CasADi (compiled fns)": (NlpSolver(problem, "sqp", sc.solver.max_iter, jit=True), True),
@@ -97,8 +111,14 @@ def main() -> int:
         # the reference of "the same solution": tight, and without Ipopt's default relaxation of
         # every bound by 1e-8 (which lowers its cost below the exact problem's)
         "ipopt reference (tol 1e-10, exact bounds)": (
-            NlpSolver(problem, "ipopt", 500, options={"ipopt": {"tol": 1e-10, "acceptable_tol": 1e-10,
-                                                                 "bound_relax_factor": 0.0}}), False),
+            NlpSolver(
+                problem,
+                "ipopt",
+                500,
+                options={"ipopt": {"tol": 1e-10, "acceptable_tol": 1e-10, "bound_relax_factor": 0.0}},
+            ),
+            False,
+        ),
     }
     results = {name: time_solves(s, problems, warm_duals=duals) for name, (s, duals) in solvers.items()}
     fast = solvers["fast path (sqp+daqp as C, ctypes)"][0]
@@ -122,8 +142,14 @@ def main() -> int:
             costs.append(cost)
         a = np.asarray(ms)
         results[f"scipy SLSQP (every {args.slsqp_every}th)"] = {
-            "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
-            "success": ok, "solves": len(subset), "costs": costs, "subset_every": args.slsqp_every}
+            "p50_ms": float(np.median(a)),
+            "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()),
+            "success": ok,
+            "solves": len(subset),
+            "costs": costs,
+            "subset_every": args.slsqp_every,
+        }
     try:
         from benchmarks.dompc import DoMpcAgent
 
@@ -140,9 +166,14 @@ def main() -> int:
             ms.append((time.perf_counter() - t0) * 1e3)
         a = np.asarray(ms)
         results["do-mpc (Ipopt; without (25b)-(25d))"] = {
-            "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max()),
-            "success": ok, "solves": len(problems), "costs": [float("nan")] * len(problems),
-            "note": "a nearby problem: do-mpc cannot express the auxiliary a, S of (25b)-(25d)"}
+            "p50_ms": float(np.median(a)),
+            "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max()),
+            "success": ok,
+            "solves": len(problems),
+            "costs": [float("nan")] * len(problems),
+            "note": "a nearby problem: do-mpc cannot express the auxiliary a, S of (25b)-(25d)",
+        }
     base = results["fast path (sqp+daqp as C, ctypes)"]
     ref_all = np.asarray(results["ipopt (CasADi defaults)"]["costs"])
     rows = []
@@ -150,15 +181,28 @@ def main() -> int:
         ref_cost = ref_all[:: r.get("subset_every", 1)]
         rel = np.abs(np.asarray(r["costs"]) - ref_cost) / np.maximum(1.0, np.abs(ref_cost))
         r["cost_rel_diff_to_ipopt_p99"] = float(np.percentile(rel, 99))
-        rows.append([name, r["p50_ms"], r["p99_ms"], r["max_ms"], f"{r['success']}/{r['solves']}",
-                     r["p50_ms"] / base["p50_ms"], r["cost_rel_diff_to_ipopt_p99"]])
+        rows.append(
+            [
+                name,
+                r["p50_ms"],
+                r["p99_ms"],
+                r["max_ms"],
+                f"{r['success']}/{r['solves']}",
+                r["p50_ms"] / base["p50_ms"],
+                r["cost_rel_diff_to_ipopt_p99"],
+            ]
+        )
         del r["costs"]
         r.pop("ok", None)
-    print(f"{len(problems)} local problems recorded from configs/paper.yaml ({sc.horizon=}, "
-          f"{len(sc.vehicles)} agents), solved once each by every solver in this run")
+    print(
+        f"{len(problems)} local problems recorded from configs/paper.yaml ({sc.horizon=}, "
+        f"{len(sc.vehicles)} agents), solved once each by every solver in this run"
+    )
     print(table(rows, ["solver", "p50 ms", "p99 ms", "max ms", "success", "p50 / fast", "cost rel diff p99"]))
-    print(f"fast path: {fast.resolves} solves needed the second call (complementarity), timed within their solve; "
-          f"the same cost as the reference (1e-6 relative) on {same} of the {len(both)} problems both solved")
+    print(
+        f"fast path: {fast.resolves} solves needed the second call (complementarity), timed within their solve; "
+        f"the same cost as the reference (1e-6 relative) on {same} of the {len(both)} problems both solved"
+    )
     robust = robust_formulation(sc, results["fast path (sqp+daqp as C, ctypes)"], problem)
     write_json(args.out, {"machine": machine(), "problems": len(problems), "results": results, "robust": robust})
     return 0
@@ -169,19 +213,30 @@ def robust_formulation(sc, paper_fast: dict, paper_problem) -> dict:
     rsc = sc.model_copy(update={"options": sc.options.model_copy(update={"formulation": "robust"})})
     problems, ctrls = record_problems(rsc)
     problem = next(iter(ctrls.values())).problem
-    solvers = {"robust: fast path (sqp+daqp as C, ctypes)": (CompiledSqp(problem, rsc.solver.max_iter), True),
-               "robust: ipopt (CasADi defaults)": (NlpSolver(problem, "ipopt", 3000, ipopt_defaults=True), False)}
+    solvers = {
+        "robust: fast path (sqp+daqp as C, ctypes)": (CompiledSqp(problem, rsc.solver.max_iter), True),
+        "robust: ipopt (CasADi defaults)": (NlpSolver(problem, "ipopt", 3000, ipopt_defaults=True), False),
+    }
     out = {name: time_solves(s, problems, warm_duals=duals) for name, (s, duals) in solvers.items()}
-    rows = [["paper: fast path (the first table)", paper_fast["p50_ms"], paper_fast["p99_ms"], paper_fast["max_ms"],
-             f"{paper_fast['success']}/{paper_fast['solves']}"]]
+    rows = [
+        [
+            "paper: fast path (the first table)",
+            paper_fast["p50_ms"],
+            paper_fast["p99_ms"],
+            paper_fast["max_ms"],
+            f"{paper_fast['success']}/{paper_fast['solves']}",
+        ]
+    ]
     for name, r in out.items():
         rows.append([name, r["p50_ms"], r["p99_ms"], r["max_ms"], f"{r['success']}/{r['solves']}"])
         del r["costs"], r["ok"]
     recoveries = sum(c.stats.recoveries for c in ctrls.values())
-    print(f"\nthe robust formulation on the same scenario: {len(problems)} nominal problems "
-          f"({problem.shape.n_x} variables, {problem.g.shape[0]} constraints; paper: {paper_problem.shape.n_x}, "
-          f"{paper_problem.g.shape[0]}), "
-          f"{recoveries} recovery solves in the flight")
+    print(
+        f"\nthe robust formulation on the same scenario: {len(problems)} nominal problems "
+        f"({problem.shape.n_x} variables, {problem.g.shape[0]} constraints; paper: {paper_problem.shape.n_x}, "
+        f"{paper_problem.g.shape[0]}), "
+        f"{recoveries} recovery solves in the flight"
+    )
     print(table(rows, ["solver", "p50 ms", "p99 ms", "max ms", "success"]))
     return {"problems": len(problems), "recoveries": recoveries, "results": out}
 

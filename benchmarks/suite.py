@@ -43,9 +43,15 @@ def main() -> int:
     args = ap.parse_args()
     scenarios = scenario_jobs([])
     robust = perturbed_jobs(scenarios, args.perturb)
-    rows = run_jobs(robust + [paper_variant(j) for j in scenarios], workers=args.jobs,
-                    on_row=lambda r: print(f"  {r['scenario']}: {'passed' if r['passed'] else 'FAILED'} "
-                                           f"({r['wall_s']:.0f} s)", file=sys.stderr, flush=True))
+    rows = run_jobs(
+        robust + [paper_variant(j) for j in scenarios],
+        workers=args.jobs,
+        on_row=lambda r: print(
+            f"  {r['scenario']}: {'passed' if r['passed'] else 'FAILED'} ({r['wall_s']:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        ),
+    )
     by_name = {r["scenario"]: r for r in rows}
     summary = write_report([by_name[j.name] for j in robust], args.out.parent / "suite")
     verdicts = {v["scenario"]: v for v in scenario_verdicts([by_name[j.name] for j in robust])}
@@ -53,31 +59,73 @@ def main() -> int:
     for j in scenarios:
         v, r, p = verdicts[j.name], by_name[j.name], by_name[f"{j.name}-paper"]
         variants = [by_name[f"{j.name}{VARIANT_SEP}{i}"] for i in range(1, args.perturb + 1)] + [r]
-        table_rows.append([j.name, r["N"], f"{v['variants_passed']}/{v['variants']}", v["min_separation_m"],
-                           "-" if v["reform_s"] is None else round(v["reform_s"]), r["solve_ms_p50"],
-                           max(x["solve_ms_p99"] for x in variants), sum(x["failures"] for x in variants),
-                           v["last_resorts_max"], "yes" if p["passed"] else "NO", p["solve_ms_p50"],
-                           p["solve_ms_p99"], p["failures"]])
-    print(table(table_rows, ["scenario", "N", "robust passed", "min sep m", "re-formed s", "p50 ms", "p99 ms",
-                             "failures", "last resorts (max)", "paper passed", "p50 ms", "p99 ms", "failures"]))
+        table_rows.append(
+            [
+                j.name,
+                r["N"],
+                f"{v['variants_passed']}/{v['variants']}",
+                v["min_separation_m"],
+                "-" if v["reform_s"] is None else round(v["reform_s"]),
+                r["solve_ms_p50"],
+                max(x["solve_ms_p99"] for x in variants),
+                sum(x["failures"] for x in variants),
+                v["last_resorts_max"],
+                "yes" if p["passed"] else "NO",
+                p["solve_ms_p50"],
+                p["solve_ms_p99"],
+                p["failures"],
+            ]
+        )
+    print(
+        table(
+            table_rows,
+            [
+                "scenario",
+                "N",
+                "robust passed",
+                "min sep m",
+                "re-formed s",
+                "p50 ms",
+                "p99 ms",
+                "failures",
+                "last resorts (max)",
+                "paper passed",
+                "p50 ms",
+                "p99 ms",
+                "failures",
+            ],
+        )
+    )
     rob = [by_name[j.name] for j in robust]
     pap = [by_name[f"{j.name}-paper"] for j in scenarios]
     totals = {
-        "robust": {"scenarios_passed": summary["passed"], "scenarios": summary["scenarios"],
-                   "perturbed_variants": args.perturb, "flights": len(rob),
-                   "passed": sum(r["passed"] for r in rob), "failures": sum(r["failures"] for r in rob),
-                   "solves": sum(r["solves"] for r in rob), "last_resorts": sum(r["last_resorts"] for r in rob),
-                   "solve_ms_p50_median": float(np.median([r["solve_ms_p50"] for r in rob])),
-                   "solve_ms_p99_median": float(np.median([r["solve_ms_p99"] for r in rob]))},
-        "paper": {"passed": sum(r["passed"] for r in pap), "failures": sum(r["failures"] for r in pap),
-                  "solves": sum(r["solves"] for r in pap),
-                  "solve_ms_p50_median": float(np.median([r["solve_ms_p50"] for r in pap])),
-                  "solve_ms_p99_median": float(np.median([r["solve_ms_p99"] for r in pap]))},
+        "robust": {
+            "scenarios_passed": summary["passed"],
+            "scenarios": summary["scenarios"],
+            "perturbed_variants": args.perturb,
+            "flights": len(rob),
+            "passed": sum(r["passed"] for r in rob),
+            "failures": sum(r["failures"] for r in rob),
+            "solves": sum(r["solves"] for r in rob),
+            "last_resorts": sum(r["last_resorts"] for r in rob),
+            "solve_ms_p50_median": float(np.median([r["solve_ms_p50"] for r in rob])),
+            "solve_ms_p99_median": float(np.median([r["solve_ms_p99"] for r in rob])),
+        },
+        "paper": {
+            "passed": sum(r["passed"] for r in pap),
+            "failures": sum(r["failures"] for r in pap),
+            "solves": sum(r["solves"] for r in pap),
+            "solve_ms_p50_median": float(np.median([r["solve_ms_p50"] for r in pap])),
+            "solve_ms_p99_median": float(np.median([r["solve_ms_p99"] for r in pap])),
+        },
     }
-    print(f"robust: {summary['passed']} of {summary['scenarios']} scenarios passed every variant ({totals['robust']['passed']} "
-          f"of {len(rob)} flights), {totals['robust']['failures']} failed solves of "
-          f"{totals['robust']['solves']}; paper: {totals['paper']['passed']} of {len(pap)} passed, "
-          f"{totals['paper']['failures']} failed solves of {totals['paper']['solves']}")
+    print(
+        f"robust: {summary['passed']} of {summary['scenarios']} scenarios passed every variant "
+        f"({totals['robust']['passed']} "
+        f"of {len(rob)} flights), {totals['robust']['failures']} failed solves of "
+        f"{totals['robust']['solves']}; paper: {totals['paper']['passed']} of {len(pap)} passed, "
+        f"{totals['paper']['failures']} failed solves of {totals['paper']['solves']}"
+    )
     for r in rows:
         r.pop("along_the_tree", None)
     write_json(args.out, {"machine": machine(), "summary": summary, "totals": totals, "rows": rows})

@@ -25,7 +25,7 @@ SRC = ROOT / "src"
 
 # lowest first: a module may import modules of its own layer (no circle) and of lower ones
 LAYERS = [
-    "ndmpc ndmpc.errors ndmpc.env ndmpc.provenance",
+    "ndmpc.errors ndmpc.env ndmpc.provenance ndmpc.defaults",
     "ndmpc.config",
     "ndmpc.model ndmpc.scenarios",
     "ndmpc.formation",
@@ -33,6 +33,7 @@ LAYERS = [
     "ndmpc.plant ndmpc.bus ndmpc.output",
     "ndmpc.flight",
     "ndmpc.suite",
+    "ndmpc.api ndmpc",
     "ndmpc.cli ndmpc.__main__",
 ]
 
@@ -126,8 +127,12 @@ def main(argv: list[str] | None = None) -> int:
     graph = {m: imports(m, p, set(mods)) for m, p in mods.items()}
     found = circles(graph)
     unplaced = sorted(m for m in mods if layer_of(m, layers) < 0)
-    upward = sorted((a, b) for a, targets in graph.items() for b in targets
-                    if layer_of(a, layers) >= 0 and layer_of(b, layers) > layer_of(a, layers))
+    upward = sorted(
+        (a, b)
+        for a, targets in graph.items()
+        for b in targets
+        if layer_of(a, layers) >= 0 and layer_of(b, layers) > layer_of(a, layers)
+    )
     print(f"{len(mods)} modules, {sum(len(t) for t in graph.values())} imports")
     if args.edges:
         for a in sorted(graph):

@@ -64,8 +64,11 @@ def require_program(program: str) -> str:
         package = system_packages().get(program)
         if package is None:
             pytest.fail(f"{program} is missing and not declared in {SYSTEM_PACKAGES.relative_to(ROOT)}")
-        group = next(line.split()[1] for line in SYSTEM_PACKAGES.read_text().splitlines()
-                     if line.split()[:1] == [package])
-        pytest.fail(f"{program} is missing: its package {package} is installed by "
-                    f"`scripts/install-system-packages {group}` (.ci/run does it)")
+        group = next(
+            line.split()[1] for line in SYSTEM_PACKAGES.read_text().splitlines() if line.split()[:1] == [package]
+        )
+        pytest.fail(
+            f"{program} is missing: its package {package} is installed by "
+            f"`scripts/install-system-packages {group}` (.ci/run does it)"
+        )
     return path

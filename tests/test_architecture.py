@@ -39,7 +39,7 @@ def test_the_vehicle_side_imports_nothing_of_the_supervisor() -> None:
                 todo.append(nxt)
         return seen
 
-    for vehicle_side in ("ndmpc.flight.agent", "ndmpc.flight.leader", "ndmpc.control.agent"):
+    for vehicle_side in ("ndmpc.flight.agent_process", "ndmpc.flight.leader_process", "ndmpc.control.agent"):
         forbidden = {m for m in reach(vehicle_side) if m.startswith(("ndmpc.plant", "ndmpc.flight.supervisor"))}
         assert not forbidden, (vehicle_side, forbidden)
 
@@ -50,6 +50,7 @@ def test_a_circle_and_an_upward_import_are_found(tmp_path) -> None:
     assert g.circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     layers = tmp_path / "layers.txt"
     layers.write_text("ndmpc.cli\nndmpc.config ndmpc.errors ndmpc.env ndmpc\n")  # cli lowest: everything points up
-    res = subprocess.run([sys.executable, str(SCRIPT), "--layers", str(layers)], capture_output=True, text=True,
-                         timeout=60)
+    res = subprocess.run(
+        [sys.executable, str(SCRIPT), "--layers", str(layers)], capture_output=True, text=True, timeout=60
+    )
     assert res.returncode == 1 and "ndmpc.cli (layer 0) -> ndmpc.config (layer 1)" in res.stdout, res.stdout

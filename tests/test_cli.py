@@ -26,8 +26,9 @@ def ndmpc(*argv: str, timeout: float = 120, key: bool = True) -> subprocess.Comp
     env = {k: v for k, v in os.environ.items() if k not in ("NDMPC_FLIGHT_KEY", "NDMPC_KEY_FILE")}
     if key:
         env["NDMPC_FLIGHT_KEY"] = "ab" * 32
-    return subprocess.run([sys.executable, "-m", "ndmpc", *argv], capture_output=True, text=True, timeout=timeout,
-                          env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "ndmpc", *argv], capture_output=True, text=True, timeout=timeout, env=env
+    )
 
 
 def assert_user_error(res: subprocess.CompletedProcess, *fragments: str) -> None:
@@ -43,42 +44,65 @@ def assert_user_error(res: subprocess.CompletedProcess, *fragments: str) -> None
 def test_a_config_error_is_one_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nsteps: 3\nhorizon: [1]\n")
-    assert_user_error(ndmpc("check", str(bad)), "not a valid scenario", "sample_time_s: Field required",
-                      "horizon: Input should be a valid integer")
+    assert_user_error(
+        ndmpc("check", str(bad)),
+        "not a valid scenario",
+        "sample_time_s: Field required",
+        "horizon: Input should be a valid integer",
+    )
 
 
 def test_a_missing_config_names_the_bundled_ones() -> None:
-    assert_user_error(ndmpc("simulate", "no-such-scenario", "--out", "/tmp/x"), "no such file", "bundled: ",
-                      "paper")
+    assert_user_error(ndmpc("simulate", "no-such-scenario", "--out", "/tmp/x"), "no such file", "bundled: ", "paper")
 
 
 def test_an_unknown_vehicle_id() -> None:
-    assert_user_error(ndmpc("agent", "--config", "paper", "--id", "9", "--connect", "tcp/127.0.0.1:1"),
-                      "--id 9", "no vehicle 9", "its vehicles: 1, 2, 3, 4, 5")
+    assert_user_error(
+        ndmpc("agent", "--config", "paper", "--id", "9", "--connect", "tcp/127.0.0.1:1"),
+        "--id 9",
+        "no vehicle 9",
+        "its vehicles: 1, 2, 3, 4, 5",
+    )
 
 
 def test_an_endpoint_without_a_protocol() -> None:
-    assert_user_error(ndmpc("leader", "--config", "paper", "--connect", "127.0.0.1:7447"),
-                      "needs a protocol", "tcp/127.0.0.1:7447")
+    assert_user_error(
+        ndmpc("leader", "--config", "paper", "--connect", "127.0.0.1:7447"), "needs a protocol", "tcp/127.0.0.1:7447"
+    )
 
 
 def test_an_unreachable_router() -> None:
     port = free_tcp_port()
-    assert_user_error(ndmpc("leader", "--config", "paper", "--connect", f"tcp/127.0.0.1:{port}",
-                            "--no-multicast-scouting", "--connect-timeout", "1"),
-                      "no zenoh router reachable", f"tcp/127.0.0.1:{port}", "ndmpc router")
+    assert_user_error(
+        ndmpc(
+            "leader",
+            "--config",
+            "paper",
+            "--connect",
+            f"tcp/127.0.0.1:{port}",
+            "--no-multicast-scouting",
+            "--connect-timeout",
+            "1",
+        ),
+        "no zenoh router reachable",
+        f"tcp/127.0.0.1:{port}",
+        "ndmpc router",
+    )
 
 
 def test_a_process_without_a_flight_key() -> None:
-    assert_user_error(ndmpc("leader", "--config", "paper", "--connect", "tcp/127.0.0.1:1", key=False),
-                      "no flight key", "--key-file", "ndmpc make-key")
+    assert_user_error(
+        ndmpc("leader", "--config", "paper", "--connect", "tcp/127.0.0.1:1", key=False),
+        "no flight key",
+        "--key-file",
+        "ndmpc make-key",
+    )
 
 
 def test_a_folder_that_holds_a_flight_already(tmp_path: Path) -> None:
     assert ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet").returncode == 0
     before = (tmp_path / "metrics.json").read_text()
-    assert_user_error(ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet"), "holds a flight already",
-                      "--force")
+    assert_user_error(ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet"), "holds a flight already", "--force")
     assert (tmp_path / "metrics.json").read_text() == before  # nothing recorded was touched
     assert ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet", "--force").returncode == 0
 
@@ -117,8 +141,12 @@ def test_a_bad_run_id_is_an_argument_error() -> None:
 def test_every_argument_has_help_and_version() -> None:
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    missing = [f"{name} {action.dest}" for name, p in sub.choices.items() for action in p._actions
-               if not isinstance(action, argparse._HelpAction) and not action.help]
+    missing = [
+        f"{name} {action.dest}"
+        for name, p in sub.choices.items()
+        for action in p._actions
+        if not isinstance(action, argparse._HelpAction) and not action.help
+    ]
     assert missing == []
     assert "(default: 50)" in sub.choices["fly"].format_help()  # defaults are shown
     res = ndmpc("--version")

@@ -180,8 +180,9 @@ def test_fast_path_against_the_reference_optimum(recorded) -> None:
     fast = CompiledSqp(problem, sc.solver.max_iter)
     # bound_relax_factor 0: by default Ipopt relaxes every bound by 1e-8, which, with
     # multipliers of order 100, lowers its cost by 1e-6 relative below the exact problem's
-    ref = NlpSolver(problem, "ipopt", 500,
-                    options={"ipopt": {"tol": 1e-10, "acceptable_tol": 1e-10, "bound_relax_factor": 0.0}})
+    ref = NlpSolver(
+        problem, "ipopt", 500, options={"ipopt": {"tol": 1e-10, "acceptable_tol": 1e-10, "bound_relax_factor": 0.0}}
+    )
     same = compared = binding_collision = binding_contraction = ref_stuck = 0
     n_rate = 4 * sc.horizon
     for params, x0, lx, lg in problems:

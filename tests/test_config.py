@@ -120,7 +120,7 @@ def test_fuzzed_configs_never_raise_anything_but_config_errors() -> None:
             parse_scenario(data)
         except ConfigError as err:
             refused += 1
-            assert str(err).strip() and "Traceback" not in str(err)
+            assert str(err).strip() and "Traceback" not in str(err)  # noqa: PT017 (a fuzz loop: most inputs are refused)
     assert refused > 300
 
 
@@ -139,7 +139,10 @@ def test_configs_that_used_to_crash_or_mislead_are_refused_by_name(tmp_path) -> 
         (text.replace("steps: 80", "steps: true"), "steps: Input should be a valid integer"),
         (text.replace("a_max: [0.25, 0.25, 0.25, 0.005]", "a_max: [.nan, 0.25, 0.25, 0.005]"), "finite number"),
         (text.replace("rho: [10, 10, 10, 200]", "rho: [.inf, 10, 10, 200]"), "finite number"),
-        (text.replace("start: [-2.0, 1.0, 9.0, 0.0]", "start: [1.0e+308, 1.0, 9.0, 0.0]"), "less than or equal to 1000000"),
+        (
+            text.replace("start: [-2.0, 1.0, 9.0, 0.0]", "start: [1.0e+308, 1.0, 9.0, 0.0]"),
+            "less than or equal to 1000000",
+        ),
         (text.replace("{id: 2, leader: 1", "{id: 100000000000000000000, leader: 1"), "id: Input should be less than"),
         (text.replace("horizon: 3", "horizon: 50"), "horizon: at most 20: the generated solver grows"),
     ]

@@ -29,7 +29,12 @@ def news_for(ctrl: AgentController, q_leader, others: dict[int, np.ndarray], k: 
     return news
 
 
-FAR = {1: [1000.0, 1000.0, 10, 0], 3: [-1000.0, 1000.0, 10, 0], 4: [1000.0, -1000.0, 10, 0], 5: [-1000.0, -1000.0, 10, 0]}
+FAR = {
+    1: [1000.0, 1000.0, 10, 0],
+    3: [-1000.0, 1000.0, 10, 0],
+    4: [1000.0, -1000.0, 10, 0],
+    5: [-1000.0, -1000.0, 10, 0],
+}
 
 
 def test_rate_and_box_bind_far_from_target() -> None:
@@ -94,11 +99,14 @@ def test_contraction_constraint_binds() -> None:
     assert min(slack) == pytest.approx(0.0, abs=1e-5)  # nu |a|^2 pushes a down onto the bound
 
 
-@pytest.mark.parametrize("weight, measure", [
-    ("mu", lambda plan, prev: np.abs(plan[:, :3]).sum()),
-    ("lambda", lambda plan, prev: np.abs(plan[:-1] - prev[1:]).sum()),
-    ("sigma", lambda plan, prev: np.abs(np.diff(plan, axis=0)).sum()),
-])
+@pytest.mark.parametrize(
+    "weight, measure",
+    [
+        ("mu", lambda plan, prev: np.abs(plan[:, :3]).sum()),
+        ("lambda", lambda plan, prev: np.abs(plan[:-1] - prev[1:]).sum()),
+        ("sigma", lambda plan, prev: np.abs(np.diff(plan, axis=0)).sum()),
+    ],
+)
 def test_weights_act(weight: str, measure) -> None:
     """Raising mu shrinks the inputs, lambda pulls the plan to the previous one, sigma smooths it."""
     q_own = np.array([0.0, 0.0, 10.0, 0.0])

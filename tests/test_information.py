@@ -23,8 +23,9 @@ def test_stale_data_means_a_stopped_vehicle() -> None:
 
 def test_predictions_of_many_vehicles_at_once_equal_one_by_one() -> None:
     rng = np.random.default_rng(3)
-    msgs = [Broadcast(v, int(rng.integers(0, 12)), rng.normal(size=4), rng.normal(size=(3, 4)) * 0.3)
-            for v in range(1, 9)]
+    msgs = [
+        Broadcast(v, int(rng.integers(0, 12)), rng.normal(size=4), rng.normal(size=(3, 4)) * 0.3) for v in range(1, 9)
+    ]
     for k, hold_age in ((12, 4), (15, 2), (11, 20)):
         q, future = predict_aged_many(msgs, k, 4, hold_age)
         for n, msg in enumerate(msgs):

@@ -22,8 +22,9 @@ def test_rotation_is_orthogonal_and_inverse() -> None:
     v = rng.normal(size=(50, 4))
     back = rotate_earth_to_body(psi, rotate_body_to_earth(psi, v))
     np.testing.assert_allclose(back, v, atol=1e-12)
-    np.testing.assert_allclose(np.linalg.norm(rotate_body_to_earth(psi, v)[:, :2], axis=1),
-                               np.linalg.norm(v[:, :2], axis=1), atol=1e-12)
+    np.testing.assert_allclose(
+        np.linalg.norm(rotate_body_to_earth(psi, v)[:, :2], axis=1), np.linalg.norm(v[:, :2], axis=1), atol=1e-12
+    )
     # z and psi pass through
     np.testing.assert_array_equal(rotate_body_to_earth(psi, v)[:, 2:], v[:, 2:])
 
@@ -56,6 +57,8 @@ def test_displacement_in_follower_frame() -> None:
     np.testing.assert_allclose(d, [5.0, 0.0, 1.0, 1.0 - np.pi / 2], atol=1e-12)
 
 
-@pytest.mark.parametrize("angle, wrapped", [(np.pi, np.pi), (-np.pi, np.pi), (3 * np.pi, np.pi), (0.5, 0.5), (-7.0, -7.0 + 2 * np.pi)])
+@pytest.mark.parametrize(
+    "angle, wrapped", [(np.pi, np.pi), (-np.pi, np.pi), (3 * np.pi, np.pi), (0.5, 0.5), (-7.0, -7.0 + 2 * np.pi)]
+)
 def test_wrap_angle(angle: float, wrapped: float) -> None:
     assert wrap_angle(angle) == pytest.approx(wrapped)

@@ -47,10 +47,23 @@ def test_paper_scenario(tmp_path: Path) -> None:
 
 # The paper's flight with the paper's formulation, as this project has reproduced it since the
 # fast path (README "Results"): the robust default must leave it untouched, bit for bit.
-PAPER_FIGURES = {"min_separation_m": 12.0631255270163, "final_position_m": {
-    "1": 0.0015397499299843755, "2": 0.02245716103676189, "3": 0.13113151886276855, "4": 0.1700101643472404,
-    "5": 0.16987842577981235}, "final_yaw_rad": {"1": 0.00011535343689583755, "2": 0.03753186263750585,
-    "3": 0.08830985060586061, "4": 0.13376052179237208, "5": 0.24012408377560668}}
+PAPER_FIGURES = {
+    "min_separation_m": 12.0631255270163,
+    "final_position_m": {
+        "1": 0.0015397499299843755,
+        "2": 0.02245716103676189,
+        "3": 0.13113151886276855,
+        "4": 0.1700101643472404,
+        "5": 0.16987842577981235,
+    },
+    "final_yaw_rad": {
+        "1": 0.00011535343689583755,
+        "2": 0.03753186263750585,
+        "3": 0.08830985060586061,
+        "4": 0.13376052179237208,
+        "5": 0.24012408377560668,
+    },
+}
 
 
 def test_the_paper_flight_reproduces_its_figures_in_paper_mode() -> None:

@@ -70,10 +70,12 @@ def test_tick_round_trip_names_what_the_links_deliver() -> None:
 
 def test_tick_refuses_names_from_the_future_and_bad_names() -> None:
     with pytest.raises(BadMessage, match=r"\(1, 5\) cannot be delivered at sample 5"):
-        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 5, bytes(8))], keys=K, sid=SID), run=RUN,
-                    vid=2, keys=K)
-    body = msgpack.unpackb(K.open(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 4, bytes(8))], keys=K,
-                                              sid=SID), "supervisor"))
+        decode_tick(
+            encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 5, bytes(8))], keys=K, sid=SID), run=RUN, vid=2, keys=K
+        )
+    body = msgpack.unpackb(
+        K.open(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 4, bytes(8))], keys=K, sid=SID), "supervisor")
+    )
     for bad in ([1, 4], [1, True, bytes(8)], [1, 2.5, bytes(8)], [1, 4, bytes(7)], [1, 4, 7], "1,4"):
         with pytest.raises(BadMessage, match="named: expected a flat list"):
             decode_tick(K.seal(msgpack.packb(body | {"named": bad})), run=RUN, vid=2, keys=K)
@@ -97,8 +99,13 @@ def test_only_the_flight_key_speaks() -> None:
     other = Keys("hmac", shared=make_shared_key())
     altered = bytearray(raw)
     altered[40] ^= 1
-    for payload in (encode_state(RUN, state(), keys=other, sid=SID), bytes(altered), raw[:-32],
-                    msgpack.packb({"v": 4, "t": "stop"}), bytes(10)):
+    for payload in (
+        encode_state(RUN, state(), keys=other, sid=SID),
+        bytes(altered),
+        raw[:-32],
+        msgpack.packb({"v": 4, "t": "stop"}),
+        bytes(10),
+    ):
         with pytest.raises(BadMessage, match="not authenticated"):
             decode_state(payload, run=RUN, horizon=3, keys=K, sender=3)
     with pytest.raises(BadMessage, match="not authenticated"):
@@ -126,8 +133,7 @@ def test_per_process_keys_keep_each_process_to_its_own_voice(tmp_path) -> None:
     with pytest.raises(BadMessage, match="signature does not verify as agent3's"):
         decode_state(encode_state(RUN, state(vid=3), keys=agent2, sid=SID), run=RUN, horizon=3, keys=sup, sender=3)
     with pytest.raises(BadMessage, match="as supervisor's"):
-        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), keys=agent2, sid=SID), run=RUN, vid=2,
-                    keys=sup)
+        decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), keys=agent2, sid=SID), run=RUN, vid=2, keys=sup)
     with pytest.raises(NotAuthentic):
         sup.open(own, "agent3")
 
@@ -163,10 +169,11 @@ def test_state_carries_the_fault_mode() -> None:
     diag = msgpack.unpackb(K.open(encode_state(RUN, msg, keys=K, sid=SID), "agent3"))["diag"]
     mode, iterations = FIELDS.index("mode"), FIELDS.index("iterations")
     with pytest.raises(BadMessage, match="fault mode"):
-        decode_state(tamper(diag=[*diag[:mode], 7, *diag[mode + 1:]]), run=RUN, horizon=3, keys=K, sender=3)
+        decode_state(tamper(diag=[*diag[:mode], 7, *diag[mode + 1 :]]), run=RUN, horizon=3, keys=K, sender=3)
     with pytest.raises(BadMessage, match="iterations is not a int"):
-        decode_state(tamper(diag=[*diag[:iterations], 2.5, *diag[iterations + 1:]]), run=RUN, horizon=3, keys=K,
-                     sender=3)
+        decode_state(
+            tamper(diag=[*diag[:iterations], 2.5, *diag[iterations + 1 :]]), run=RUN, horizon=3, keys=K, sender=3
+        )
     with pytest.raises(BadMessage, match=f"expected a list of {len(FIELDS) + 1}"):
         decode_state(tamper(diag=diag[:3]), run=RUN, horizon=3, keys=K, sender=3)
 
@@ -178,20 +185,23 @@ def tamper(**fields) -> bytes:
     return K.seal(msgpack.packb(d))
 
 
-@pytest.mark.parametrize("payload, reason", [
-    (K.seal(b"\xc1\xff garbage"), "not msgpack"),
-    (K.seal(msgpack.packb([1, 2, 3])), "not a msgpack map"),
-    (tamper(v=99), "schema version"),
-    (tamper(run="other"), "run id"),
-    (tamper(t="tick"), "message type"),
-    (tamper(k="7"), "k: expected an integer"),
-    (tamper(sid=7), "sid: expected"),
-    (tamper(q=np.array([np.nan, 0, 0, 0]).tobytes()), "NaN or infinite"),
-    (tamper(q=np.array([np.inf, 0, 0, 0]).tobytes()), "NaN or infinite"),
-    (tamper(plan=np.zeros(8).tobytes()), "expected 96 for shape"),
-    (tamper(q=np.array([1e9, 0, 0, 0]).tobytes()), "absurd magnitude"),
-    (tamper(q=[1.0, 2.0, 3.0, 4.0]), "expected float64 bytes"),
-])
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (K.seal(b"\xc1\xff garbage"), "not msgpack"),
+        (K.seal(msgpack.packb([1, 2, 3])), "not a msgpack map"),
+        (tamper(v=99), "schema version"),
+        (tamper(run="other"), "run id"),
+        (tamper(t="tick"), "message type"),
+        (tamper(k="7"), "k: expected an integer"),
+        (tamper(sid=7), "sid: expected"),
+        (tamper(q=np.array([np.nan, 0, 0, 0]).tobytes()), "NaN or infinite"),
+        (tamper(q=np.array([np.inf, 0, 0, 0]).tobytes()), "NaN or infinite"),
+        (tamper(plan=np.zeros(8).tobytes()), "expected 96 for shape"),
+        (tamper(q=np.array([1e9, 0, 0, 0]).tobytes()), "absurd magnitude"),
+        (tamper(q=[1.0, 2.0, 3.0, 4.0]), "expected float64 bytes"),
+    ],
+)
 def test_bad_state_rejected(payload: bytes, reason: str) -> None:
     with pytest.raises(BadMessage, match=reason):
         decode_state(payload, run=RUN, horizon=3, keys=K, sender=3)
@@ -200,7 +210,7 @@ def test_bad_state_rejected(payload: bytes, reason: str) -> None:
 def test_sender_must_match_key() -> None:
     with pytest.raises(BadMessage, match="does not match the key"):
         decode_state(tamper(id=4), run=RUN, horizon=3, keys=K, sender=3)
-    assert keys.parse_state_key(keys.state(RUN, 4, (3, -2))) == 4 and keys.state(RUN, 4, (3, -2)).endswith('/c3_-2')
+    assert keys.parse_state_key(keys.state(RUN, 4, (3, -2))) == 4 and keys.state(RUN, 4, (3, -2)).endswith("/c3_-2")
     assert keys.parse_state_key("ndmpc/r1/vehicle/x/state/c0_0") is None
     assert keys.parse_state_key("ndmpc/r1/vehicle/4/state") is None
     assert keys.parse_alive_key(keys.alive(RUN, "agent", 3, SID)) == ("agent", 3, SID)

@@ -49,8 +49,11 @@ def test_every_vehicle_within_the_radius_is_in_a_cell_listened_to() -> None:
 def test_cells_are_bounded_by_the_disc_not_the_world() -> None:
     # side R/2: the cells meeting a disc of radius R fit in a 6 x 6 block (at most 32 of them)
     radius = 40.0
-    counts = {len(cells_meeting_disc(np.array([x, y]), radius, cell_size_m(radius)))
-              for x in np.linspace(-1e4, 1e4, 37) for y in np.linspace(-1e4, 1e4, 37)}
+    counts = {
+        len(cells_meeting_disc(np.array([x, y]), radius, cell_size_m(radius)))
+        for x in np.linspace(-1e4, 1e4, 37)
+        for y in np.linspace(-1e4, 1e4, 37)
+    }
     assert max(counts) <= 32 and min(counts) >= 16
 
 

@@ -19,8 +19,9 @@ def bcast(vid: int, k: int) -> Broadcast:
     return Broadcast(vid, k, np.zeros(4), np.zeros((3, 4)))
 
 
-def deliveries(net: Network, steps: int, senders: list[int],
-               positions=lambda k: np.zeros((6, 4))) -> dict[tuple[int, int], list[tuple[int, int]]]:
+def deliveries(
+    net: Network, steps: int, senders: list[int], positions=lambda k: np.zeros((6, 4))
+) -> dict[tuple[int, int], list[tuple[int, int]]]:
     """(sender, receiver) -> (stamp, delay) of every copy delivered, each sender sending one
     broadcast a sample for ``steps`` samples, the vehicles at ``positions(k)`` (all in one
     place by default: every link within hearing)."""
@@ -54,13 +55,18 @@ def test_paper_network_is_exactly_tau() -> None:
 
 
 def test_cuts_overrides_duplicates_reorder_and_bursts() -> None:
-    sc = make_scenario("paper", network={
-        "tau": 1,
-        "links": [{"sender": 1, "receiver": 2, "duplicate": 1.0},
-                  {"sender": 2, "receiver": "*", "reorder": 1.0},
-                  {"sender": 4, "receiver": 5, "burst_enter": 0.1, "burst_leave": 0.2}],
-        "cuts": [{"from_step": 10, "to_step": 30, "vehicles": [3]}],
-    })
+    sc = make_scenario(
+        "paper",
+        network={
+            "tau": 1,
+            "links": [
+                {"sender": 1, "receiver": 2, "duplicate": 1.0},
+                {"sender": 2, "receiver": "*", "reorder": 1.0},
+                {"sender": 4, "receiver": 5, "burst_enter": 0.1, "burst_leave": 0.2},
+            ],
+            "cuts": [{"from_step": 10, "to_step": 30, "vehicles": [3]}],
+        },
+    )
     net = Network(sc)
     got = deliveries(net, 400, [1, 2, 3, 4])
     every = list(range(400))
@@ -92,8 +98,9 @@ def test_a_link_carries_only_within_hearing_or_from_an_ancestor() -> None:
     one's ancestor); theirs reach V5 at any distance (they are its ancestors); the messages not
     offered are counted apart from losses. The draws are the same as without the radius: what
     is heard is delivered exactly as before."""
-    sc = make_scenario("paper", network={"tau": 1, "loss": 0.1, "listen_radius_m": 50.0},
-                       options={"formulation": "robust"})
+    sc = make_scenario(
+        "paper", network={"tau": 1, "loss": 0.1, "listen_radius_m": 50.0}, options={"formulation": "robust"}
+    )
 
     def away(k: int) -> np.ndarray:
         q = np.zeros((6, 4))
@@ -107,8 +114,11 @@ def test_a_link_carries_only_within_hearing_or_from_an_ancestor() -> None:
         assert 140 < max(s for s, _ in got[(5, other)]) <= heard_until  # (10 % loss)
     for ancestor in (0, 1, 2, 3, 4):  # heard at any distance
         assert max(s for s, _ in got[(ancestor, 5)]) > 250
-    everywhere = deliveries(Network(make_scenario("paper", network={"tau": 1, "loss": 0.1},
-                                                  options={"formulation": "robust"})), 300, [0, 1, 2, 3, 4, 5])
+    everywhere = deliveries(
+        Network(make_scenario("paper", network={"tau": 1, "loss": 0.1}, options={"formulation": "robust"})),
+        300,
+        [0, 1, 2, 3, 4, 5],
+    )
     for link, msgs in everywhere.items():  # the same fate for every message that was heard
         heard = [m for m in msgs if link[0] != 5 or m[0] <= heard_until]
         assert got.get(link, []) == heard, link
@@ -118,11 +128,13 @@ def test_a_link_carries_only_within_hearing_or_from_an_ancestor() -> None:
 
 
 def test_network_config_errors_name_the_key() -> None:
-    for bad, text in [({"loss": 1.0}, "loss must be < 1"),
-                      ({"links": [{"sender": 9, "receiver": 1}]}, "network.links.0.sender: no vehicle 9"),
-                      ({"cuts": [{"from_step": 5, "to_step": 5, "vehicles": [1]}]}, "to_step must be after"),
-                      ({"cuts": [{"from_step": 5, "to_step": 9}]}, "name the vehicles or the links"),
-                      ({"jitter": -1}, "network.jitter")]:
+    for bad, text in [
+        ({"loss": 1.0}, "loss must be < 1"),
+        ({"links": [{"sender": 9, "receiver": 1}]}, "network.links.0.sender: no vehicle 9"),
+        ({"cuts": [{"from_step": 5, "to_step": 5, "vehicles": [1]}]}, "to_step must be after"),
+        ({"cuts": [{"from_step": 5, "to_step": 9}]}, "name the vehicles or the links"),
+        ({"jitter": -1}, "network.jitter"),
+    ]:
         data = scenario_dict("paper")
         data["network"] = {"tau": 1, **bad}
         with pytest.raises(ConfigError, match=text):

@@ -12,8 +12,12 @@ from .helpers import ROOT
 
 
 def test_the_wheel_carries_scenarios_license_and_metadata(tmp_path: Path) -> None:
-    res = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", str(ROOT), "-w", str(tmp_path)],
-                         capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", str(ROOT), "-w", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     # this machine's pip configuration names index folders that do not exist: pip's own notice,
     # not the project's; anything else that warns is the project's
@@ -27,6 +31,9 @@ def test_the_wheel_carries_scenarios_license_and_metadata(tmp_path: Path) -> Non
         assert f"ndmpc/configs/{scenario}.yaml" in names
     assert any(n.endswith(".dist-info/licenses/LICENSE") for n in names) and "ndmpc/py.typed" in names
     assert "License-Expression: MIT" in meta and "Requires-Python: <3.14,>=3.11" in meta
-    for classifier in ("Programming Language :: Python :: 3.11", "Programming Language :: Python :: 3.13",
-                       "Operating System :: POSIX :: Linux"):
+    for classifier in (
+        "Programming Language :: Python :: 3.11",
+        "Programming Language :: Python :: 3.13",
+        "Operating System :: POSIX :: Linux",
+    ):
         assert f"Classifier: {classifier}" in meta

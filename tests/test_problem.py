@@ -59,8 +59,12 @@ def test_cost_matches_spec(effort_reference: str) -> None:
         x = np.concatenate([rng.normal(size=4 * P), rng.normal(size=4), rng.uniform(0, 0.99, 4)])
         f, _ = F(x, prob.pack(**par))
         reg = S_REGULARISATION * np.sum((x[-4:] - sc.safety.s_max / 2) ** 2)
-        expected = spec_cost(sc, x, par["d0"], par["d_des"], par["u_leader"], par["u_applied"],
-                             par["u_prev_plan"], effort_reference) + reg
+        expected = (
+            spec_cost(
+                sc, x, par["d0"], par["d_des"], par["u_leader"], par["u_applied"], par["u_prev_plan"], effort_reference
+            )
+            + reg
+        )
         assert float(f) == pytest.approx(expected, rel=1e-12, abs=1e-9)
 
 

@@ -17,8 +17,7 @@ from .helpers import make_scenario
 
 def test_record_round_trip_and_diagnostics(tmp_path: Path) -> None:
     rec = simulate(make_scenario("paper", steps=4))
-    rec.put_diagnostics(2, 1, Diagnostics(solve_ms=1.5, success=False, fallback=True, mode=2, followed=1,
-                                          leader_age=7))
+    rec.put_diagnostics(2, 1, Diagnostics(solve_ms=1.5, success=False, fallback=True, mode=2, followed=1, leader_age=7))
     rec.save(tmp_path / "r.npz")
     back = FlightRecord.load(tmp_path / "r.npz")
     for name in ("q", "u", "plans", "d_des", *AGENT_ARRAYS):

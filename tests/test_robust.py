@@ -119,8 +119,15 @@ def test_a_collision_course_beyond_the_horizon_is_left_before_it_binds() -> None
         news[3] = Broadcast(3, k - 1, np.array([18.0, 0.3, 10.0, np.pi]), np.tile([2.0, 0.0, 0.0, 0.0], (3, 1)))
         dec = ctrl.decide(k, q_own, np.zeros(4), news)
         assert dec.diagnostics.success and not dec.diagnostics.recovery and not dec.diagnostics.last_resort
-        ahead = others_ahead(sc, ctrl.problem.shape.n_others, k, q_own, [news[v] for v in ctrl.others],
-                             ctrl.hold_age, own_velocity=np.zeros(2))
+        ahead = others_ahead(
+            sc,
+            ctrl.problem.shape.n_others,
+            k,
+            q_own,
+            [news[v] for v in ctrl.others],
+            ctrl.hold_age,
+            own_velocity=np.zeros(2),
+        )
         assert clearance(dec.plan, ahead.pos, ahead.radius, ahead.active).min() > 0  # the horizon is clear
         plans[lookahead] = (dec.plan, clearance(dec.plan, ahead.pos, ahead.radius, ahead.active, 5)[-1])
     hover, gap_hover = plans[0]
@@ -149,8 +156,14 @@ def test_the_warm_start_measures_the_error_the_robust_problem_measures() -> None
     params, _ = ctrl.parameters(k, q_own, np.zeros(4), news, choice)
     sl, p = ctrl.problem.slices, sc.horizon
     plan = np.zeros((p, 4))
-    args = (params[sl["d0"]], choice.d_des, plan, params[sl["u_leader"]].reshape(p, 4), sc.safety.d_contraction_m,
-            sc.safety.s_max)
+    args = (
+        params[sl["d0"]],
+        choice.d_des,
+        plan,
+        params[sl["u_leader"]].reshape(p, 4),
+        sc.safety.d_contraction_m,
+        sc.safety.s_max,
+    )
     frame = (params[sl["root_d0"]], params[sl["root_des"]], params[sl["u_root"]].reshape(p, 4))
     a, s = auxiliary_warm_start(*args, frame=frame)
     np.testing.assert_allclose(a, [1e-3, 0, 0, 0])
@@ -207,8 +220,9 @@ def test_margins_grow_with_the_age_of_the_data_up_to_the_cap() -> None:
     ahead = others_ahead(sc, sc.problem_others, 100, q_own, [fresh, stale], sc.fault_ages[1])
     assert ahead.ids == (3, 4) and ahead.neighbours == 2 and ahead.active[:2].tolist() == [1, 1]
     base = sc.collision_radius_m
-    np.testing.assert_allclose(ahead.radius[0], base + uncertainty_m(np.array([0, 0, 1]), np.hypot(*sc.du_max[:2]),
-                                                                      sc.speed_xy))
+    np.testing.assert_allclose(
+        ahead.radius[0], base + uncertainty_m(np.array([0, 0, 1]), np.hypot(*sc.du_max[:2]), sc.speed_xy)
+    )
     assert np.all(ahead.radius[1] > ahead.radius[0]) and np.all(ahead.radius[1] <= base + sc.options.uncertainty_cap_m)
 
 
@@ -223,13 +237,23 @@ def test_contraction_is_relaxed_where_it_cannot_be_met() -> None:
         prob = build_problem(s, 1)
         prob.lbx[prob.shape.x_slices["a"]] = -0.1  # |a| <= 0.2: far too small for a 5 m error
         prob.ubx[prob.shape.x_slices["a"]] = 0.1
-        common = dict(d0=np.array([5.0, 0.0, 0.0, 0.0]), d_des=np.zeros(4), u_leader=np.zeros((3, 4)),
-                      u_applied=np.zeros(4), u_prev_plan=np.zeros((2, 4)), others_active=np.zeros(1))
+        common = dict(
+            d0=np.array([5.0, 0.0, 0.0, 0.0]),
+            d_des=np.zeros(4),
+            u_leader=np.zeros((3, 4)),
+            u_applied=np.zeros(4),
+            u_prev_plan=np.zeros((2, 4)),
+            others_active=np.zeros(1),
+        )
         if formulation == "paper":
             params = prob.pack(**common, others_d=np.full((1, 4), 100.0))
         else:
-            params = prob.pack(**common, others_pos=np.full((1, 4, 2), 100.0), others_r=np.ones((1, 3)),
-                               root=(np.zeros(4), np.zeros(4), np.zeros((3, 4)), 0.0))
+            params = prob.pack(
+                **common,
+                others_pos=np.full((1, 4, 2), 100.0),
+                others_r=np.ones((1, 3)),
+                root=(np.zeros(4), np.zeros(4), np.zeros((3, 4)), 0.0),
+            )
         x0 = np.zeros(prob.shape.n_x)
         x0[prob.shape.x_slices["s"]] = 0.5
         if "t" in prob.shape.x_slices:
@@ -264,8 +288,15 @@ def test_a_squeezed_vehicle_recovers_separation_as_fast_as_its_limits_allow() ->
     track = own_track(dec.plan)
     dist = np.hypot(*(track - [1.0, 0.0]).T)
     assert np.all(np.diff(dist) > 0)  # separation grows at every step
-    ahead = others_ahead(ctrl.scenario, ctrl.problem.shape.n_others, 5, q_own, [news[v] for v in ctrl.others],
-                         ctrl.hold_age, own_velocity=np.zeros(2))
+    ahead = others_ahead(
+        ctrl.scenario,
+        ctrl.problem.shape.n_others,
+        5,
+        q_own,
+        [news[v] for v in ctrl.others],
+        ctrl.hold_age,
+        own_velocity=np.zeros(2),
+    )
     # the segments' clearance improves step by step, and the last position is clear again (moving
     # straight away, a segment's clearance is its start's: that is what the first steps buy)
     gaps = clearance(dec.plan, ahead.pos, ahead.radius, ahead.active)
@@ -276,8 +307,15 @@ def test_when_every_solve_fails_the_last_resort_brakes_clear_of_the_others(monke
     ctrl, q_own, news = squeezed()
     u_applied = np.array([1.0, 0.5, 0.0, 0.01])
     ctrl.plan = np.tile(u_applied, (3, 1))
-    failed = type("Failed", (), {"solve": lambda self, *a, **k: type(
-        "R", (), {"success": False, "x": np.zeros(40), "f": np.nan, "iterations": 0, "status": "forced"})()})()
+    failed = type(
+        "Failed",
+        (),
+        {
+            "solve": lambda self, *a, **k: type(
+                "R", (), {"success": False, "x": np.zeros(40), "f": np.nan, "iterations": 0, "status": "forced"}
+            )()
+        },
+    )()
     monkeypatch.setattr(ctrl, "solver", failed)
     monkeypatch.setattr(ctrl, "recovery", failed)
     monkeypatch.setattr(ctrl, "rescue", failed)
@@ -292,12 +330,22 @@ def test_when_every_solve_fails_the_last_resort_brakes_clear_of_the_others(monke
     assert abs(dec.plan[-1, 0]) < abs(u_applied[0])
     assert any(s.startswith("last_resort:") for s in ctrl.stats.statuses)
     # the chosen plan is the clearest of the candidates
-    ahead = others_ahead(ctrl.scenario, ctrl.problem.shape.n_others, 5, q_own,
-                         [news[v] for v in ctrl.others], ctrl.hold_age, own_velocity=u_applied[:2])
-    gaps = {name: clearance(p, ahead.pos, ahead.radius, ahead.active).min()
-            for name, p in braking_plans(np.tile(u_applied, (3, 1)), u_applied, ctrl.u_max, ctrl.du_max)}
-    name, _ = last_resort_plan(np.tile(u_applied, (3, 1)), u_applied, ctrl.u_max, ctrl.du_max, ahead.pos,
-                               ahead.radius, ahead.active)
+    ahead = others_ahead(
+        ctrl.scenario,
+        ctrl.problem.shape.n_others,
+        5,
+        q_own,
+        [news[v] for v in ctrl.others],
+        ctrl.hold_age,
+        own_velocity=u_applied[:2],
+    )
+    gaps = {
+        name: clearance(p, ahead.pos, ahead.radius, ahead.active).min()
+        for name, p in braking_plans(np.tile(u_applied, (3, 1)), u_applied, ctrl.u_max, ctrl.du_max)
+    }
+    name, _ = last_resort_plan(
+        np.tile(u_applied, (3, 1)), u_applied, ctrl.u_max, ctrl.du_max, ahead.pos, ahead.radius, ahead.active
+    )
     assert gaps[name] == pytest.approx(max(gaps.values())) or gaps[name] >= 0
 
 

@@ -10,10 +10,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
-
-import numpy as np
 
 from ndmpc.config import BUNDLED, parse_scenario
 from ndmpc.output.metrics import IN_PLACE_POSITION_M, reform_step
@@ -39,8 +38,16 @@ PERTURB = 5  # variants per scenario: enough to catch a verdict that flips on ro
 
 @pytest.mark.slow
 def test_a_reduced_suite_passes_every_perturbed_variant_and_reports(tmp_path: Path) -> None:
-    res = ndmpc("suite", *[str(SUITE / f"{n}.yaml") for n in REDUCED], "--out", str(tmp_path), "--jobs", "2",
-                "--perturb", str(PERTURB))
+    res = ndmpc(
+        "suite",
+        *[str(SUITE / f"{n}.yaml") for n in REDUCED],
+        "--out",
+        str(tmp_path),
+        "--jobs",
+        "2",
+        "--perturb",
+        str(PERTURB),
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     flights = len(REDUCED) * (PERTURB + 1)
     assert f"{len(REDUCED)} of {len(REDUCED)} passed ({flights} of {flights} flights" in res.stdout
@@ -56,15 +63,22 @@ def test_a_reduced_suite_passes_every_perturbed_variant_and_reports(tmp_path: Pa
     with open(tmp_path / "scenarios.csv") as f:
         verdicts = list(csv.DictReader(f))
     assert [(v["scenario"], v["variants"], v["variants_passed"], v["passed"]) for v in verdicts] == [
-        (n, str(PERTURB + 1), str(PERTURB + 1), "True") for n in REDUCED]
+        (n, str(PERTURB + 1), str(PERTURB + 1), "True") for n in REDUCED
+    ]
     report = json.loads((tmp_path / "suite.json").read_text())
-    assert report["summary"] == {"scenarios": len(REDUCED), "passed": len(REDUCED), "failed": [],
-                                 "flights": flights, "flights_passed": flights}
+    assert report["summary"] == {
+        "scenarios": len(REDUCED),
+        "passed": len(REDUCED),
+        "failed": [],
+        "flights": flights,
+        "flights_passed": flights,
+    }
     for name in ("robustness_map.png", "string_stability.png"):
         assert (tmp_path / name).stat().st_size > 10_000
     # the variants are other flights, not copies: their starts differ, and so do their trajectories' figures
     by_name = {r["scenario"]: r for r in report["rows"]}
-    assert len({by_name[f"headon8~{i}"]["min_separation_m"] for i in range(PERTURB + 1)}) > 1
+    variants = [by_name["headon8"], *(by_name[f"headon8~{i}"] for i in range(1, PERTURB + 1))]
+    assert len({v["min_separation_m"] for v in variants}) > 1
     # string stability along the 10-deep chain: the transient does not grow with depth
     chain = by_name["chain10"]["along_the_tree"]
     assert [v["depth"] for v in chain] == list(range(1, 11))
@@ -75,8 +89,9 @@ def test_a_reduced_suite_passes_every_perturbed_variant_and_reports(tmp_path: Pa
 
 
 def test_a_sweep_flies_every_combination(tmp_path: Path) -> None:
-    res = ndmpc("sweep", "pair", "--param", "network.tau=1,2", "--param", "seed=0,1", "--out", str(tmp_path),
-                "--jobs", "1")
+    res = ndmpc(
+        "sweep", "pair", "--param", "network.tau=1,2", "--param", "seed=0,1", "--out", str(tmp_path), "--jobs", "1"
+    )
     rows = json.loads((tmp_path / "suite.json").read_text())["rows"]
     assert [r["scenario"] for r in rows] == ["pair-tau1-seed0", "pair-tau1-seed1", "pair-tau2-seed0", "pair-tau2-seed1"]
     assert [r["tau"] for r in rows] == [1, 1, 2, 2] and res.returncode in (0, 1)
@@ -94,19 +109,38 @@ def test_the_dask_engine_gives_the_local_engines_rows() -> None:
     assert [{k: r[k] for k in keep} for r in dask] == [{k: r[k] for k in keep} for r in local]
 
 
-def _error(end_m: float, *, window_m: float | None = None, end_rad: float = 0.1, initial_m: float = 5.0,
-           reform_s: float | None = 30.0) -> dict:
-    return {"position_m": end_m if window_m is None else window_m, "yaw_rad": end_rad, "end_position_m": end_m,
-            "end_yaw_rad": end_rad, "initial_position_m": initial_m, "reform_s": reform_s}
+def _error(
+    end_m: float,
+    *,
+    window_m: float | None = None,
+    end_rad: float = 0.1,
+    initial_m: float = 5.0,
+    reform_s: float | None = 30.0,
+) -> dict:
+    return {
+        "position_m": end_m if window_m is None else window_m,
+        "yaw_rad": end_rad,
+        "end_position_m": end_m,
+        "end_yaw_rad": end_rad,
+        "initial_position_m": initial_m,
+        "reform_s": reform_s,
+    }
 
 
 def test_each_criterion_can_fail() -> None:
     sc = make_scenario("pair")
-    good = {"min_separation_m": 10.0, "violations": {"box": 0, "rate": 0}, "robust": {"last_resort_fraction": 0.0},
-            "final_error": {"1": _error(0.1), "2": _error(0.2)}}
+    good = {
+        "min_separation_m": 10.0,
+        "violations": {"box": 0, "rate": 0},
+        "robust": {"last_resort_fraction": 0.0},
+        "final_error": {"1": _error(0.1), "2": _error(0.2)},
+    }
     assert judge(good, sc)["passed"]
-    for key, value, check in [("min_separation_m", 0.5, "safe"), ("violations", {"box": 1, "rate": 0}, "within_limits"),
-                              ("robust", {"last_resort_fraction": 0.02}, "rarely_desperate")]:
+    for key, value, check in [
+        ("min_separation_m", 0.5, "safe"),
+        ("violations", {"box": 1, "rate": 0}, "within_limits"),
+        ("robust", {"last_resort_fraction": 0.02}, "rarely_desperate"),
+    ]:
         verdict = judge({**good, key: value}, sc)
         assert not verdict[check] and not verdict["passed"]
     lost = {**good, "final_error": {**good["final_error"], "2": _error(0.7, initial_m=50.0, reform_s=None)}}
@@ -122,8 +156,12 @@ def test_a_vehicle_back_in_place_by_the_end_is_not_lost_however_late() -> None:
     vehicle that was 2 m off during the last 100 samples but is in place over the last ten is
     re-formed (late: its reform_s says when), not lost; the verdict does not sit on a window's edge."""
     sc = make_scenario("pair")
-    late = {"min_separation_m": 10.0, "violations": {"box": 0, "rate": 0}, "robust": {"last_resort_fraction": 0.0},
-            "final_error": {"1": _error(0.0), "2": _error(0.01, window_m=2.2, reform_s=157.0)}}
+    late = {
+        "min_separation_m": 10.0,
+        "violations": {"box": 0, "rate": 0},
+        "robust": {"last_resort_fraction": 0.0},
+        "final_error": {"1": _error(0.0), "2": _error(0.01, window_m=2.2, reform_s=157.0)},
+    }
     verdict = judge(late, sc)
     assert verdict["passed"] and verdict["lost_vehicles"] == []
     assert reform_s(late, sc) == 157.0
@@ -144,8 +182,18 @@ def test_variants_move_the_starts_by_micrometres_to_a_centimetre_and_reseed_rand
     base = make_scenario("pair", network={"tau": 1, "loss": 0.1}).model_dump(by_alias=True)
     calm = make_scenario("pair").model_dump(by_alias=True)
     jobs = perturbed_jobs([Job("lossy", base), Job("calm", calm)], 4, seed=0)
-    assert [j.name for j in jobs] == ["lossy", "lossy~1", "lossy~2", "lossy~3", "lossy~4",
-                                      "calm", "calm~1", "calm~2", "calm~3", "calm~4"]
+    assert [j.name for j in jobs] == [
+        "lossy",
+        "lossy~1",
+        "lossy~2",
+        "lossy~3",
+        "lossy~4",
+        "calm",
+        "calm~1",
+        "calm~2",
+        "calm~3",
+        "calm~4",
+    ]
     assert jobs[0].scenario is base and jobs[5].scenario is calm  # variant 0 is the scenario as written
     moves, yaws = [], []
     for job in jobs[1:5]:
@@ -168,13 +216,29 @@ def test_variants_move_the_starts_by_micrometres_to_a_centimetre_and_reseed_rand
 
 def test_a_scenario_fails_when_any_of_its_variants_fails() -> None:
     def row(name: str, passed: bool, sep: float) -> dict:
-        return {"scenario": name, "passed": passed, "min_separation_m": sep, "worst_end_position_m": 0.1,
-                "reform_s": 40.0 if passed else None, "last_resorts": 0 if passed else 30, "lost_vehicles": 1 - passed}
+        return {
+            "scenario": name,
+            "passed": passed,
+            "min_separation_m": sep,
+            "worst_end_position_m": 0.1,
+            "reform_s": 40.0 if passed else None,
+            "last_resorts": 0 if passed else 30,
+            "lost_vehicles": 1 - passed,
+        }
 
-    verdicts = scenario_verdicts([row("a", True, 3.0), row("a~1", True, 2.0), row("b", True, 3.0),
-                                  row("b~1", True, 3.0), row("b~2", False, 0.5), row("a~2", True, 4.0)])
-    assert [(v["scenario"], v["variants"], v["variants_passed"], v["failed_variants"], v["passed"])
-            for v in verdicts] == [("a", 3, 3, [], True), ("b", 3, 2, [2], False)]
+    verdicts = scenario_verdicts(
+        [
+            row("a", True, 3.0),
+            row("a~1", True, 2.0),
+            row("b", True, 3.0),
+            row("b~1", True, 3.0),
+            row("b~2", False, 0.5),
+            row("a~2", True, 4.0),
+        ]
+    )
+    assert [
+        (v["scenario"], v["variants"], v["variants_passed"], v["failed_variants"], v["passed"]) for v in verdicts
+    ] == [("a", 3, 3, [], True), ("b", 3, 2, [2], False)]
     assert verdicts[0]["min_separation_m"] == 2.0 and verdicts[1]["reform_s"] is None
     assert base_name("headon8~12") == ("headon8", 12) and base_name("tau~x") == ("tau~x", 0)
 

@@ -98,8 +98,10 @@ class LinkFaults(_Strict):
     jitter: int = Field(0, ge=0, le=50, description="extra delay, uniform in 0..jitter [samples]")
     loss: Probability = Field(0.0, description="Bernoulli loss probability of each message")
     burst_enter: Probability = Field(
-        0.0, description="burst loss (Gilbert-Elliott): probability per sample that the link enters "
-        "its bad state, where every message is lost")
+        0.0,
+        description="burst loss (Gilbert-Elliott): probability per sample that the link enters "
+        "its bad state, where every message is lost",
+    )
     burst_leave: Probability = Field(0.5, description="probability per sample of leaving the bad state")
     duplicate: Probability = Field(0.0, description="probability that a message is delivered twice")
     reorder: Probability = Field(0.0, description="probability that a message is overtaken by its successor")
@@ -127,7 +129,8 @@ class Cut(_Strict):
     to_step: int = Field(ge=1)
     vehicles: list[int] = Field(default_factory=list, description="every link to and from these vehicles")
     links: list[Annotated[list[int], Field(min_length=2, max_length=2)]] = Field(
-        default_factory=list, description="[sender, receiver] pairs")
+        default_factory=list, description="[sender, receiver] pairs"
+    )
 
     @model_validator(mode="after")
     def _span(self) -> Cut:
@@ -147,13 +150,19 @@ class Network(LinkFaults):
     links: list[LinkOverride] = Field(default_factory=list)
     cuts: list[Cut] = Field(default_factory=list)
     mode: Literal["emulated", "real"] = Field(
-        "emulated", description="emulated: the supervisor names what each link delivers (the faults above); "
+        "emulated",
+        description="emulated: the supervisor names what each link delivers (the faults above); "
         "real: no emulation, each agent uses the freshest message that arrived by its tick (ndmpc fly only; "
-        "tau and jitter then only size the agents' fault policy)")
+        "tau and jitter then only size the agents' fault policy)",
+    )
     listen_radius_m: float | None = Field(
-        None, gt=0, le=1e5, description="a vehicle hears another within this horizontal distance (and its "
+        None,
+        gt=0,
+        le=1e5,
+        description="a vehicle hears another within this horizontal distance (and its "
         "ancestors always); None: the collision reach plus the closing of two vehicles over the worst delay "
-        "and a sample (robust), every vehicle (paper formulation)")
+        "and a sample (robust), every vehicle (paper formulation)",
+    )
 
 
 class Faults(_Strict):
@@ -175,11 +184,15 @@ class Faults(_Strict):
     reparent_age: int | None = Field(None, ge=1, description="None: hold_age + horizon")
     reparent: bool = True
     on_agent_loss: Literal["continue", "end"] = Field(
-        "continue", description="distributed flight: when an agent or V0's process disappears, fly on "
-        "(its vehicle finishes its last plan and hovers) or end the flight")
+        "continue",
+        description="distributed flight: when an agent or V0's process disappears, fly on "
+        "(its vehicle finishes its last plan and hovers) or end the flight",
+    )
     dead_agents: list[int] = Field(
-        default_factory=list, description="vehicles whose agent never runs (both flights): they hover "
-        "where they start, send nothing, and the others must keep clear of them")
+        default_factory=list,
+        description="vehicles whose agent never runs (both flights): they hover "
+        "where they start, send nothing, and the others must keep clear of them",
+    )
 
 
 class Options(_Strict):
@@ -196,30 +209,51 @@ class Options(_Strict):
 
     formulation: Literal["paper", "robust"] = "robust"
     effort_reference: Literal["own", "leader"] | None = Field(
-        None, description="penalise u_i (own, the paper's) or u_i - Tinv(d_psi) u_j (leader: no lag "
-        "behind a moving leader); None: own with the paper's formulation, leader with the robust one")
+        None,
+        description="penalise u_i (own, the paper's) or u_i - Tinv(d_psi) u_j (leader: no lag "
+        "behind a moving leader); None: own with the paper's formulation, leader with the robust one",
+    )
     collision: Literal["one_step", "horizon"] = Field(
-        "one_step", description="the paper formulation's collision constraint (robust: always the horizon's)")
+        "one_step", description="the paper formulation's collision constraint (robust: always the horizon's)"
+    )
     horizon_margin_m: float = Field(
-        1.0, ge=0, description="extra radius over d_safe for the horizon-long collision constraints")
+        1.0, ge=0, description="extra radius over d_safe for the horizon-long collision constraints"
+    )
     collision_slots: int = Field(
-        12, ge=1, le=64, description="robust: the most vehicles an agent's local problem avoids at once "
-        "(the nearest of its collision set; more are dropped and counted)")
+        12,
+        ge=1,
+        le=64,
+        description="robust: the most vehicles an agent's local problem avoids at once "
+        "(the nearest of its collision set; more are dropped and counted)",
+    )
     root_weight: float = Field(
-        0.5, ge=0, description="robust: weight of the formation term against V0 (the offsets composed up "
-        "the tree), relative to the one against the leader: keeps transients from growing down a chain")
+        0.5,
+        ge=0,
+        description="robust: weight of the formation term against V0 (the offsets composed up "
+        "the tree), relative to the one against the leader: keeps transients from growing down a chain",
+    )
     passing_bias_m: float = Field(
-        1.0, ge=0, description="robust: vehicles closing on each other head-on shift the other's predicted "
-        "path this far to their left, so both pass on the right (no symmetric deadlock)")
+        1.0,
+        ge=0,
+        description="robust: vehicles closing on each other head-on shift the other's predicted "
+        "path this far to their left, so both pass on the right (no symmetric deadlock)",
+    )
     lookahead_samples: int = Field(
-        5, ge=0, le=50, description="robust: beyond the horizon, each other vehicle and this one are "
+        5,
+        ge=0,
+        le=50,
+        description="robust: beyond the horizon, each other vehicle and this one are "
         "extrapolated at their last predicted velocities for this many samples, and that straight "
         "relative path is kept clear too: a short horizon sees a collision course before it can no "
-        "longer be left within the rate limits (0: off)")
+        "longer be left within the rate limits (0: off)",
+    )
     uncertainty_cap_m: float = Field(
-        2.0, ge=0, description="robust: the most the collision margin grows for what is not known (a "
+        2.0,
+        ge=0,
+        description="robust: the most the collision margin grows for what is not known (a "
         "plan held past its end) [m]; the worst case grows faster than a formation's spacing can absorb "
-        "when the delay far exceeds the horizon (ndmpc check says when the cap binds)")
+        "when the delay far exceeds the horizon (ndmpc check says when the cap binds)",
+    )
 
 
 class Solver(_Strict):
@@ -227,7 +261,8 @@ class Solver(_Strict):
     max_iter: int = Field(50, ge=1, description="iteration budget per solve (deterministic)")
     jit: bool = Field(True, description="compile the problem's functions to C (cached on disk)")
     deadline_ms: float = Field(
-        1000.0, gt=0,
+        1000.0,
+        gt=0,
         description="distributed flight: an agent whose state arrives later than this after the "
         "tick misses its sample (wall time; the paper's Ts = 1 s by default)",
     )
@@ -244,9 +279,7 @@ class Leader(_Strict):
 
     start: Vec4 = Field(description="[x, y, z, psi] at k = 0 [m, m, m, rad; earth frame]")
     reference: list[ReferenceSegment] = Field(min_length=1)
-    accel_fraction: float = Field(
-        0.5, gt=0, le=1, description="V0 ramps its velocity at this fraction of a_max"
-    )
+    accel_fraction: float = Field(0.5, gt=0, le=1, description="V0 ramps its velocity at this fraction of a_max")
 
     @model_validator(mode="after")
     def _increasing(self) -> Leader:
@@ -285,8 +318,10 @@ class Scenario(_Strict):
     @classmethod
     def _sane_horizon(cls, p: int) -> int:
         if p > MAX_HORIZON:
-            raise ValueError(f"at most {MAX_HORIZON}: the generated solver grows with p (p = 50 wrote a 17 MB C file "
-                             f"and compiled for minutes) and the paper's p = 3 already looks 3 s ahead")
+            raise ValueError(
+                f"at most {MAX_HORIZON}: the generated solver grows with p (p = 50 wrote a 17 MB C file "
+                f"and compiled for minutes) and the paper's p = 3 already looks 3 s ahead"
+            )
         return p
 
     # Each rule is a validator of its own, run in this order (the first broken rule is reported).
@@ -317,7 +352,7 @@ class Scenario(_Strict):
             node = v.leader
             while node != VIRTUAL_LEADER_ID:
                 if node in path:
-                    cycle = " -> ".join(str(n) for n in path[path.index(node):] + [node])
+                    cycle = " -> ".join(str(n) for n in path[path.index(node) :] + [node])
                     raise ValueError(f"vehicles: leader cycle {cycle} (the graph must be a tree rooted at V0)")
                 path.append(node)
                 node = leader_of[node]
@@ -516,8 +551,9 @@ def resolve_config(path: str | Path) -> Path:
     for candidate in (BUNDLED / path, BUNDLED / path.with_suffix(".yaml")):
         if candidate.is_file():
             return candidate
-    raise ConfigError(f"{path}: no such file, and no bundled scenario of that name "
-                      f"(bundled: {', '.join(bundled_scenarios())})")
+    raise ConfigError(
+        f"{path}: no such file, and no bundled scenario of that name (bundled: {', '.join(bundled_scenarios())})"
+    )
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -545,7 +581,7 @@ def load_scenario(path: str | Path) -> Scenario:
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a text file (a scenario is UTF-8 YAML)") from None
     try:
-        data = yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader)
+        data = yaml.load(text, Loader=_UniqueKeyLoader)
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
     except yaml.YAMLError as err:

@@ -3,28 +3,28 @@
 Containers and scripts configure the processes through these; the command line
 (:mod:`ndmpc.cli`) takes its defaults from here, and the solver cache from :func:`cache_root`.
 
-=============================  ==================================================================
-variable                       stands for
-=============================  ==================================================================
-``NDMPC_CONFIG``               ``--config`` of agent, leader and supervisor
-``NDMPC_ID``                   ``--id`` of an agent
-``NDMPC_OUT``                  ``--out`` of the supervisor
-``NDMPC_RUN_ID``               ``--run-id``
-``NDMPC_ZENOH_MODE``           ``--mode`` (peer, client, router)
-``NDMPC_ZENOH_CONNECT``        ``--connect`` (comma-separated endpoints)
-``NDMPC_ZENOH_LISTEN``         ``--listen`` (comma-separated endpoints)
-``NDMPC_ZENOH_CONFIG``         ``--zenoh-config``
-``NDMPC_NO_MULTICAST``         ``--no-multicast-scouting`` (any value but empty or 0)
-``NDMPC_CONNECT_TIMEOUT``      ``--connect-timeout`` [s]
-``NDMPC_RERUN_CONNECT``        ``--rerun-connect``
-``NDMPC_PACE_MS``              ``--pace-ms``
-``NDMPC_STARTUP_TIMEOUT``      ``--startup-timeout`` of the supervisor [s]
-``NDMPC_ROUTER_EXIT_WITH_SUPERVISOR``  ``--exit-with-supervisor`` of the router
-``NDMPC_KEY_FILE``             ``--key-file``: the flight's key file
-``NDMPC_FLIGHT_KEY``           the flight's shared key itself, in hex (containers)
-``NDMPC_RECONNECT_TIMEOUT``    ``--reconnect-timeout`` [s]
-``NDMPC_CACHE``                where compiled solvers are kept (default ``~/.cache/ndmpc``)
-=============================  ==================================================================
+======================================  ==================================================================
+variable                                stands for
+======================================  ==================================================================
+``NDMPC_CONFIG``                        ``--config`` of agent, leader and supervisor
+``NDMPC_ID``                            ``--id`` of an agent
+``NDMPC_OUT``                           ``--out`` of the supervisor
+``NDMPC_RUN_ID``                        ``--run-id``
+``NDMPC_ZENOH_MODE``                    ``--mode`` (peer, client, router)
+``NDMPC_ZENOH_CONNECT``                 ``--connect`` (comma-separated endpoints)
+``NDMPC_ZENOH_LISTEN``                  ``--listen`` (comma-separated endpoints)
+``NDMPC_ZENOH_CONFIG``                  ``--zenoh-config``
+``NDMPC_NO_MULTICAST``                  ``--no-multicast-scouting`` (any value but empty or 0)
+``NDMPC_CONNECT_TIMEOUT``               ``--connect-timeout`` [s]
+``NDMPC_RERUN_CONNECT``                 ``--rerun-connect``
+``NDMPC_PACE_MS``                       ``--pace-ms``
+``NDMPC_STARTUP_TIMEOUT``               ``--startup-timeout`` of the supervisor [s]
+``NDMPC_ROUTER_EXIT_WITH_SUPERVISOR``    ``--exit-with-supervisor`` of the router
+``NDMPC_KEY_FILE``                      ``--key-file``: the flight's key file
+``NDMPC_FLIGHT_KEY``                    the flight's shared key itself, in hex (containers)
+``NDMPC_RECONNECT_TIMEOUT``             ``--reconnect-timeout`` [s]
+``NDMPC_CACHE``                         where compiled solvers are kept (default ``~/.cache/ndmpc``)
+======================================  ==================================================================
 """
 
 from __future__ import annotations

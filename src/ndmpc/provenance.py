@@ -23,9 +23,10 @@ from typing import Any
 # The generated solvers' flags: the compiler's baseline target (never -march=native), no
 # contraction of a*b+c into an FMA (which a target with FMA would otherwise do at -O2 and
 # which rounds differently), IEEE semantics (no -ffast-math).
-C_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")
-PACKAGES = ("ndmpc", "numpy", "casadi", "eclipse-zenoh", "rerun-sdk", "msgpack", "pydantic", "pyyaml",
-            "matplotlib")
+C_FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math")  #: the generated solvers' flags
+#: the packages whose versions a run records
+PACKAGES = ("ndmpc", "numpy", "casadi", "eclipse-zenoh", "rerun-sdk", "msgpack", "pydantic", "pyyaml", "matplotlib")
+#: the SIMD flags a run records, where the CPU has them
 CPU_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512dq", "avx512vl", "asimd", "sve")
 
 
@@ -49,10 +50,11 @@ def compiler_version() -> str:
 @functools.cache
 def cpu() -> dict[str, Any]:
     """The CPU's model and the SIMD flags among :data:`CPU_FLAGS` it has (Linux's
-    ``/proc/cpuinfo``; elsewhere what :mod:`platform` knows), and the kernels numpy dispatches to."""
+    ``/proc/cpuinfo``; elsewhere what the ``platform`` module knows), and the kernels numpy dispatches to."""
     info: dict[str, Any] = {"machine": platform.machine(), "cores": os.cpu_count()}
     try:
-        text = open("/proc/cpuinfo").read()
+        with open("/proc/cpuinfo") as f:
+            text = f.read()
     except OSError:
         text = ""
     fields: dict[str, str] = {}

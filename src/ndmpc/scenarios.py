@@ -6,10 +6,11 @@ neighbour, and every further vehicle following the head of its column in row 0 (
 of depth at most 4 below V0). Long chains are avoided on purpose: with the paper's formulation, the
 transients grow from follower to follower, and in a 50-vehicle grid of 10-deep chains they
 brought neighbours inside the collision radius, after which (21) is infeasible and the
-fallback, which ignores collisions, let vehicles collide (seen with 14 m and 20 m spacing). Starts are the target positions perturbed by a seeded draw of at most
-2 m horizontally (so every pair starts outside the 7.82 m collision radius), 3 m vertically
-and 0.2 rad in yaw. V0 flies straight, turns by 0.005 rad/s for the middle third, and flies
-straight again, ramping its speed and yaw rate at a tenth of the vehicles' limits.
+fallback, which ignores collisions, let vehicles collide (seen with 14 m and 20 m spacing).
+Starts are the target positions perturbed by a seeded draw of at most 2 m horizontally (so
+every pair starts outside the 7.82 m collision radius), 3 m vertically and 0.2 rad in yaw.
+V0 flies straight, turns by 0.005 rad/s for the middle third, and flies straight again,
+ramping its speed and yaw rate at a tenth of the vehicles' limits.
 
 The suite's scenarios (:func:`suite_scenarios`, shipped in ``configs/suite/``) are built here
 too: long chains, a binary tree, grids, vehicles that must cross, the encounters
@@ -36,17 +37,30 @@ PAPER_LIMITS = {"v_max": [2.5, 2.5, 2.5, 0.075], "a_max": [0.25, 0.25, 0.25, 0.0
 PAPER_WEIGHTS = {"rho": [10, 10, 10, 200], "nu": 0.5, "mu": 0.5, "sigma": 1.0, "lambda": 0.4}
 PAPER_SAFETY = {"d_safe_m": 0.75, "d_contraction_m": 0.5}
 # V0 cruises, turns left by 0.01 rad/s for 200 s (115 degrees), cruises again (the paper's)
-PAPER_REFERENCE = [{"until_step": 60, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
-                   {"until_step": 260, "speed_mps": 1.0, "yaw_rate_rps": 0.01},
-                   {"until_step": 1000, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
+PAPER_REFERENCE = [
+    {"until_step": 60, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
+    {"until_step": 260, "speed_mps": 1.0, "yaw_rate_rps": 0.01},
+    {"until_step": 1000, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
+]
 
 
-def _base(name: str, *, steps: int, seed: int, reference: list[dict], vehicles: list[dict],
-          **sections: Any) -> dict[str, Any]:
+def _base(
+    name: str, *, steps: int, seed: int, reference: list[dict], vehicles: list[dict], **sections: Any
+) -> dict[str, Any]:
     """A scenario mapping with the paper's vehicles (limits, weights, safety, Ts = 1 s, p = 3)."""
-    return {"name": name, "sample_time_s": 1.0, "steps": steps, "horizon": 3, "seed": seed,
-            "limits": PAPER_LIMITS, "weights": PAPER_WEIGHTS, "safety": PAPER_SAFETY, **sections,
-            "leader": {"start": [0.0, 0.0, 10.0, 0.0], "reference": reference}, "vehicles": vehicles}
+    return {
+        "name": name,
+        "sample_time_s": 1.0,
+        "steps": steps,
+        "horizon": 3,
+        "seed": seed,
+        "limits": PAPER_LIMITS,
+        "weights": PAPER_WEIGHTS,
+        "safety": PAPER_SAFETY,
+        **sections,
+        "leader": {"start": [0.0, 0.0, 10.0, 0.0], "reference": reference},
+        "vehicles": vehicles,
+    }
 
 
 def _grid(n: int) -> list[tuple[int, int]]:
@@ -74,13 +88,19 @@ def grid_scenario(n: int, *, steps: int = 150, seed: int = 0, name: str | None =
             leader = vid_at[(0, c)]
         offset = [0.0, 0.0, 0.0, 0.0] if leader == 0 else [*(pos[leader] - pos[vid]).tolist(), 0.0, 0.0]
         jitter = rng.uniform(-1, 1, 4) * [2.0 / np.sqrt(2), 2.0 / np.sqrt(2), 3.0, 0.2]
-        start = [float(pos[vid][0] + jitter[0] - 3.0), float(pos[vid][1] + jitter[1]), float(10.0 + jitter[2]),
-                 float(jitter[3])]
+        start = [
+            float(pos[vid][0] + jitter[0] - 3.0),
+            float(pos[vid][1] + jitter[1]),
+            float(10.0 + jitter[2]),
+            float(jitter[3]),
+        ]
         vehicles.append({"id": vid, "leader": leader, "offset": [float(x) for x in offset], "start": start})
     third = max(1, steps // 3)
-    reference = [{"until_step": third, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
-                 {"until_step": 2 * third, "speed_mps": 1.0, "yaw_rate_rps": 0.005},
-                 {"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
+    reference = [
+        {"until_step": third, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
+        {"until_step": 2 * third, "speed_mps": 1.0, "yaw_rate_rps": 0.005},
+        {"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0},
+    ]
     data = _base(name or f"grid{n}", steps=steps, seed=seed, reference=reference, vehicles=vehicles)
     # the formation turns rigidly about V0: its last row, 20 m a row behind, accelerates sideways
     # that many times V0's yaw acceleration; V0 ramps at a tenth of its limits so that 20 rows
@@ -90,8 +110,12 @@ def grid_scenario(n: int, *, steps: int = 150, seed: int = 0, name: str | None =
     return data
 
 
-def _vehicles_at(targets: dict[int, tuple[float, float]], leaders: dict[int, int], starts: dict[int, list[float]],
-                 heights: dict[int, float] | None = None) -> list[dict[str, Any]]:
+def _vehicles_at(
+    targets: dict[int, tuple[float, float]],
+    leaders: dict[int, int],
+    starts: dict[int, list[float]],
+    heights: dict[int, float] | None = None,
+) -> list[dict[str, Any]]:
     """Vehicles from their target places in V0's frame (x ahead, y left [m]) and their leaders:
     each offset is the leader's place seen from the follower (followers fly with V0's heading),
     V1's is zero. ``heights`` (m above V0) default to 0."""
@@ -149,8 +173,15 @@ def tree_scenario(depth: int = 3, *, spacing_m: float = 12.0, steps: int = 300, 
         level = nxt
     starts = {i: _perturbed(rng, targets[i][0] - 4.0, targets[i][1], size=2.0) for i in targets}
     n = len(targets)
-    return _checked(_base(f"tree{n}", steps=steps, seed=seed, reference=PAPER_REFERENCE,
-                          vehicles=_vehicles_at(targets, leaders, starts)))
+    return _checked(
+        _base(
+            f"tree{n}",
+            steps=steps,
+            seed=seed,
+            reference=PAPER_REFERENCE,
+            vehicles=_vehicles_at(targets, leaders, starts),
+        )
+    )
 
 
 def crossing_scenario(n: int = 6, *, width_m: float = 60.0, steps: int = 250, seed: int = 0) -> dict[str, Any]:
@@ -161,10 +192,13 @@ def crossing_scenario(n: int = 6, *, width_m: float = 60.0, steps: int = 250, se
     ys = np.linspace(-width_m / 2, width_m / 2, n)
     targets = {i + 1: (-10.0, float(ys[i])) for i in range(n)}
     starts = {i + 1: _perturbed(rng, -10.0, float(-ys[i]), size=1.0) for i in range(n)}
-    leaders = {1: 0, **{i: 1 for i in range(2, n + 1)}}
+    leaders = {1: 0, **dict.fromkeys(range(2, n + 1), 1)}
     reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(_base(f"crossing{n}", steps=steps, seed=seed, reference=reference,
-                          vehicles=_vehicles_at(targets, leaders, starts)))
+    return _checked(
+        _base(
+            f"crossing{n}", steps=steps, seed=seed, reference=reference, vehicles=_vehicles_at(targets, leaders, starts)
+        )
+    )
 
 
 def head_on_scenario(per_group: int = 4, *, gap_m: float = 80.0, steps: int = 250, seed: int = 0) -> dict[str, Any]:
@@ -182,12 +216,20 @@ def head_on_scenario(per_group: int = 4, *, gap_m: float = 80.0, steps: int = 25
             starts[vid] = _perturbed(rng, start_x, float(y))
             leaders[vid] = 1
     reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(_base(f"headon{2 * per_group}", steps=steps, seed=seed, reference=reference,
-                          vehicles=_vehicles_at(targets, leaders, starts)))
+    return _checked(
+        _base(
+            f"headon{2 * per_group}",
+            steps=steps,
+            seed=seed,
+            reference=reference,
+            vehicles=_vehicles_at(targets, leaders, starts),
+        )
+    )
 
 
-def crossing_angle_scenario(angle_deg: float, per_group: int = 3, *, half_m: float = 40.0, steps: int = 250,
-                            seed: int = 0) -> dict[str, Any]:
+def crossing_angle_scenario(
+    angle_deg: float, per_group: int = 3, *, half_m: float = 40.0, steps: int = 250, seed: int = 0
+) -> dict[str, Any]:
     """Two groups whose paths cross at ``angle_deg`` (180: head-on, 90: at right angles): group
     A flies from ``half_m`` ahead of the crossing point to ``half_m`` behind it (in V0's frame),
     group B along A's direction turned by the angle; each a line abreast, 12 m apart, centred on
@@ -209,15 +251,21 @@ def crossing_angle_scenario(angle_deg: float, per_group: int = 3, *, half_m: flo
             starts[vid] = _perturbed(rng, float(start[0]), float(start[1]))
             leaders[vid] = 1
     reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(_base(f"cross{int(round(angle_deg))}x{per_group}", steps=steps, seed=seed, reference=reference,
-                          vehicles=_vehicles_at(targets, leaders, starts)))
+    return _checked(
+        _base(
+            f"cross{round(angle_deg)}x{per_group}",
+            steps=steps,
+            seed=seed,
+            reference=reference,
+            vehicles=_vehicles_at(targets, leaders, starts),
+        )
+    )
 
 
 SWAPS = ("pairs", "rotate", "reverse")
 
 
-def swap_scenario(kind: str, n: int = 6, *, spacing_m: float = 14.0, steps: int = 250,
-                  seed: int = 0) -> dict[str, Any]:
+def swap_scenario(kind: str, n: int = 6, *, spacing_m: float = 14.0, steps: int = 250, seed: int = 0) -> dict[str, Any]:
     """A line abreast of ``n`` followers behind V1 whose vehicles start in each other's places:
     ``pairs`` (neighbours swap: head-on encounters 14 m apart), ``rotate`` (each starts in the
     next one's place, the last in the first's: one long crossing against many short ones),
@@ -240,8 +288,15 @@ def swap_scenario(kind: str, n: int = 6, *, spacing_m: float = 14.0, steps: int 
         starts[vid] = _perturbed(rng, -15.0, float(ys[start_of[j]]))
         leaders[vid] = 1
     reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(_base(f"swap_{kind}{n}", steps=steps, seed=seed, reference=reference,
-                          vehicles=_vehicles_at(targets, leaders, starts)))
+    return _checked(
+        _base(
+            f"swap_{kind}{n}",
+            steps=steps,
+            seed=seed,
+            reference=reference,
+            vehicles=_vehicles_at(targets, leaders, starts),
+        )
+    )
 
 
 def encounter_scenarios() -> dict[str, dict[str, Any]]:
@@ -265,14 +320,21 @@ def dead_agent_scenario(*, steps: int = 300, seed: int = 0) -> dict[str, Any]:
     """The paper's V, and a sixth vehicle whose agent is dead (``faults.dead_agents``): it hovers
     80 m ahead of V0 in the formation's path, sends nothing, and the V must pass it by."""
     rng = np.random.default_rng(seed)
-    targets = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0),
-               6: (-30.0, 0.0)}
+    targets = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0), 6: (-30.0, 0.0)}
     leaders = {1: 0, 2: 1, 3: 1, 4: 2, 5: 3, 6: 1}
     starts = {i: _perturbed(rng, targets[i][0] - 3.0, targets[i][1]) for i in targets if i != 6}
     starts[6] = [80.0, -4.0, 10.0, 0.0]  # hovering across the path of V1 and V3
     reference = [{"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
-    return _checked(_base("dead_agent", steps=steps, seed=seed, reference=reference,
-                          vehicles=_vehicles_at(targets, leaders, starts), faults={"dead_agents": [6]}))
+    return _checked(
+        _base(
+            "dead_agent",
+            steps=steps,
+            seed=seed,
+            reference=reference,
+            vehicles=_vehicles_at(targets, leaders, starts),
+            faults={"dead_agents": [6]},
+        )
+    )
 
 
 def network_scenario(name: str, network: dict[str, Any], *, steps: int = 450, seed: int = 0) -> dict[str, Any]:
@@ -283,8 +345,16 @@ def network_scenario(name: str, network: dict[str, Any], *, steps: int = 450, se
     targets = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0)}
     leaders = {1: 0, 2: 1, 3: 1, 4: 2, 5: 3}
     starts = {i: _perturbed(rng, targets[i][0] - 4.0, targets[i][1], size=3.0) for i in targets}
-    return _checked(_base(name, steps=steps, seed=seed, reference=PAPER_REFERENCE,
-                          vehicles=_vehicles_at(targets, leaders, starts), network=network))
+    return _checked(
+        _base(
+            name,
+            steps=steps,
+            seed=seed,
+            reference=PAPER_REFERENCE,
+            vehicles=_vehicles_at(targets, leaders, starts),
+            network=network,
+        )
+    )
 
 
 def suite_scenarios() -> dict[str, dict[str, Any]]:
@@ -302,8 +372,9 @@ def suite_scenarios() -> dict[str, dict[str, Any]]:
         out[f"tau{tau}"] = network_scenario(f"tau{tau}", {"tau": tau, "jitter": 1 if tau < 3 else 2})
     for loss in (10, 20, 30):
         out[f"loss{loss}"] = network_scenario(f"loss{loss}", {"tau": 1, "loss": loss / 100})
-    out["burst"] = network_scenario("burst", {"tau": 2, "jitter": 1, "loss": 0.05, "burst_enter": 0.05,
-                                              "burst_leave": 0.3})
+    out["burst"] = network_scenario(
+        "burst", {"tau": 2, "jitter": 1, "loss": 0.05, "burst_enter": 0.05, "burst_leave": 0.3}
+    )
     return out
 
 

@@ -34,8 +34,17 @@ def session_options(endpoint: str, mode: str = "client") -> SessionOptions:
 
 
 def common_flags(endpoint: str, run_id: str) -> list[str]:
-    return ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run_id,
-            "--key-file", str(TEST_KEY_FILE)]
+    return [
+        "--mode",
+        "client",
+        "--connect",
+        endpoint,
+        "--no-multicast-scouting",
+        "--run-id",
+        run_id,
+        "--key-file",
+        str(TEST_KEY_FILE),
+    ]
 
 
 @contextmanager
@@ -62,10 +71,15 @@ class Procs:
         self.procs: list[tuple[str, subprocess.Popen]] = []
 
     def spawn(self, name: str, *argv: str, prefix: list[str] | None = None) -> subprocess.Popen:
-        log = open(self.logdir / f"{name}.log", "wb")
+        log = open(self.logdir / f"{name}.log", "wb")  # noqa: SIM115 (the child writes to it; closed with it)
         cmd = [*(prefix or []), sys.executable, "-m", "ndmpc", *argv]
-        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
-                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        p = subprocess.Popen(
+            cmd,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
         self.procs.append((name, p))
         return p
 
@@ -135,8 +149,12 @@ def wait_for_line(log: Path, text: str, *, timeout: float = 120, proc: subproces
 def fly(cfg: str | Path, out: Path, *flags: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """``ndmpc fly CFG --out OUT FLAGS`` to its end, which must be a success (the tail of its
     output otherwise)."""
-    res = subprocess.run([sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), *flags],
-                         capture_output=True, text=True, timeout=timeout)
+    res = subprocess.run(
+        [sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), *flags],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
     return res
 
@@ -159,6 +177,7 @@ def spawn_pair_flight(procs, endpoint: str, run: str, cfg: str, out: Path, *supe
     procs.spawn("leader", "leader", "--config", cfg, *common_flags(endpoint, run))
     procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(endpoint, run))
     agent2 = procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(endpoint, run))
-    procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(endpoint, run),
-                *supervisor_args)
+    procs.spawn(
+        "supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(endpoint, run), *supervisor_args
+    )
     return agent2

@@ -23,7 +23,7 @@ from ndmpc.bus.dataplane import Hearing
 from ndmpc.bus.endpoint import serve
 from ndmpc.bus.session import free_tcp_port, open_session
 from ndmpc.config import load_scenario
-from ndmpc.flight.leader import leader_step
+from ndmpc.flight.leader_process import leader_step
 from ndmpc.flight.local import simulate
 from ndmpc.flight.supervisor import Supervisor
 from ndmpc.output.record import FlightRecord
@@ -60,7 +60,7 @@ def test_agent_against_leader(tmp_path: Path) -> None:
             sup.close("done")
         assert procs.wait("agent", 30) == 0 and procs.wait("leader", 30) == 0
         assert '"samples": 60' in procs.log("agent")
-    assert sup.bad_messages == 0 and sup.late_messages == 0
+    assert sup.stats.bad_messages == 0 and sup.stats.late_messages == 0
     assert_same_flight(sup.record, simulate(sc))
 
 
@@ -73,9 +73,19 @@ def test_supervisor_and_agent(tmp_path: Path) -> None:
         procs.spawn("supervisor", "supervisor", "--config", str(SOLO), "--out", str(out), *common_flags(ep, run))
         procs.spawn("agent", "agent", "--config", str(SOLO), "--id", "1", *common_flags(ep, run))
         with open_session(session_options(ep)) as session:
-            leader = threading.Thread(target=serve, kwargs=dict(
-                session=session, run=run, vid=0, role="leader", hearing=Hearing.of(sc, 0), step=leader_step(sc),
-                idle_timeout_s=60, auth=TEST_KEYS))
+            leader = threading.Thread(
+                target=serve,
+                kwargs=dict(
+                    session=session,
+                    run=run,
+                    vid=0,
+                    role="leader",
+                    hearing=Hearing.of(sc, 0),
+                    step=leader_step(sc),
+                    idle_timeout_s=60,
+                    auth=TEST_KEYS,
+                ),
+            )
             leader.start()
             assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
             leader.join(timeout=30)
@@ -88,9 +98,20 @@ def test_supervisor_and_agent(tmp_path: Path) -> None:
     check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr
     schema = str(RrdReader(str(out / "flight.rrd")).store().schema())
-    for entity in ("/world/vehicles", "/world/headings", "/world/trails/V1", "/world/links", "/world/plans/V1",
-                   "/world/reference", "/displacement/x/V1", "/displacement/psi/V1_desired",
-                   "/solver/solve_ms/V1", "/network/message_age/V1", "/modes/fault/V1", "/summary"):
+    for entity in (
+        "/world/vehicles",
+        "/world/headings",
+        "/world/trails/V1",
+        "/world/links",
+        "/world/plans/V1",
+        "/world/reference",
+        "/displacement/x/V1",
+        "/displacement/psi/V1_desired",
+        "/solver/solve_ms/V1",
+        "/network/message_age/V1",
+        "/modes/fault/V1",
+        "/summary",
+    ):
         assert f"Entity path: {entity}\n" in schema, entity
     assert "timeline:step" in schema and "timeline:time" in schema
     replay_serves_web_viewer(out / "flight.rrd", tmp_path)
@@ -102,8 +123,9 @@ def replay_serves_web_viewer(rrd: Path, tmp_path: Path) -> None:
     127.0.0.1 only, and SIGTERM ends it together with its viewer."""
     port, grpc = free_tcp_port(), free_tcp_port()
     with processes(tmp_path) as procs:
-        replay = procs.spawn("replay", "replay", str(rrd), "--web", "--port", str(port), "--grpc-port", str(grpc),
-                             "--no-browser")
+        replay = procs.spawn(
+            "replay", "replay", str(rrd), "--web", "--port", str(port), "--grpc-port", str(grpc), "--no-browser"
+        )
         deadline = time.monotonic() + 60
         while True:
             try:
@@ -134,8 +156,17 @@ def test_startup_names_who_never_appeared(tmp_path: Path) -> None:
     run = f"t-miss-{os.getpid()}"
     with router() as ep, processes(tmp_path) as procs:
         procs.spawn("leader", "leader", "--config", str(SOLO), *common_flags(ep, run))
-        procs.spawn("supervisor", "supervisor", "--config", str(SOLO), "--out", str(tmp_path / "o"),
-                    "--startup-timeout", "3", *common_flags(ep, run))
+        procs.spawn(
+            "supervisor",
+            "supervisor",
+            "--config",
+            str(SOLO),
+            "--out",
+            str(tmp_path / "o"),
+            "--startup-timeout",
+            "3",
+            *common_flags(ep, run),
+        )
         assert procs.wait("supervisor", 60) == 3
         log = procs.log("supervisor")
         assert "never appeared" in log and "agent 1" in log and "leader" not in log.split("never appeared")[1]
@@ -167,8 +198,12 @@ def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:
     """SIGTERM on ``fly`` mid-flight: no orphans, a verified recording, metrics of what ran."""
     run = f"t-term-{os.getpid()}"
     out = tmp_path / "fly"
-    proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out),
-                             "--run-id", run], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ndmpc", "fly", str(CONFIGS / "paper.yaml"), "--out", str(out), "--run-id", run],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
     rrd = out / "flight.rrd"
     wait_for_line(out / "logs" / "supervisor.log", "sample 50/", proc=proc)
     proc.send_signal(signal.SIGTERM)
@@ -219,7 +254,9 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
         agent2 = spawn_pair_flight(procs, ep, run, cfg, out)
         wait_for_line(tmp_path / "supervisor.log", "sample 100/")
         os.killpg(agent2.pid, signal.SIGSTOP)
-        time.sleep(1.5)  # the fault being injected: 1.5 s without agent 2 (deadlines of 0.25 s: slack for a loaded machine)
+        time.sleep(
+            1.5
+        )  # the fault being injected: 1.5 s without agent 2 (deadlines of 0.25 s: slack for a loaded machine)
         os.killpg(agent2.pid, signal.SIGCONT)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
         assert procs.wait("agent2", 30) == 0
@@ -239,9 +276,26 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
 def test_fly_streams_progress_while_it_flies(tmp_path: Path) -> None:
     """Not on a terminal, ``fly`` prints the run id and the router's endpoint at once, then a
     line every ``--progress-every`` samples as they are flown (not at the end)."""
-    proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", "pair", "--out", str(tmp_path / "out"),
-                             "--pace-ms", "40", "--progress-every", "20", "--no-rerun"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ndmpc",
+            "fly",
+            "pair",
+            "--out",
+            str(tmp_path / "out"),
+            "--pace-ms",
+            "40",
+            "--progress-every",
+            "20",
+            "--no-rerun",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     try:
         first = proc.stdout.readline()
         assert first.startswith("ndmpc fly: run pair-") and "router tcp/127.0.0.1:" in first, first

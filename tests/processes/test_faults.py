@@ -39,16 +39,18 @@ def spawn_flight(procs, ep: str, run: str, cfg: str, out: Path, ids: list[int], 
     handles = {"leader": procs.spawn("leader", "leader", "--config", cfg, *flags)}
     for v in ids:
         handles[f"agent{v}"] = procs.spawn(f"agent{v}", "agent", "--config", cfg, "--id", str(v), *flags)
-    handles["supervisor"] = procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *flags,
-                                        "--pace-ms", str(pace_ms))
+    handles["supervisor"] = procs.spawn(
+        "supervisor", "supervisor", "--config", cfg, "--out", str(out), *flags, "--pace-ms", str(pace_ms)
+    )
     return handles
 
 
 def test_link_cut_flies_through_and_equals_simulate(tmp_path: Path) -> None:
     """V3 cut off from everyone for 20 samples: V3 holds, V4 re-parents to V2 and back; the
     distributed flight is the single-process flight bit for bit."""
-    cfg = write_config(tmp_path, "paper", network={"tau": 1, "cuts": [{"from_step": 100, "to_step": 120,
-                                                                         "vehicles": [3]}]})
+    cfg = write_config(
+        tmp_path, "paper", network={"tau": 1, "cuts": [{"from_step": 100, "to_step": 120, "vehicles": [3]}]}
+    )
     run, out = f"t-cut-{os.getpid()}", tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
         spawn_flight(procs, ep, run, cfg, out, [1, 2, 3, 4, 5])
@@ -130,8 +132,12 @@ def test_sigterm_at_random_moments_leaves_verified_recordings(tmp_path: Path) ->
     written = 0
     for trial in range(5):
         out = tmp_path / f"out{trial}"
-        proc = subprocess.Popen([sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--pace-ms", "5"],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--pace-ms", "5"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         if trial % 2:
             time.sleep(rng.uniform(0.5, 4.0))
         else:

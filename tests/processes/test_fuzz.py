@@ -43,8 +43,10 @@ FAR = (10**5, 10**5)  # a cell no vehicle of the flight comes near
 def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> bytes:
     """One message of ``kind`` (state, tick) that a receiver must refuse."""
     f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
-    good = {"state": {"q": f64(4), "plan": f64(12), "diag": list(DIAG)},
-            "tick": {"q": f64(4), "u": f64(4), "named": [1, 0, bytes(8)]}}[kind]
+    good = {
+        "state": {"q": f64(4), "plan": f64(12), "diag": list(DIAG)},
+        "tick": {"q": f64(4), "u": f64(4), "named": [1, 0, bytes(8)]},
+    }[kind]
     base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), "sid": "f" * 32, **good}
     choice = rng.randrange(15)
     if choice == 0:
@@ -78,7 +80,7 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
             d["u"] = [0.0, 0.0, 0.0, 0.0]
     elif kind == "state":
         mode = FIELDS.index("mode")
-        d["diag"] = rng.choice([[*d["diag"][:mode], 9, *d["diag"][mode + 1:]], [0.1], None, "diag"])
+        d["diag"] = rng.choice([[*d["diag"][:mode], 9, *d["diag"][mode + 1 :]], [0.1], None, "diag"])
     elif choice == 12:
         d["named"] = [1, d["k"] + 3, bytes(8)]  # a broadcast stamped in the future
     elif choice == 13:
@@ -102,14 +104,19 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
         with open_session(session_options(ep)) as session:
             captured: list[bytes] = []  # a genuine tick of agent 1, to replay later
             # REMOTE: the genuine supervisor's, never one of this session's own forgeries below
-            spy = session.declare_subscriber(keys.tick(run, 1), lambda s: captured.append(s.payload.to_bytes())
-                                             if not captured else None, allowed_origin=zenoh.Locality.REMOTE)
+            spy = session.declare_subscriber(
+                keys.tick(run, 1),
+                lambda s: captured.append(s.payload.to_bytes()) if not captured else None,
+                allowed_origin=zenoh.Locality.REMOTE,
+            )
             assert wait_for(lambda: bool(captured), 30), "no tick of agent 1 was seen"
             pubs = {
                 # far from the flight: only the supervisor (every state) and agent 2 (its
                 # leader's, by id) listen there
-                "state": [session.declare_publisher(keys.state(run, v, FAR), congestion_control=zenoh.CongestionControl.BLOCK)
-                          for v in (1, 2)],
+                "state": [
+                    session.declare_publisher(keys.state(run, v, FAR), congestion_control=zenoh.CongestionControl.BLOCK)
+                    for v in (1, 2)
+                ],
                 "tick0": session.declare_publisher(keys.tick(run, 0), congestion_control=zenoh.CongestionControl.BLOCK),
                 "tick1": session.declare_publisher(keys.tick(run, 1), congestion_control=zenoh.CongestionControl.BLOCK),
                 "tick2": session.declare_publisher(keys.tick(run, 2), congestion_control=zenoh.CongestionControl.BLOCK),

@@ -59,19 +59,34 @@ def test_intruders_without_the_key_change_nothing_and_are_counted(tmp_path: Path
         procs.spawn("leader", "leader", "--config", cfg, *common_flags(ep, run))
         procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
         procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *common_flags(ep, run))
-        procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), "--pace-ms", "20",
-                    *common_flags(ep, run))
+        procs.spawn(
+            "supervisor", "supervisor", "--config", cfg, "--out", str(out), "--pace-ms", "20", *common_flags(ep, run)
+        )
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
         with open_session(session_options(ep)) as s:
             for k in range(60, 110):
                 s.put(keys.stop(run), os.urandom(10))
-                s.put(keys.stop(run), msgpack.packb({"v": SCHEMA, "t": "stop", "run": run, "id": 0, "k": 0,
-                                                     "sid": "0" * 32, "reason": "forged"}))
-                forged = {"v": SCHEMA, "t": "state", "run": run, "id": 1, "k": k, "sid": "0" * 32,
-                          "q": f64([0, 0, 10, 0]), "plan": f64(np.full((3, 4), 9.0)), "diag": []}
+                s.put(
+                    keys.stop(run),
+                    msgpack.packb(
+                        {"v": SCHEMA, "t": "stop", "run": run, "id": 0, "k": 0, "sid": "0" * 32, "reason": "forged"}
+                    ),
+                )
+                forged = {
+                    "v": SCHEMA,
+                    "t": "state",
+                    "run": run,
+                    "id": 1,
+                    "k": k,
+                    "sid": "0" * 32,
+                    "q": f64([0, 0, 10, 0]),
+                    "plan": f64(np.full((3, 4), 9.0)),
+                    "diag": [],
+                }
                 s.put(keys.state(run, 1, (0, 0)), msgpack.packb(forged))
-                s.put(keys.tick(run, 1), encode_tick(run, 1, 199, np.zeros(4), np.zeros(4), keys=stranger,
-                                                     sid="0" * 32))
+                s.put(
+                    keys.tick(run, 1), encode_tick(run, 1, 199, np.zeros(4), np.zeros(4), keys=stranger, sid="0" * 32)
+                )
                 time.sleep(0.02)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
         logs = {n: json.loads(procs.log(n).strip().splitlines()[-1]) for n in ("agent1", "agent2", "leader")}
@@ -126,8 +141,9 @@ def test_the_plant_obeys_physics_whoever_asks(tmp_path: Path) -> None:
         procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
         procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *common_flags(ep, run))
         with open_session(session_options(ep)) as s:
-            stats = serve(s, run=run, vid=2, role="agent", hearing=Hearing.of(sc, 2), step=wild, auth=TEST_KEYS,
-                          idle_timeout_s=60)
+            stats = serve(
+                s, run=run, vid=2, role="agent", hearing=Hearing.of(sc, 2), step=wild, auth=TEST_KEYS, idle_timeout_s=60
+            )
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
     assert stats.samples == 60
     m = json.loads((out / "metrics.json").read_text())
@@ -182,7 +198,7 @@ def test_a_router_that_never_returns_ends_the_flight_by_name(tmp_path: Path) -> 
     cfg = pair_config(tmp_path, 300)
     run, out = f"t-rtr2-{os.getpid()}", tmp_path / "out"
     with processes(tmp_path) as procs:
-        r1, sup, _ = flight_on_router_process(tmp_path, procs, run, cfg, out, 3)
+        r1, _sup, _ = flight_on_router_process(tmp_path, procs, run, cfg, out, 3)
         os.killpg(r1.pid, signal.SIGKILL)
         assert procs.wait("supervisor", 60) == 5, procs.log("supervisor")[-3000:]
         for name in ("agent1", "agent2", "leader"):
@@ -208,8 +224,9 @@ def test_a_killed_supervisor_leaves_a_record_that_recover_completes(tmp_path: Pa
         sup.wait(timeout=10)
     assert not (out / "metrics.json").exists() and (out / "flight.journal").exists()
     assert rrd_verify(out / "flight.rrd").returncode != 0  # no footer: what SIGKILL leaves
-    res = subprocess.run([sys.executable, "-m", "ndmpc", "recover", str(out)], capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-m", "ndmpc", "recover", str(out)], capture_output=True, text=True, timeout=300
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     m = json.loads((out / "metrics.json").read_text())
     flown = m["recovered"]["samples"]
@@ -222,22 +239,35 @@ def test_a_killed_supervisor_leaves_a_record_that_recover_completes(tmp_path: Pa
     for name in ("fig3.png", "fig4.png"):
         assert (out / name).stat().st_size > 1000
     # and the folder is a finished flight now: a new one there is refused
-    again = subprocess.run([sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out)], capture_output=True,
-                           text=True, timeout=60)
+    again = subprocess.run(
+        [sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out)], capture_output=True, text=True, timeout=60
+    )
     assert again.returncode == 2 and "holds a flight already" in again.stderr
 
 
 def test_a_second_flight_into_a_finished_folder_is_refused(tmp_path: Path) -> None:
     cfg = pair_config(tmp_path, 30)
     out = tmp_path / "out"
-    first = subprocess.run([sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--no-rerun"],
-                           capture_output=True, text=True, timeout=300)
+    first = subprocess.run(
+        [sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--no-rerun"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert first.returncode == 0, first.stdout + first.stderr
     before = (out / "trajectories.npz").read_bytes()
-    again = subprocess.run([sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--no-rerun"],
-                           capture_output=True, text=True, timeout=300)
+    again = subprocess.run(
+        [sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--no-rerun"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert again.returncode == 2 and "holds a flight already" in again.stderr, again.stderr
     assert (out / "trajectories.npz").read_bytes() == before
-    forced = subprocess.run([sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--no-rerun", "--force"],
-                            capture_output=True, text=True, timeout=300)
+    forced = subprocess.run(
+        [sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--no-rerun", "--force"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert forced.returncode == 0, forced.stdout + forced.stderr

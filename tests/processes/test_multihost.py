@@ -86,36 +86,110 @@ def impair(ns: str, dev: str) -> str:
     project's CI machines: "Specified qdisc kind is unknown"), a token bucket of 200 kbit/s
     (packets queue behind the flight's bursts) and iptables' ``statistic`` match dropping 3 %
     of what comes in and goes out. Returns which was used."""
-    netem = subprocess.run(["ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "netem",
-                            "delay", "20ms", "10ms", "loss", f"{LOSS * 100:g}%"], capture_output=True, text=True)
+    netem = subprocess.run(
+        [
+            "ip",
+            "netns",
+            "exec",
+            ns,
+            "tc",
+            "qdisc",
+            "add",
+            "dev",
+            dev,
+            "root",
+            "netem",
+            "delay",
+            "20ms",
+            "10ms",
+            "loss",
+            f"{LOSS * 100:g}%",
+        ],
+        capture_output=True,
+        text=True,
+    )
     if netem.returncode == 0:
         return "netem"
     assert "unknown" in netem.stderr, netem.stderr
-    sh("ip", "netns", "exec", ns, "tc", "qdisc", "add", "dev", dev, "root", "tbf", "rate", "200kbit", "burst", "3000",
-       "latency", "500ms")
+    sh(
+        "ip",
+        "netns",
+        "exec",
+        ns,
+        "tc",
+        "qdisc",
+        "add",
+        "dev",
+        dev,
+        "root",
+        "tbf",
+        "rate",
+        "200kbit",
+        "burst",
+        "3000",
+        "latency",
+        "500ms",
+    )
     for chain, side in (("INPUT", "-i"), ("OUTPUT", "-o")):
-        sh("ip", "netns", "exec", ns, "iptables", "-A", chain, side, dev, "-m", "statistic", "--mode", "random",
-           "--probability", f"{LOSS}", "-j", "DROP")
+        sh(
+            "ip",
+            "netns",
+            "exec",
+            ns,
+            "iptables",
+            "-A",
+            chain,
+            side,
+            dev,
+            "-m",
+            "statistic",
+            "--mode",
+            "random",
+            "--probability",
+            f"{LOSS}",
+            "-j",
+            "DROP",
+        )
     return "tbf+iptables"
 
 
-def spawn_namespaced_flight(procs, net: dict[str, tuple[str, str]], run: str, cfg: str, out: Path,
-                            ids: list[int], *supervisor_args: str):
+def spawn_namespaced_flight(
+    procs, net: dict[str, tuple[str, str]], run: str, cfg: str, out: Path, ids: list[int], *supervisor_args: str
+):
     """Router, V0 (host ``leader``), one agent per id (host ``a<id>``) and the supervisor (host
     ``sup``), each in its own namespace, reaching the router across its veth; returns the
     supervisor's process."""
-    def flags(host: str) -> list[str]:
-        return ["--mode", "client", "--connect", f"tcp/{net[host][1]}:7447", "--no-multicast-scouting",
-                "--run-id", run, "--key-file", str(TEST_KEY_FILE)]
 
-    procs.spawn("router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting",
-                prefix=in_ns(net, "router"))
+    def flags(host: str) -> list[str]:
+        return [
+            "--mode",
+            "client",
+            "--connect",
+            f"tcp/{net[host][1]}:7447",
+            "--no-multicast-scouting",
+            "--run-id",
+            run,
+            "--key-file",
+            str(TEST_KEY_FILE),
+        ]
+
+    procs.spawn(
+        "router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", prefix=in_ns(net, "router")
+    )
     procs.spawn("leader", "leader", "--config", cfg, *flags("leader"), prefix=in_ns(net, "leader"))
     for v in ids:
-        procs.spawn(f"agent{v}", "agent", "--config", cfg, "--id", str(v), *flags(f"a{v}"),
-                    prefix=in_ns(net, f"a{v}"))
-    return procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *flags("sup"),
-                       *supervisor_args, prefix=in_ns(net, "sup"))
+        procs.spawn(f"agent{v}", "agent", "--config", cfg, "--id", str(v), *flags(f"a{v}"), prefix=in_ns(net, f"a{v}"))
+    return procs.spawn(
+        "supervisor",
+        "supervisor",
+        "--config",
+        cfg,
+        "--out",
+        str(out),
+        *flags("sup"),
+        *supervisor_args,
+        prefix=in_ns(net, "sup"),
+    )
 
 
 @pytest.mark.slow
@@ -134,10 +208,13 @@ def test_paper_flight_across_namespaces(tmp_path: Path) -> None:
         # the hosts really are apart: a host has no route to another host's address (ping is
         # there: the fixture requires it, and the probe of the router below answers)
         a2_address = net["a2"][1].rsplit(".", 1)[0] + ".2"
-        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "1", a2_address], capture_output=True,
-                               text=True)
+        probe = subprocess.run(
+            [*in_ns(net, "a1"), "ping", "-c", "1", "-W", "1", a2_address], capture_output=True, text=True
+        )
         assert probe.returncode != 0 and "Network is unreachable" in probe.stderr, probe
-        router_probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "1", "-W", "2", net["a1"][1]], capture_output=True)
+        router_probe = subprocess.run(
+            [*in_ns(net, "a1"), "ping", "-c", "1", "-W", "2", net["a1"][1]], capture_output=True
+        )
         assert router_probe.returncode == 0, router_probe
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
     check = rrd_verify(out / "flight.rrd")
@@ -209,13 +286,18 @@ def test_real_network_over_lossy_delaying_links_stays_safe_and_converges(tmp_pat
     hosts = ["leader", *[f"a{v}" for v in sc.ids], "sup"]
     out = tmp_path / "out"
     with star_network(tag, hosts) as net, processes(tmp_path) as procs:
-        how = {impair(ns, dev) for i, host in enumerate(hosts, start=1)
-               for ns, dev in ((net["router"][0], f"{tag[-6:]}r{i}"), (net[host][0], f"{tag[-6:]}h{i}"))}
+        how = {
+            impair(ns, dev)
+            for i, host in enumerate(hosts, start=1)
+            for ns, dev in ((net["router"][0], f"{tag[-6:]}r{i}"), (net[host][0], f"{tag[-6:]}h{i}"))
+        }
         if how != {"netem"}:  # a fallback, reported: this kernel cannot delay packets one by one
-            warnings.warn(f"the kernel has no netem: links impaired by {', '.join(sorted(how))} instead",
-                          stacklevel=1)
-        probe = subprocess.run([*in_ns(net, "a1"), "ping", "-c", "200", "-i", "0.01", "-s", "1000", "-W", "1",
-                                net["a1"][1]], capture_output=True, text=True)
+            warnings.warn(f"the kernel has no netem: links impaired by {', '.join(sorted(how))} instead", stacklevel=1)
+        probe = subprocess.run(
+            [*in_ns(net, "a1"), "ping", "-c", "200", "-i", "0.01", "-s", "1000", "-W", "1", net["a1"][1]],
+            capture_output=True,
+            text=True,
+        )
         # the link really loses packets, and really delays them (netem: 20 +- 10 ms at each end;
         # the token bucket: a 1 kB packet takes 41 ms at 200 kbit/s, and they queue)
         assert " 0% packet loss" not in probe.stdout, probe.stdout

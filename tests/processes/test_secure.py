@@ -52,11 +52,25 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
     with processes(tmp_path) as procs:
         procs.spawn("router", "router", "--zenoh-config", str(sec / "router.json5"), "--run-id", run)
         wait_for_line(tmp_path / "router.log", READY)
-        roles = {"leader": ["leader"], "agent1": ["agent", "--id", "1"], "agent2": ["agent", "--id", "2"],
-                 "supervisor": ["supervisor", "--out", str(out)]}
+        roles = {
+            "leader": ["leader"],
+            "agent1": ["agent", "--id", "1"],
+            "agent2": ["agent", "--id", "2"],
+            "supervisor": ["supervisor", "--out", str(out)],
+        }
         for name, argv in roles.items():
-            procs.spawn(name, *argv, "--config", cfg, "--zenoh-config", str(sec / f"{name}.json5"),
-                        "--key-file", str(sec / f"{name}.key"), "--run-id", run)
+            procs.spawn(
+                name,
+                *argv,
+                "--config",
+                cfg,
+                "--zenoh-config",
+                str(sec / f"{name}.json5"),
+                "--key-file",
+                str(sec / f"{name}.key"),
+                "--run-id",
+                run,
+            )
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
         # a stranger: no password, or a wrong one, cannot even connect
         for bad in (None, sec / "agent1.json5"):
@@ -72,8 +86,9 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
         agent1_keys = load_keys(sec / "agent1.key")
         with client(sec / "agent1.json5", endpoint) as insider:
             nan = np.full(12, np.nan).astype("<f8").tobytes()
-            forged_state = msgpack.packb({"v": SCHEMA, "t": "state", "run": run, "id": 2, "k": 60,
-                                          "q": np.zeros(4).tobytes(), "plan": nan})
+            forged_state = msgpack.packb(
+                {"v": SCHEMA, "t": "state", "run": run, "id": 2, "k": 60, "q": np.zeros(4).tobytes(), "plan": nan}
+            )
             second = insider.liveliness().declare_token(keys.alive(run, "agent", 1, "e" * 32))
             wild = StateMessage(Broadcast(1, 0, np.zeros(4), np.full((3, 4), 2.0)))
             for k in range(60, 90):
@@ -81,8 +96,12 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
                 insider.put(keys.stop(run), encode_stop(run, "forged", keys=agent1_keys, sid="e" * 32))
                 insider.put(keys.tick(run, 2), b"not msgpack")
                 # signed with agent 1's own key, at every sample it may meet: not its token's session
-                signed = encode_state(run, StateMessage(Broadcast(1, k, wild.broadcast.q, wild.broadcast.plan)),
-                                      keys=agent1_keys, sid="e" * 32)
+                signed = encode_state(
+                    run,
+                    StateMessage(Broadcast(1, k, wild.broadcast.q, wild.broadcast.plan)),
+                    keys=agent1_keys,
+                    sid="e" * 32,
+                )
                 insider.put(keys.state(run, 1, (0, 0)), signed)
                 time.sleep(0.01)
             second.undeclare()

@@ -13,7 +13,7 @@ import pytest
 
 from ndmpc.bus.session import free_tcp_port
 from ndmpc.config import load_scenario
-from ndmpc.output.recording import colour
+from ndmpc.output.rerun_log import colour
 
 from ..browser import chromium, colour_pixels, wait_for_screen
 from ..helpers import CONFIGS, ROOT
@@ -29,8 +29,11 @@ PLOTS = (int(WIDTH * 0.62), 40, WIDTH, int(HEIGHT * 0.6))  # the displacement pl
 
 def _every_vehicle_seen(ids: list[int]):
     def ready(img) -> bool:
-        return (all(colour_pixels(img, colour(v), SCENE) >= MIN_PIXELS for v in ids)
-                and sum(colour_pixels(img, colour(v), PLOTS) for v in ids) > 500)
+        return (
+            all(colour_pixels(img, colour(v), SCENE) >= MIN_PIXELS for v in ids)
+            and sum(colour_pixels(img, colour(v), PLOTS) for v in ids) > 500
+        )
+
     return ready
 
 
@@ -74,8 +77,17 @@ def test_a_live_flight_is_drawn_in_a_browser(tmp_path: Path) -> None:
         port, grpc = _replay(procs, None, "viewer")
         with chromium(WIDTH, HEIGHT) as page:
             page.goto(f"http://127.0.0.1:{port}/")
-            fly = procs.spawn("fly", "fly", str(CONFIGS / "paper.yaml"), "--out", str(tmp_path / "fly"),
-                              "--rerun-connect", f"rerun+http://127.0.0.1:{grpc}/proxy", "--pace-ms", "100")
+            fly = procs.spawn(
+                "fly",
+                "fly",
+                str(CONFIGS / "paper.yaml"),
+                "--out",
+                str(tmp_path / "fly"),
+                "--rerun-connect",
+                f"rerun+http://127.0.0.1:{grpc}/proxy",
+                "--pace-ms",
+                "100",
+            )
             shot = wait_for_screen(page, _every_vehicle_seen(ids), timeout_s=120)
             still_flying = fly.poll() is None
         assert procs.wait("fly", 120) == 0, procs.log("fly")[-3000:]

@@ -73,7 +73,9 @@ class Keys:
                     Ed25519PublicKey,
                 )
             except ImportError:
-                raise UserError("per-process keys need the 'cryptography' package: pip install 'ndmpc[secure]'") from None
+                raise UserError(
+                    "per-process keys need the 'cryptography' package: pip install 'ndmpc[secure]'"
+                ) from None
             self._signer = Ed25519PrivateKey.from_private_bytes(self.private) if self.private else None
             self._verifiers = {role: Ed25519PublicKey.from_public_bytes(k) for role, k in self.public.items()}
         else:
@@ -142,8 +144,10 @@ def load_keys(path: str | Path | None = None, *, shared_hex: str | None = None) 
     """A process's keys: from a key file, or a shared flight key given in hex (the
     ``NDMPC_FLIGHT_KEY`` of containers); refuse, by name, a flight without one."""
     if path is None and not shared_hex:
-        raise UserError("no flight key: give --key-file FILE (ndmpc make-key --out FILE writes one) or set "
-                        "NDMPC_FLIGHT_KEY; ndmpc fly makes its own")
+        raise UserError(
+            "no flight key: give --key-file FILE (ndmpc make-key --out FILE writes one) or set "
+            "NDMPC_FLIGHT_KEY; ndmpc fly makes its own"
+        )
     if path is None:
         try:
             return Keys("hmac", shared=bytes.fromhex(shared_hex))
@@ -153,8 +157,11 @@ def load_keys(path: str | Path | None = None, *, shared_hex: str | None = None) 
         data = json.loads(Path(path).read_text())
         if data["scheme"] == "hmac":
             return Keys("hmac", shared=bytes.fromhex(data["key"]))
-        return Keys(data["scheme"], private=bytes.fromhex(data.get("private", "")),
-                    public={role: bytes.fromhex(k) for role, k in data["public"].items()})
+        return Keys(
+            data["scheme"],
+            private=bytes.fromhex(data.get("private", "")),
+            public={role: bytes.fromhex(k) for role, k in data["public"].items()},
+        )
     except OSError as err:
         raise UserError(f"--key-file {path}: cannot read ({err.strerror})") from None
     except (ValueError, KeyError, TypeError) as err:

@@ -17,7 +17,7 @@ the others' directly, never through the supervisor.
   copy whose tag ends in the named digest (the message the supervisor accepted: a second,
   different state of that sender and sample, an insider's forgery, is never taken); one
   missing is waited for up to ``wait_s``, then asked of its sender's history; one that still
-  is not there is a real loss, counted (:attr:`Received.real_losses`). With a real network
+  is not there is a real loss, counted (:attr:`~ndmpc.bus.messages.Received.real_losses`). With a real network
   the tick names nothing and the freshest broadcast of each sender that has arrived is taken
   (there, an insider with the shared key could be believed: per-process keys prevent it).
 
@@ -46,12 +46,12 @@ from ndmpc.formation.information import Broadcast
 from ndmpc.formation.neighbourhood import cell_of, cell_size_m, cells_meeting_disc
 from ndmpc.formation.topology import ancestors
 
-KEEP_CELL_SAMPLES = 5  # a cell no longer needed is left after this many samples
+KEEP_CELL_SAMPLES = 5  #: a cell no longer needed is left after this many samples
 HISTORY_SAMPLES = 256  # own broadcasts kept for receivers that missed them (a rejoin's catch-up)
 HELD_SAMPLES = 64  # received broadcasts kept this many samples behind the newest tick
 FETCH_TIMEOUT_S = 0.25  # how long a missing broadcast is asked of its sender
 MAX_COPIES = 4  # different states held for one (sender, sample): the genuine one and a few forgeries
-RING = 8192  # states a subscription keeps until they are taken (emptied every 0.1 s while waiting, and at
+RING = 8192  #: states a subscription keeps until they are taken (emptied every 0.1 s while waiting, and at
 # each tick: a flood of more than this in between would push out the oldest, a genuine one then fetched)
 POLL_S = 0.0005  # while a named broadcast is missing, how often the subscriptions are looked at again
 
@@ -123,10 +123,11 @@ class DataPlane:
     # -- hearing ---------------------------------------------------------------------------
     def _subscribe(self, key: str) -> None:
         # REMOTE: its own states (its cell is one it listens to) are not handed back to it.
-        # A ring buffer, not a callback: measured in the paper's flight, a Python callback per
-        # state (a thread woken, the GIL taken) cost each agent about 0.1 ms a message
-        self._subs[key] = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(RING),
-                                                          allowed_origin=zenoh.Locality.REMOTE)
+        # A ring buffer drained on the main thread, not a Python callback per state (a thread
+        # woken and the GIL taken for each message: what it cost is in benchmarks/README.md)
+        self._subs[key] = self.session.declare_subscriber(
+            key, zenoh.handlers.RingChannel(RING), allowed_origin=zenoh.Locality.REMOTE
+        )
 
     def drain(self) -> None:
         """Take every state waiting in the subscriptions. A subscription found holding
@@ -147,8 +148,9 @@ class DataPlane:
         h = self.hearing
         if h.everyone or h.radius_m <= 0:
             return
-        wanted = cells_meeting_disc(q_now[:2], h.radius_m, h.cell_m) | cells_meeting_disc(q_next[:2], h.radius_m,
-                                                                                          h.cell_m)
+        wanted = cells_meeting_disc(q_now[:2], h.radius_m, h.cell_m) | cells_meeting_disc(
+            q_next[:2], h.radius_m, h.cell_m
+        )
         for cell in wanted:
             key = keys.state(self.run, "*", cell)
             if key not in self._cells:
@@ -169,8 +171,9 @@ class DataPlane:
         return len(self._cells)
 
     def _decode(self, raw: bytes, sender: int) -> tuple[Broadcast, bytes]:
-        return decode_broadcast(raw, run=self.run, horizon=self.hearing.horizon, keys=self.auth, sender=sender,
-                                steps=self.hearing.steps)
+        return decode_broadcast(
+            raw, run=self.run, horizon=self.hearing.horizon, keys=self.auth, sender=sender, steps=self.hearing.steps
+        )
 
     def _on_state(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
@@ -279,7 +282,7 @@ class DataPlane:
     # -- publishing ------------------------------------------------------------------------
     def publish(self, k: int, q: np.ndarray, payload: bytes) -> None:
         """Send this process's state of sample k, under the key of the cell ``q`` (4,) [m;
-        earth frame] is in, and keep it for :meth:`_on_query`."""
+        earth frame] is in, and keep it for the history queryable."""
         cell = cell_of(q[:2], self.hearing.cell_m) if math.isfinite(self.hearing.cell_m) else (0, 0)
         key = keys.state(self.run, self.vid, cell)
         pub = self._pubs.get(key)

@@ -19,6 +19,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 import zenoh
@@ -34,6 +35,7 @@ from ndmpc.bus.messages import (
     decode_tick,
     encode_state,
 )
+from ndmpc.defaults import RECONNECT_TIMEOUT_S
 from ndmpc.formation.information import Broadcast
 from ndmpc.model import step as kinematics_step
 
@@ -93,13 +95,42 @@ class _Stop(Exception):
     """The loop ends; the message is the reason."""
 
 
+class EventKind(Enum):
+    """What reached a vehicle's process (:class:`EndpointEvent`)."""
+
+    TICK = "tick"  # a tick of the supervisor's, authentic
+    STOP = "stop"  # the supervisor's stop message, or a signal
+    UP = "up"  # a supervisor's liveliness token appeared
+    DOWN = "down"  # a supervisor's liveliness token went
+
+
+@dataclass(frozen=True)
+class EndpointEvent:
+    """One event of a vehicle's process, as its queue holds it.
+
+    Attributes
+    ----------
+    kind : which event (:class:`EventKind`).
+    tick : the tick (``TICK`` only).
+    reason : why the flight ends (``STOP`` only: the supervisor's reason, or the signal's name).
+    sid : the supervisor session it came from (``UP``, ``DOWN``, a supervisor's ``STOP``); None
+        for a signal.
+    """
+
+    kind: EventKind
+    tick: Tick | None = None
+    reason: str = ""
+    sid: str | None = None
+
+
 class _Events:
     """What reaches one vehicle's process, in one queue: its ticks, the supervisor's stop
     message, its token coming and going, and SIGTERM/SIGINT; the supervisor's session pinned
     (the one whose token is up) and its messages checked against it."""
 
-    def __init__(self, session: zenoh.Session, *, run: str, vid: int, steps: int | None,
-                 auth: Keys, stats: EndpointStats) -> None:
+    def __init__(
+        self, session: zenoh.Session, *, run: str, vid: int, steps: int | None, auth: Keys, stats: EndpointStats
+    ) -> None:
         self.stats = stats
         # SimpleQueue: in C, and reentrant (the signal handler puts into it on the main thread)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -111,7 +142,8 @@ class _Events:
             raw = sample.payload.to_bytes()
             stats.received(len(raw))
             try:
-                self.queue.put(("tick", decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps)))
+                tick = decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps)
+                self.queue.put(EndpointEvent(EventKind.TICK, tick=tick, sid=tick.sid))
             except BadMessage as err:
                 stats.bad(f"tick: {err}")
 
@@ -121,12 +153,13 @@ class _Events:
             except BadMessage as err:
                 stats.bad(f"stop: {err}")
                 return
-            self.queue.put(("stop", f"supervisor stop ({reason})", sid))
+            self.queue.put(EndpointEvent(EventKind.STOP, reason=f"supervisor stop ({reason})", sid=sid))
 
         def on_supervisor(sample: zenoh.Sample) -> None:
             parsed = keys.parse_alive_key(str(sample.key_expr))
             if parsed is not None:
-                self.queue.put(("down" if sample.kind == zenoh.SampleKind.DELETE else "up", parsed[2]))
+                kind = EventKind.DOWN if sample.kind == zenoh.SampleKind.DELETE else EventKind.UP
+                self.queue.put(EndpointEvent(kind, sid=parsed[2]))
 
         self._subs = [
             session.declare_subscriber(keys.tick(run, vid), on_tick),
@@ -138,7 +171,7 @@ class _Events:
             self._old_handlers = {s: signal.signal(s, self._on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
 
     def _on_signal(self, signum, _frame) -> None:
-        self.queue.put(("stop", signal.Signals(signum).name, None))
+        self.queue.put(EndpointEvent(EventKind.STOP, reason=signal.Signals(signum).name))
 
     def _from_supervisor(self, sid: str, what: str) -> bool:
         """Whether a message of session ``sid`` is the pinned supervisor's (pinned by its token,
@@ -150,7 +183,7 @@ class _Events:
             return False
         return True
 
-    def _next_event(self, timeout: float, while_waiting: Callable[[], None]) -> tuple:
+    def _next_event(self, timeout: float, while_waiting: Callable[[], None]) -> EndpointEvent:
         """The next event, waiting up to ``timeout`` [s] and calling ``while_waiting`` every
         :data:`IDLE_POLL_S` meanwhile; raises :class:`queue.Empty` when none came."""
         deadline = time.monotonic() + timeout
@@ -162,8 +195,9 @@ class _Events:
                 if time.monotonic() >= deadline:
                     raise
 
-    def pending_ticks(self, idle_s: float, reconnect_s: float,
-                      while_waiting: Callable[[], None] = lambda: None) -> list[Tick]:
+    def pending_ticks(
+        self, idle_s: float, reconnect_s: float, while_waiting: Callable[[], None] = lambda: None
+    ) -> list[Tick]:
         """Every tick waiting (at least one: waits up to ``idle_s``, calling ``while_waiting``
         every :data:`IDLE_POLL_S` meanwhile), oldest first; raises :class:`_Stop` on an
         authentic stop, a signal, a silence of ``idle_s``, or a supervisor gone for longer
@@ -185,19 +219,19 @@ class _Events:
                 except queue.Empty:
                     break
             for ev in events:
-                kind = ev[0]
-                if kind == "stop" and (ev[2] is None or self._from_supervisor(ev[2], "stop")):
-                    raise _Stop(ev[1])
-                if kind == "up" and (self.supervisor is None or ev[1] == self.supervisor):
-                    self.supervisor = ev[1]
+                kind = ev.kind
+                if kind is EventKind.STOP and (ev.sid is None or self._from_supervisor(ev.sid, "stop")):
+                    raise _Stop(ev.reason)
+                if kind is EventKind.UP and (self.supervisor is None or ev.sid == self.supervisor):
+                    self.supervisor = ev.sid
                     self.newest = None  # a clock that was away may have moved on
                     if self.absent_since is not None:
                         self.stats.supervisor_absences += 1
                     self.absent_since = None
-                elif kind == "down" and ev[1] == self.supervisor:
+                elif kind is EventKind.DOWN and ev.sid == self.supervisor:
                     self.absent_since = time.monotonic()
-                elif kind == "tick" and self._from_supervisor(ev[1].sid, "tick") and self._on_clock(ev[1].k):
-                    ticks.append(ev[1])
+                elif kind is EventKind.TICK and self._from_supervisor(ev.sid, "tick") and self._on_clock(ev.tick.k):
+                    ticks.append(ev.tick)
         return ticks
 
     def _on_clock(self, k: int) -> bool:
@@ -227,7 +261,7 @@ def serve(
     step: Step,
     auth: Keys,
     idle_timeout_s: float = 600.0,
-    reconnect_s: float = 60.0,
+    reconnect_s: float = RECONNECT_TIMEOUT_S,
     wait_s: float = ARRIVAL_WAIT_S,
 ) -> EndpointStats:
     """Run one vehicle's process until the flight ends.
@@ -269,8 +303,11 @@ def serve(
                 cpu_first_tick = time.process_time()
             t0 = time.perf_counter()
             plane.follow(tick.k, tick.q, tick.q)  # the first tick, or a jump: listen where it is now
-            delivered = [b for t in ticks for b in (plane.freshest(t.k) if t.named is None
-                                                    else plane.named(t.k, t.named, wait_s))]
+            delivered = [
+                b
+                for t in ticks
+                for b in (plane.freshest(t.k) if t.named is None else plane.named(t.k, t.named, wait_s))
+            ]
             out = step(tick.k, tick.q, tick.u_applied, delivered)
             out = dataclasses.replace(out, step_ms=(time.perf_counter() - t0) * 1e3, received=plane.received())
             payload = encode_state(run, out, keys=auth, sid=sid)

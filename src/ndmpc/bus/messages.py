@@ -122,7 +122,7 @@ class StateMessage:
     tag; without the key a matching one takes 2^64 tries)."""
 
     broadcast: Broadcast
-    diagnostics: Diagnostics = Diagnostics()
+    diagnostics: Diagnostics = field(default_factory=Diagnostics)
     step_ms: float = float("nan")
     sid: str = ""
     received: Received = field(default_factory=Received)
@@ -138,16 +138,26 @@ def _typed(kind: type, value: Any) -> bool:
 
 
 def encode_state(run: str, msg: StateMessage, *, keys: Keys, sid: str) -> bytes:
-    """The ``diag`` array holds the :class:`Diagnostics` fields in order, then ``step_ms``
+    """The ``diag`` array holds the :class:`~ndmpc.control.diagnostics.Diagnostics` fields in order, then ``step_ms``
     (compact: no key names)."""
     b, d = msg.broadcast, msg.diagnostics
     diag = [diagnostics.TYPES[name](getattr(d, name)) for name in diagnostics.FIELDS] + [float(msg.step_ms)]
     r = msg.received
-    return _sealed(keys, {
-        "v": SCHEMA, "t": "state", "run": run, "id": int(b.vehicle), "k": int(b.k), "sid": sid,
-        "q": _f64(b.q), "plan": _f64(b.plan), "diag": diag,
-        "rx": [int(r.real_losses), int(r.fetched), int(r.bytes_in)],
-    })
+    return _sealed(
+        keys,
+        {
+            "v": SCHEMA,
+            "t": "state",
+            "run": run,
+            "id": int(b.vehicle),
+            "k": int(b.k),
+            "sid": sid,
+            "q": _f64(b.q),
+            "plan": _f64(b.plan),
+            "diag": diag,
+            "rx": [int(r.real_losses), int(r.fetched), int(r.bytes_in)],
+        },
+    )
 
 
 def _digest(payload: bytes) -> bytes:
@@ -155,8 +165,9 @@ def _digest(payload: bytes) -> bytes:
     return bytes(payload[-DIGEST_BYTES:])
 
 
-def _state_body(payload: bytes, run: str, horizon: int, keys: Keys, sender: int,
-                steps: int | None) -> tuple[dict, Broadcast]:
+def _state_body(
+    payload: bytes, run: str, horizon: int, keys: Keys, sender: int, steps: int | None
+) -> tuple[dict, Broadcast]:
     """Authenticate as vehicle ``sender``'s (from the key), check the header, the sender and
     the broadcast (what every receiver needs)."""
     d = _header(_opened(keys, payload, sender_role(sender)), run, "state")
@@ -168,8 +179,9 @@ def _state_body(payload: bytes, run: str, horizon: int, keys: Keys, sender: int,
     return d, Broadcast(d["id"], k, q, plan)
 
 
-def decode_broadcast(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int,
-                     steps: int | None = None) -> tuple[Broadcast, bytes]:
+def decode_broadcast(
+    payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int, steps: int | None = None
+) -> tuple[Broadcast, bytes]:
     """What another vehicle takes of a state (SPEC 8): its broadcast, authenticated and
     validated, and its digest; the diagnostics, which only the supervisor records, are not
     examined (an agent hears every neighbour every sample: this is its cost per message)."""
@@ -177,8 +189,9 @@ def decode_broadcast(payload: bytes, *, run: str, horizon: int, keys: Keys, send
     return b, _digest(payload)
 
 
-def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int,
-                 steps: int | None = None) -> StateMessage:
+def decode_state(
+    payload: bytes, *, run: str, horizon: int, keys: Keys, sender: int, steps: int | None = None
+) -> StateMessage:
     """Authenticate as vehicle ``sender``'s (from the key), decode and validate everything
     (the supervisor's view); the id inside must be ``sender``."""
     d, b = _state_body(payload, run, horizon, keys, sender, steps)
@@ -196,8 +209,9 @@ def decode_state(payload: bytes, *, run: str, horizon: int, keys: Keys, sender: 
     rx = d.get("rx")
     if not (isinstance(rx, list) and len(rx) == 3 and all(_typed(int, x) and 0 <= x < 2**62 for x in rx)):
         raise BadMessage("rx: expected [real_losses, fetched, bytes_in], counts")
-    return StateMessage(b, Diagnostics(**values), step_ms=diag[-1], sid=d["sid"], received=Received(*rx),
-                        digest=_digest(payload))
+    return StateMessage(
+        b, Diagnostics(**values), step_ms=diag[-1], sid=d["sid"], received=Received(*rx), digest=_digest(payload)
+    )
 
 
 Named = tuple[int, int, bytes]  # (sender, sample, digest) of a broadcast a tick delivers
@@ -225,12 +239,33 @@ class Tick:
     sid: str = ""  # the supervisor session that sent it
 
 
-def encode_tick(run: str, vid: int, k: int, q: np.ndarray, u_applied: np.ndarray,
-                named: list[Named] | None = (), *, keys: Keys, sid: str) -> bytes:
+def encode_tick(
+    run: str,
+    vid: int,
+    k: int,
+    q: np.ndarray,
+    u_applied: np.ndarray,
+    named: list[Named] | None = (),
+    *,
+    keys: Keys,
+    sid: str,
+) -> bytes:
     """``named``: :attr:`Tick.named` (a flat list on the wire)."""
     flat = None if named is None else [x for s, stamp, digest in named for x in (int(s), int(stamp), bytes(digest))]
-    return _sealed(keys, {"v": SCHEMA, "t": "tick", "run": run, "id": int(vid), "k": int(k), "sid": sid,
-                          "q": _f64(q), "u": _f64(u_applied), "named": flat})
+    return _sealed(
+        keys,
+        {
+            "v": SCHEMA,
+            "t": "tick",
+            "run": run,
+            "id": int(vid),
+            "k": int(k),
+            "sid": sid,
+            "q": _f64(q),
+            "u": _f64(u_applied),
+            "named": flat,
+        },
+    )
 
 
 def decode_tick(payload: bytes, *, run: str, vid: int, keys: Keys, steps: int | None = None) -> Tick:
@@ -243,9 +278,12 @@ def decode_tick(payload: bytes, *, run: str, vid: int, keys: Keys, steps: int | 
     flat = d.get("named", ())
     if flat is None:
         return Tick(k, q, u, None, sid=d["sid"])
-    if not (isinstance(flat, list) and len(flat) % 3 == 0
-            and all(_typed(int, x) for x in flat[0::3] + flat[1::3])
-            and all(isinstance(x, bytes) and len(x) == DIGEST_BYTES for x in flat[2::3])):
+    if not (
+        isinstance(flat, list)
+        and len(flat) % 3 == 0
+        and all(_typed(int, x) for x in flat[0::3] + flat[1::3])
+        and all(isinstance(x, bytes) and len(x) == DIGEST_BYTES for x in flat[2::3])
+    ):
         raise BadMessage("named: expected a flat list of (sender, sample, digest)")
     named = list(zip(flat[0::3], flat[1::3], flat[2::3], strict=True))
     for sender, stamp, _ in named:

@@ -13,8 +13,8 @@ import zenoh
 from ndmpc.bus import keys
 from ndmpc.bus.session import SessionOptions, free_tcp_port, open_session
 
-READY = "ndmpc router listening on"
-DEFAULT_LISTEN = "tcp/0.0.0.0:7447"
+READY = "ndmpc router listening on"  #: the router's first line on stdout, then its endpoint
+DEFAULT_LISTEN = "tcp/0.0.0.0:7447"  #: where a router listens unless told
 
 
 def resolve_listeners(options: SessionOptions) -> list[str]:
@@ -46,12 +46,14 @@ def run(options: SessionOptions, *, run_id: str, exit_with_supervisor: bool = Fa
     with open_session(options) as session:
         watch = None
         if exit_with_supervisor:
+
             def on_supervisor(sample: zenoh.Sample) -> None:
                 if sample.kind == zenoh.SampleKind.DELETE:
                     done.set()
 
-            watch = session.liveliness().declare_subscriber(keys.alive(run_id, "supervisor", 0), on_supervisor,
-                                                            history=True)
+            watch = session.liveliness().declare_subscriber(
+                keys.alive(run_id, "supervisor", 0), on_supervisor, history=True
+            )
         print(f"{READY} {' '.join(listen)} (zid {session.zid()})", flush=True)
         done.wait()
         if watch is not None:

@@ -82,15 +82,17 @@ def open_session(options: SessionOptions) -> zenoh.Session:
                 where = ", ".join(options.connect) or "(scouting)"
                 raise RouterUnreachable(
                     f"no zenoh router reachable at {where} after {options.connect_timeout_s:.0f} s ({err}); "
-                    f"start one (ndmpc router) or pass its endpoint with --connect") from None
+                    f"start one (ndmpc router) or pass its endpoint with --connect"
+                ) from None
             time.sleep(0.2)
 
 
 def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     """A publisher for lock-step traffic: sent at once (``express``, no batching delay) and
     never dropped under congestion (``BLOCK``): a lost tick or state would stall a sample."""
-    return session.declare_publisher(key, express=True, congestion_control=zenoh.CongestionControl.BLOCK,
-                                     reliability=zenoh.Reliability.RELIABLE)
+    return session.declare_publisher(
+        key, express=True, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+    )
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:

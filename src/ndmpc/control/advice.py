@@ -42,13 +42,18 @@ def _horizon(sc: Scenario) -> list[str]:
     delay = sc.worst_delay
     if sc.horizon >= delay:
         return []
-    handled = (f"the robust formulation widens its collision margins for it (up to "
-               f"{sc.options.uncertainty_cap_m:g} m, options.uncertainty_cap_m)" if sc.robust else
-               "the paper's formulation does not cover it: its one-step constraint may turn infeasible (see "
-               "configs/faults.yaml)")
-    return [f"horizon {sc.horizon} is shorter than the worst delivery delay {delay} (tau + jitter): the leaders' "
-            f"plans are used up before they arrive, and after a leader's maneuver a follower errs for about "
-            f"{delay} samples; {handled}; horizon: {delay + 1} covers it"]
+    handled = (
+        f"the robust formulation widens its collision margins for it (up to "
+        f"{sc.options.uncertainty_cap_m:g} m, options.uncertainty_cap_m)"
+        if sc.robust
+        else "the paper's formulation does not cover it: its one-step constraint may turn infeasible (see "
+        "configs/faults.yaml)"
+    )
+    return [
+        f"horizon {sc.horizon} is shorter than the worst delivery delay {delay} (tau + jitter): the leaders' "
+        f"plans are used up before they arrive, and after a leader's maneuver a follower errs for about "
+        f"{delay} samples; {handled}; horizon: {delay + 1} covers it"
+    ]
 
 
 def _spacing(sc: Scenario) -> list[str]:
@@ -63,9 +68,11 @@ def _spacing(sc: Scenario) -> list[str]:
                 continue
             dist = float(np.hypot(*(places[i][:2] - places[j][:2])))
             if dist < radius:
-                out.append(f"V{i} and V{j} are {dist:.2f} m apart in the formation, inside the collision radius "
-                           f"{radius:.2f} m of the {sc.options.formulation} formulation: they cannot both reach "
-                           f"their places")
+                out.append(
+                    f"V{i} and V{j} are {dist:.2f} m apart in the formation, inside the collision radius "
+                    f"{radius:.2f} m of the {sc.options.formulation} formulation: they cannot both reach "
+                    f"their places"
+                )
     return out
 
 
@@ -81,14 +88,19 @@ def _turns(sc: Scenario) -> list[str]:
             continue
         side_speed, side_accel = r * yaw_rate, r * yaw_accel + r * yaw_rate**2
         if side_accel > a_max or math.hypot(side_speed, speed) > math.hypot(v_max, sc.limits.v_max[0]):
-            out.append(f"V{vid} flies {r:.0f} m from V0: V0's turns ({yaw_rate:g} rad/s, ramped at {yaw_accel:g} "
-                       f"rad/s^2) ask it {side_speed:.2f} m/s and {side_accel:.2f} m/s^2 sideways, beyond its limits "
-                       f"({v_max:g} m/s, {a_max:g} m/s^2): it will lag through them (a smaller leader.accel_fraction "
-                       f"or yaw rate helps)")
+            out.append(
+                f"V{vid} flies {r:.0f} m from V0: V0's turns ({yaw_rate:g} rad/s, ramped at {yaw_accel:g} "
+                f"rad/s^2) ask it {side_speed:.2f} m/s and {side_accel:.2f} m/s^2 sideways, beyond its limits "
+                f"({v_max:g} m/s, {a_max:g} m/s^2): it will lag through them (a smaller leader.accel_fraction "
+                f"or yaw rate helps)"
+            )
     return out
 
 
 def _dead(sc: Scenario) -> list[str]:
     dead = set(sc.faults.dead_agents)
-    return [f"V{v.id} follows V{v.leader}, whose agent is dead: it can only re-parent" for v in sc.vehicles
-            if v.leader in dead and v.leader != VIRTUAL_LEADER_ID]
+    return [
+        f"V{v.id} follows V{v.leader}, whose agent is dead: it can only re-parent"
+        for v in sc.vehicles
+        if v.leader in dead and v.leader != VIRTUAL_LEADER_ID
+    ]

@@ -3,7 +3,7 @@
 :class:`Agent` keeps the freshest broadcast of every vehicle it listens to
 (:func:`ndmpc.formation.topology.listens_to`) and decides each sample with its
 :class:`~ndmpc.control.controller.AgentController`. The single-process flight
-(:mod:`ndmpc.flight.local`) and the agent process (:mod:`ndmpc.flight.agent`) drive the very
+(:mod:`ndmpc.flight.local`) and the agent process (:mod:`ndmpc.flight.agent_process`) drive the very
 same object, so they compute bit-identical inputs from identical deliveries.
 """
 

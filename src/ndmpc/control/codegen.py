@@ -85,8 +85,7 @@ def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Pa
     which ``nlpsol`` loads instead of evaluating the expressions."""
     nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
     solver = ca.nlpsol("local", plugin, nlp, opts)
-    return compile_cached(f"nlp_{problem.hash()}_{options_digest(plugin, opts)}",
-                           solver.generate_dependencies, [])
+    return compile_cached(f"nlp_{problem.hash()}_{options_digest(plugin, opts)}", solver.generate_dependencies, [])
 
 
 # CasADi 3.8's symmetric QR (casadi_cvx_symm_schur, behind the eigen-* convexification) picks
@@ -98,7 +97,7 @@ def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Pa
 # eigenvalues cluster (x and z share their weights). That was the whole p99 tail of the fast
 # path. The patch is Golub & Van Loan's Alg. 8.3.3 as written: the active block is the
 # bottom-most unreduced one. The trace format (block size, start, offset) is unchanged.
-SCHUR_PATCH = "gvl833"
+SCHUR_PATCH = "gvl833"  #: the patch's name, in the artefacts it built (the comment above)
 _SCHUR_BLOCK_CASADI = """    p = 0;
     q = 0;
     sp = 0;
@@ -141,8 +140,10 @@ def patch_symm_schur(source: str) -> str:
     :data:`SCHUR_PATCH`). Refuses a source it does not recognise rather than guessing."""
     count = source.count(_SCHUR_BLOCK_CASADI)
     if count != 1:
-        raise SchurPatchMismatch(f"generated solver: expected one casadi_cvx_symm_schur block selection, found {count} "
-                                 f"(casadi {ca.__version__}); the patch in ndmpc.control.solver needs updating")
+        raise SchurPatchMismatch(
+            f"generated solver: expected one casadi_cvx_symm_schur block selection, found {count} "
+            f"(casadi {ca.__version__}); the patch in ndmpc.control.solver needs updating"
+        )
     return source.replace(_SCHUR_BLOCK_CASADI, _SCHUR_BLOCK_GVL)
 
 

@@ -23,12 +23,12 @@ from ndmpc.control.solver import SolveResult, solver_options
 
 
 class CompiledSqp:
-    """The whole SQP solver (``sqpmethod`` with DAQP, as :func:`solver_options` sets it)
+    """The whole SQP solver (``sqpmethod`` with DAQP, as :func:`~ndmpc.control.solver.solver_options` sets it)
     generated as C by CasADi, compiled once and called through ctypes with preallocated
     buffers: no Python-side argument conversion, no stats dictionary.
 
     With ``patch_schur`` (the default) the eigen-decomposition inside is corrected
-    (:data:`SCHUR_PATCH`): the same algorithm converging where CasADi's stalls, so its
+    (:data:`~ndmpc.control.codegen.SCHUR_PATCH`): the same algorithm converging where CasADi's stalls, so its
     Hessians, and hence its iterates, agree with the in-process solver's only to the
     convergence tolerance. Without it, it computes what the in-process solver computes,
     operation for operation (a test holds both facts).
@@ -55,8 +55,16 @@ class CompiledSqp:
         self._w = (ctypes.c_double * n_w)()
         nx, ng, npar = problem.x.shape[0], problem.g.shape[0], problem.p.shape[0]
         # inputs x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0; outputs x, f, g, lam_x, lam_g, lam_p
-        self._in = [np.zeros(nx), np.zeros(npar), problem.lbx.astype(float), problem.ubx.astype(float),
-                    problem.lbg.astype(float), problem.ubg.astype(float), np.zeros(nx), np.zeros(ng)]
+        self._in = [
+            np.zeros(nx),
+            np.zeros(npar),
+            problem.lbx.astype(float),
+            problem.ubx.astype(float),
+            problem.lbg.astype(float),
+            problem.ubg.astype(float),
+            np.zeros(nx),
+            np.zeros(ng),
+        ]
         self._out = [np.zeros(nx), np.zeros(1), np.zeros(ng), np.zeros(nx), np.zeros(ng), np.zeros(npar)]
         self._arg = (_PTR * n_arg)(*[b.ctypes.data_as(_PTR) for b in self._in])
         self._res = (_PTR * n_res)(*[b.ctypes.data_as(_PTR) for b in self._out])
@@ -97,7 +105,7 @@ class CompiledSqp:
         lam_x0: np.ndarray | None = None,
         lam_g0: np.ndarray | None = None,
     ) -> SolveResult:
-        """As :meth:`NlpSolver.solve`."""
+        """As :meth:`~ndmpc.control.solver.NlpSolver.solve`."""
         self._in[1][:] = params
         flag, success, complementary = self._run(x0, lam_x0, lam_g0)
         status = "Solve_Succeeded"
@@ -112,8 +120,15 @@ class CompiledSqp:
         success = success and complementary
         if not success:
             status = f"failed (generated solver returned {flag}{'' if flag else ', not converged'})"
-        return SolveResult(x=self._out[0].copy(), lam_x=self._out[3].copy(), lam_g=self._out[4].copy(),
-                           f=float(self._out[1][0]), success=success, iterations=-1, status=status)
+        return SolveResult(
+            x=self._out[0].copy(),
+            lam_x=self._out[3].copy(),
+            lam_g=self._out[4].copy(),
+            f=float(self._out[1][0]),
+            success=success,
+            iterations=-1,
+            status=status,
+        )
 
 
 _PTR = ctypes.POINTER(ctypes.c_double)
@@ -132,10 +147,10 @@ def kkt_function(problem: LocalProblem) -> ca.Function:
       1e4, and the generated solver's multipliers (the last QP's) are then 1e-7 off in relative
       terms, which read as du_inf ~ 1e-4 at a point equal to the in-process solver's to 5e-12
       (it judges with its own multipliers);
-    - comp_inf, max |multiplier| x distance to its bound, which sqpmethod does not test (see
+    - comp_inf, max ``|multiplier|`` x distance to its bound, which sqpmethod does not test (see
       :meth:`CompiledSqp.solve`), against tol_comp, also relative (an active bound met to
-      tol_pr = 1e-9 gives 1e-9 |multiplier|);
-    - the largest |multiplier|, the scale of both.
+      tol_pr = 1e-9 gives 1e-9 ``|multiplier|``);
+    - the largest ``|multiplier|``, the scale of both.
 
     All in C, because the same test in numpy cost more than the solve's median.
     """
@@ -146,10 +161,13 @@ def kkt_function(problem: LocalProblem) -> ca.Function:
     lbz, ubz = np.concatenate([problem.lbx, problem.lbg]), np.concatenate([problem.ubx, problem.ubg])
     pr = [ca.fmax(float(lo) - z[i], z[i] - float(hi)) for i, (lo, hi) in enumerate(zip(lbz, ubz, strict=True))]
     # a positive multiplier holds the upper bound, a negative one the lower (CasADi's sign)
-    comp = [ca.fabs(lam[i]) * ca.if_else(lam[i] > 0, float(hi) - z[i], ca.if_else(lam[i] < 0, z[i] - float(lo), 0))
-            for i, (lo, hi) in enumerate(zip(lbz, ubz, strict=True))]
-    measures = ca.vertcat(ca.mmax(ca.vertcat(0, *pr)), ca.norm_inf(grad_lag), ca.mmax(ca.vertcat(0, *comp)),
-                          ca.fmax(1, ca.norm_inf(lam)))
+    comp = [
+        ca.fabs(lam[i]) * ca.if_else(lam[i] > 0, float(hi) - z[i], ca.if_else(lam[i] < 0, z[i] - float(lo), 0))
+        for i, (lo, hi) in enumerate(zip(lbz, ubz, strict=True))
+    ]
+    measures = ca.vertcat(
+        ca.mmax(ca.vertcat(0, *pr)), ca.norm_inf(grad_lag), ca.mmax(ca.vertcat(0, *comp)), ca.fmax(1, ca.norm_inf(lam))
+    )
     return ca.Function("kkt", [problem.x, problem.p, lam_x, lam_g], [measures])
 
 
@@ -170,6 +188,7 @@ def _build(problem: LocalProblem, name: str, opts: dict, patch_schur: bool) -> t
             if patch:
                 source = Path(c_file)
                 source.write_text(patch_symm_schur(source.read_text()))
+
         return generate
 
     link = [f"-I{casadi_dir / 'include'}", str(casadi_dir / "libdaqpstat.a")]

@@ -38,7 +38,7 @@ class Decision:
     cost : objective value of the returned iterate.
     status : the solver's status text.
     choice : whom the agent followed and in which fault mode (:mod:`ndmpc.control.policy`).
-    diagnostics : what the record and the wire keep of it (:class:`Diagnostics`).
+    diagnostics : what the record and the wire keep of it (:class:`~ndmpc.control.diagnostics.Diagnostics`).
     """
 
     u: np.ndarray
@@ -47,6 +47,23 @@ class Decision:
     status: str
     choice: LeaderChoice
     diagnostics: Diagnostics
+
+
+@dataclass(frozen=True)
+class SolveOutcome:
+    """What the solve sequence of one sample gave (:meth:`AgentController.decide`).
+
+    Attributes
+    ----------
+    result : the solve whose iterate is used (the last one tried).
+    rescued : a retry (Ipopt, or robust: the recovery problem) succeeded and kept every
+        separation: a numerical failure of the first solve, mended.
+    recovery : robust: the recovery problem succeeded only by giving up separation for now.
+    """
+
+    result: SolveResult
+    rescued: bool = False
+    recovery: bool = False
 
 
 @dataclass
@@ -80,7 +97,7 @@ class LocalProblems:
 
 
 def build_problems(scenario: Scenario) -> LocalProblems:
-    """The scenario's local problems (:func:`build_problem`), with room for
+    """The scenario's local problems (:func:`~ndmpc.control.problem.build_problem`), with room for
     :attr:`~ndmpc.config.Scenario.problem_others` others."""
     n = scenario.problem_others
     recovery = build_problem(scenario, n, stage="recovery") if scenario.robust else None
@@ -119,7 +136,7 @@ def auxiliary_warm_start(
     before), less the regularisation of three idle components. A spread start is a saddle of
     the regularised problem that SQP keeps (its iterates stay symmetric) and Ipopt leaves, so
     the two solvers reached costs 1e-6 to 1e-3 apart on 1 % of the paper's problems; from the
-    canonical start they agree (``tests/test_fast_path.py``).
+    canonical start they agree (``tests/test_compiled_sqp.py``).
 
     The error is the one the problem constrains: ``d - d~`` in the paper's formulation, the
     formation's frame (:func:`ndmpc.control.problem.formation_error`) in the robust one, given
@@ -197,11 +214,11 @@ class AgentController:
         self.solver = make_solver(self.problem)
         cfg = scenario.solver
         self.recovery = make_solver(self.problems.recovery) if self.problems.recovery is not None else None
-        # SQP is not globally robust on this problem: the fast path fails on 2 of the paper
-        # flight's 1750 problems (its iteration limit, where the optimum sits on the kink of
-        # (25d)'s max(0, |e| - d)^2), 4 of tree7's 2100, 15 of faults.yaml's. A failed SQP solve
-        # is retried once with Ipopt from the same warm start before falling back (robust: the
-        # recovery solve, which is always feasible, is the one retried); both counted.
+        # SQP is not globally robust on this problem (its iteration limit, where the optimum
+        # sits on the kink of (25d)'s max(0, |e| - d)^2; how often: docs/DESIGN.md, Solvers):
+        # a failed SQP solve is retried once with Ipopt from the same warm start before falling
+        # back (robust: the recovery solve, which is always feasible, is the one retried); both
+        # counted.
         retried = self.problems.recovery if self.robust else self.problem
         self.rescue = NlpSolver(retried, "ipopt", 200, jit=cfg.jit) if cfg.method == "sqp" else None
         self.u_max = scenario.u_max
@@ -246,20 +263,31 @@ class AgentController:
         u_applied : (4,) the input actually applied at k-1.
         news : the freshest broadcast of each vehicle this agent listens to (its leader and
             ancestors must be there; a missing other vehicle drops its collision constraint).
-        choice : the vehicle to follow and at which displacement (:class:`FaultPolicy`).
+        choice : the vehicle to follow and at which displacement (:class:`~ndmpc.control.policy.FaultPolicy`).
         """
         p = self.horizon
         q_lead, u_lead = predict_aged(news[choice.leader], k, p, self.hold_age)
-        common = dict(d0=displacement(q_lead, q_own), d_des=choice.d_des, u_leader=u_lead, u_applied=u_applied,
-                      u_prev_plan=self.plan[1:])
+        common = dict(
+            d0=displacement(q_lead, q_own),
+            d_des=choice.d_des,
+            u_leader=u_lead,
+            u_applied=u_applied,
+            u_prev_plan=self.plan[1:],
+        )
         if self.robust:
             self._own_q[k] = q_own.copy()
             known = [news[vid] for vid in self.others if vid in news and not self._out_of_hearing(k, news[vid])]
             self.stats.unheard += sum(vid in news for vid in self.others) - len(known)
-            ahead = others_ahead(self.scenario, self.problem.shape.n_others, k, q_own, known, self.hold_age,
-                                 own_velocity=u_applied[:2])
-            return self.problem.pack(**common, others_pos=ahead.pos, others_r=ahead.radius,
-                                     others_active=ahead.active, root=self._root(k, q_own, news, choice)), ahead
+            ahead = others_ahead(
+                self.scenario, self.problem.shape.n_others, k, q_own, known, self.hold_age, own_velocity=u_applied[:2]
+            )
+            return self.problem.pack(
+                **common,
+                others_pos=ahead.pos,
+                others_r=ahead.radius,
+                others_active=ahead.active,
+                root=self._root(k, q_own, news, choice),
+            ), ahead
         others_d = np.zeros((len(self.others), 4))
         others_u = np.zeros((len(self.others), p, 4))
         active = np.zeros(len(self.others))
@@ -271,8 +299,9 @@ class AgentController:
             active[slots] = 1.0
         return self.problem.pack(**common, others_d=others_d, others_active=active, others_u=others_u), None
 
-    def _root(self, k: int, q_own: np.ndarray, news: dict[int, Broadcast],
-              choice: LeaderChoice) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    def _root(
+        self, k: int, q_own: np.ndarray, news: dict[int, Broadcast], choice: LeaderChoice
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """The robust cost's term against V0 (``root_*`` parameters): V0's predicted displacement
         and inputs, the composed offset, and whether the term is on (not when V0 is the vehicle
         followed: that term is the leader's already)."""
@@ -288,10 +317,8 @@ class AgentController:
         params, ahead = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news, choice)
         x0 = self._warm_start(params, choice)
         t0 = time.perf_counter()
-        if self.robust:
-            res, rescued, recovery = self._solve_robust(params, x0, ahead)
-        else:
-            (res, rescued), recovery = self._solve(params, x0), False
+        outcome = self._solve_robust(params, x0, ahead) if self.robust else self._solve(params, x0)
+        res, rescued, recovery = outcome.result, outcome.rescued, outcome.recovery
         solve_ms = (time.perf_counter() - t0) * 1e3
         self.stats.solves += 1
         self.stats.solve_ms.append(solve_ms)
@@ -307,10 +334,21 @@ class AgentController:
         self.plan = plan
         self.stats.relaxations += int(relaxed)
         self.stats.recoveries += int(recovery)
-        diag = Diagnostics(solve_ms=solve_ms, success=res.success, rescued=rescued, fallback=not res.success,
-                           relaxed=relaxed, recovery=recovery, last_resort=self.robust and not res.success,
-                           neighbours=ahead.neighbours if ahead else 0, dropped=ahead.dropped if ahead else 0,
-                           iterations=res.iterations, mode=choice.mode, followed=choice.leader, leader_age=choice.age)
+        diag = Diagnostics(
+            solve_ms=solve_ms,
+            success=res.success,
+            rescued=rescued,
+            fallback=not res.success,
+            relaxed=relaxed,
+            recovery=recovery,
+            last_resort=self.robust and not res.success,
+            neighbours=ahead.neighbours if ahead else 0,
+            dropped=ahead.dropped if ahead else 0,
+            iterations=res.iterations,
+            mode=choice.mode,
+            followed=choice.leader,
+            leader_age=choice.age,
+        )
         if ahead is not None:
             self.stats.dropped += ahead.dropped
         return Decision(plan[0].copy(), plan, res.f, res.status, choice, diag)
@@ -342,35 +380,36 @@ class AgentController:
             self.scenario.safety.d_contraction_m,
             self.scenario.safety.s_max,
             frame=(params[sl["root_d0"]], params[sl["root_des"]], params[sl["u_root"]].reshape(p, 4))
-            if self.robust else None,
+            if self.robust
+            else None,
         )
         if "t" in xs:
             x0[xs["t"]] = 0.0
         return x0
 
-    def _solve(self, params: np.ndarray, x0: np.ndarray) -> tuple[SolveResult, bool]:
-        """The paper's solve, and the Ipopt retry where the SQP solve failed; returns the result
-        and whether the retry rescued it (statuses counted by text)."""
+    def _solve(self, params: np.ndarray, x0: np.ndarray) -> SolveOutcome:
+        """The paper's solve, and the Ipopt retry where the SQP solve failed (statuses counted
+        by text)."""
         res = self.solver.solve(params, x0, self._lam_x, self._lam_g)
         self.stats.status(res.status)
         if res.success or self.rescue is None:
-            return res, False
+            return SolveOutcome(res)
         res = self.rescue.solve(params, x0)
         self.stats.rescues += int(res.success)
         self.stats.status(f"rescue:{res.status}")
-        return res, res.success
+        return SolveOutcome(res, rescued=res.success)
 
-    def _solve_robust(self, params: np.ndarray, x0: np.ndarray, ahead: OthersAhead) -> tuple[SolveResult, bool, bool]:
-        """The robust sequence (class docstring); returns the result, whether it is a rescue (a
-        retry that kept every separation) and whether it is a recovery (separation given up)."""
+    def _solve_robust(self, params: np.ndarray, x0: np.ndarray, ahead: OthersAhead) -> SolveOutcome:
+        """The robust sequence (class docstring)."""
         res = self.solver.solve(params, x0, self._lam_x, self._lam_g)
         self.stats.status(res.status)
         if res.success:
-            return res, False, False
+            return SolveOutcome(res)
         p = self.horizon
         # the recovery problem's start: the nominal start, sigma just large enough for it
-        gap = clearance(x0[: 4 * p].reshape(p, 4), ahead.pos, ahead.radius, ahead.active,
-                        self.scenario.options.lookahead_samples)
+        gap = clearance(
+            x0[: 4 * p].reshape(p, 4), ahead.pos, ahead.radius, ahead.active, self.scenario.options.lookahead_samples
+        )
         sigma0 = np.where(np.isfinite(gap), np.maximum(0.0, -gap), 0.0) + SLACK_START
         xr = np.concatenate([x0, sigma0])
         res = self.recovery.solve(params, xr)
@@ -381,10 +420,10 @@ class AgentController:
             ipopt = res.success
             self.stats.status(f"rescue:{res.status}")
         if not res.success:
-            return res, False, False
+            return SolveOutcome(res)
         self.stats.rescues += int(ipopt)
         recovery = float(np.max(res.x[self.problems.recovery.shape.x_slices["sigma"]])) > SLACK_TOL
-        return res, not recovery, recovery
+        return SolveOutcome(res, rescued=not recovery, recovery=recovery)
 
     def _accept(self, res: SolveResult, u_applied: np.ndarray, *, warm: bool = True) -> np.ndarray:
         """A successful solve's plan, clipped to the limits, kept as the next warm start (its
@@ -416,8 +455,16 @@ class AgentController:
         self.stats.failures += 1
         self.stats.fallbacks += 1
         self.stats.last_resorts += 1
-        name, plan = last_resort_plan(self.plan, u_applied, self.u_max, self.du_max, ahead.pos, ahead.radius,
-                                      ahead.active, self.scenario.options.lookahead_samples)
+        name, plan = last_resort_plan(
+            self.plan,
+            u_applied,
+            self.u_max,
+            self.du_max,
+            ahead.pos,
+            ahead.radius,
+            ahead.active,
+            self.scenario.options.lookahead_samples,
+        )
         self.stats.status(f"last_resort:{name}")
         return self._replan(plan)
 

@@ -63,7 +63,7 @@ DTYPES: dict[str, str] = {f.name: f.metadata["dtype"] for f in fields(Diagnostic
 UNKNOWN: dict[str, Any] = {f.name: f.metadata["unknown"] for f in fields(Diagnostics)}
 
 
-SOLVE_KINDS = ("nominal", "relaxed", "recovery", "last_resort")
+SOLVE_KINDS = ("nominal", "relaxed", "recovery", "last_resort")  #: the robust solve kinds, by code
 
 
 def solve_kind(relaxed: Any, recovery: Any, last_resort: Any) -> np.ndarray:

@@ -25,8 +25,9 @@ def own_track(plan: np.ndarray) -> np.ndarray:
     return np.vstack([np.zeros(2), np.cumsum(steps, axis=0)])
 
 
-def clearance(plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray,
-              lookahead: int = 0) -> np.ndarray:
+def clearance(
+    plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray, lookahead: int = 0
+) -> np.ndarray:
     """Per step h = 1..p, the least ``|M| - L/2 - r`` over the active others (module docstring;
     ``>= 0``: the segment is clear); +inf where there is no active other. With ``lookahead``
     samples, the last step's entry also holds the look-ahead row's clearance
@@ -63,8 +64,9 @@ def lookahead_distance(start: np.ndarray, step: np.ndarray, samples: int) -> np.
     return np.linalg.norm(start + t[:, None] * chord, axis=-1)
 
 
-def braking_plans(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray,
-                  du_max: np.ndarray) -> list[tuple[str, np.ndarray]]:
+def braking_plans(
+    previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray
+) -> list[tuple[str, np.ndarray]]:
     """The candidates of the last resort, each (p, 4) within box and rate limits: braking
     straight to a hover, braking while side-stepping left and right (the body y input ramped
     towards its limit), and SPEC 3's fallback."""
@@ -82,14 +84,23 @@ def braking_plans(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.nd
     return out
 
 
-def last_resort_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray,
-                     others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray,
-                     lookahead: int = 0) -> tuple[str, np.ndarray]:
+def last_resort_plan(
+    previous_plan: np.ndarray,
+    u_applied: np.ndarray,
+    u_max: np.ndarray,
+    du_max: np.ndarray,
+    others_pos: np.ndarray,
+    others_r: np.ndarray,
+    active: np.ndarray,
+    lookahead: int = 0,
+) -> tuple[str, np.ndarray]:
     """The braking plan that stays clearest of the others (the first of :func:`braking_plans`
     whose every segment, and look-ahead (:func:`clearance`), is clear, else the one with the
     largest least clearance)."""
-    scored = [(name, plan, float(clearance(plan, others_pos, others_r, active, lookahead).min()))
-              for name, plan in braking_plans(previous_plan, u_applied, u_max, du_max)]
+    scored = [
+        (name, plan, float(clearance(plan, others_pos, others_r, active, lookahead).min()))
+        for name, plan in braking_plans(previous_plan, u_applied, u_max, du_max)
+    ]
     clear = [(name, plan) for name, plan, gap in scored if gap >= 0]
     if clear:
         return clear[0]

@@ -22,6 +22,7 @@ finishes its last plan and hovers).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,7 @@ from ndmpc.formation.information import Broadcast
 from ndmpc.formation.topology import ancestors
 from ndmpc.model import rotate_body_to_earth
 
-MODES = ("nominal", "predict", "hold", "reparent")
+MODES = ("nominal", "predict", "hold", "reparent")  #: the fault modes, by code (module docstring)
 NOMINAL, PREDICT, HOLD, REPARENT = range(4)
 
 
@@ -87,7 +88,7 @@ class FaultPolicy:
         self.ancestors: list[tuple[int, np.ndarray]] = []
         chain = ancestors(scenario, vehicle_id)  # leader first, V0 last
         offset = self.d_des
-        for below, node in zip(chain, chain[1:]):
+        for below, node in itertools.pairwise(chain):
             offset = compose_offsets(offset, spec[below].offset)
             self.ancestors.append((node, offset))
         # V0's place seen from this vehicle in the whole formation: the offsets composed up the tree

@@ -151,8 +151,15 @@ class LocalProblem:
         given = {"others_d": others_d, "others_u": others_u, "others_pos": others_pos, "others_r": others_r}
         if root is not None:
             given.update(zip(("root_d0", "root_des", "u_root", "root_on"), root, strict=True))
-        parts = {"d0": d0, "d_des": d_des, "u_leader": u_leader, "u_applied": u_applied, "u_prev_plan": u_prev_plan,
-                 "others_active": others_active, **given}
+        parts = {
+            "d0": d0,
+            "d_des": d_des,
+            "u_leader": u_leader,
+            "u_applied": u_applied,
+            "u_prev_plan": u_prev_plan,
+            "others_active": others_active,
+            **given,
+        }
         names = list(self.slices)
         missing = [n for n in names if parts.get(n) is None]
         if missing:
@@ -241,8 +248,7 @@ def formation_error(d: ca.SX, d_des: ca.SX, angle: ca.SX) -> ca.SX:
     vehicle far down a chain, which its follower then follows and amplifies; in the leader's
     frame the leader's heading error does the same. In the formation's frame neither does."""
     c, s = ca.cos(angle), ca.sin(angle)
-    return ca.vertcat(c * d[0] - s * d[1] - d_des[0], s * d[0] + c * d[1] - d_des[1],
-                      d[2] - d_des[2], d[3] - d_des[3])
+    return ca.vertcat(c * d[0] - s * d[1] - d_des[0], s * d[0] + c * d[1] - d_des[1], d[2] - d_des[2], d[3] - d_des[3])
 
 
 def root_displacements(U: ca.SX, root_d0: ca.SX, u_root: ca.SX) -> list[ca.SX]:
@@ -303,9 +309,19 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal") 
     if shape.robust:
         root_d = root_displacements(U, par("root_d0"), ca.reshape(par("u_root"), 4, p_h))
         angles = formation_angles(root_d, par("root_des"))
-    f, g_rate, g_contr = agent_terms(scenario, U, a, s, par("d0"), par("d_des"),
-                                     ca.reshape(par("u_leader"), 4, p_h),  # row-major (p, 4) -> column h
-                                     par("u_applied"), u_prev_plan, contraction_slack=t, frame_angles=angles)
+    f, g_rate, g_contr = agent_terms(
+        scenario,
+        U,
+        a,
+        s,
+        par("d0"),
+        par("d_des"),
+        ca.reshape(par("u_leader"), 4, p_h),  # row-major (p, 4) -> column h
+        par("u_applied"),
+        u_prev_plan,
+        contraction_slack=t,
+        frame_angles=angles,
+    )
     if shape.robust:
         f += W_CONTRACTION * ca.sum1(t) + W_SLACK_CURVATURE * ca.sumsqr(t)
         f += par("root_on") * scenario.options.root_weight * tracking_cost(scenario, root_d, par("root_des"), angles)
@@ -336,8 +352,15 @@ def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
     p_h, n = shape.horizon, shape.n_others
     names_sizes = [("d0", 4), ("d_des", 4), ("u_leader", 4 * p_h), ("u_applied", 4), ("u_prev_plan", 4 * (p_h - 1))]
     if shape.robust:
-        names_sizes += [("root_d0", 4), ("root_des", 4), ("u_root", 4 * p_h), ("root_on", 1),
-                        ("others_pos", 2 * (p_h + 1) * n), ("others_r", p_h * n), ("others_active", n)]
+        names_sizes += [
+            ("root_d0", 4),
+            ("root_des", 4),
+            ("u_root", 4 * p_h),
+            ("root_on", 1),
+            ("others_pos", 2 * (p_h + 1) * n),
+            ("others_r", p_h * n),
+            ("others_active", n),
+        ]
     else:
         names_sizes += [("others_d", 4 * n), ("others_active", n)]
         if shape.collision == "horizon":
@@ -396,8 +419,7 @@ def own_positions(U: ca.SX) -> list[ca.SX]:
     return track
 
 
-def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par,
-                          sigma: ca.SX | None) -> list[ca.SX]:
+def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par, sigma: ca.SX | None) -> list[ca.SX]:
     """The robust formulation's collision rows (each ``>= 0``), l by l and step by step:
     ``|M| - L/2 - r_lh (+ sigma_h)``, the segment between samples h-1 and h kept clear (module
     docstring), against l's predicted path ``others_pos`` with radius ``others_r``."""

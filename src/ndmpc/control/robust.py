@@ -57,11 +57,18 @@ class OthersAhead:
     dropped: int
 
 
-CLOSING_MIN = 0.5  # closing speed above which the right-hand rule applies [m per sample]
+CLOSING_MIN = 0.5  #: closing speed above which the right-hand rule applies [m per sample]
 
 
-def others_ahead(scenario: Scenario, slots: int, k: int, q_own: np.ndarray, others: list[Broadcast],
-                 hold_age: int, own_velocity: np.ndarray | None = None) -> OthersAhead:
+def others_ahead(
+    scenario: Scenario,
+    slots: int,
+    k: int,
+    q_own: np.ndarray,
+    others: list[Broadcast],
+    hold_age: int,
+    own_velocity: np.ndarray | None = None,
+) -> OthersAhead:
     """The collision set of sample k and what the problem needs of it (module docstring).
 
     Parameters
@@ -94,10 +101,12 @@ def others_ahead(scenario: Scenario, slots: int, k: int, q_own: np.ndarray, othe
         radius[: len(taken)] = scenario.collision_radius_m + np.minimum(unknown, scenario.options.uncertainty_cap_m)
         active[: len(taken)] = 1.0
         if own_velocity is not None and scenario.options.passing_bias_m > 0:
-            pos[: len(taken)] = pass_on_the_right(pos[: len(taken)], radius[: len(taken), 0], own_velocity,
-                                                  scenario.options.passing_bias_m)
-    return OthersAhead(pos, radius, active, tuple(m.vehicle for m in taken), int(near.size),
-                       int(max(0, near.size - slots)))
+            pos[: len(taken)] = pass_on_the_right(
+                pos[: len(taken)], radius[: len(taken), 0], own_velocity, scenario.options.passing_bias_m
+            )
+    return OthersAhead(
+        pos, radius, active, tuple(m.vehicle for m in taken), int(near.size), int(max(0, near.size - slots))
+    )
 
 
 def pass_on_the_right(pos: np.ndarray, radius: np.ndarray, own_velocity: np.ndarray, bias_m: float) -> np.ndarray:

@@ -40,8 +40,9 @@ class LocalSolver(Protocol):
     """What the controller asks of a solver (:class:`NlpSolver`, or the compiled fast path
     :class:`ndmpc.control.compiled_sqp.CompiledSqp`)."""
 
-    def solve(self, params: np.ndarray, x0: np.ndarray, lam_x0: np.ndarray | None = None,
-              lam_g0: np.ndarray | None = None) -> SolveResult:
+    def solve(
+        self, params: np.ndarray, x0: np.ndarray, lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None
+    ) -> SolveResult:
         """Solve from the warm start ``x0`` (n_x,) with parameters ``params`` (n_p,) and, when
         given, warm multipliers; never raises on a failed solve (``success`` says)."""
         ...
@@ -78,7 +79,7 @@ def solver_options(method: str, max_iter: int, *, ipopt_defaults: bool = False) 
 
 
 class NlpSolver:
-    """A CasADi ``nlpsol`` for one :class:`LocalProblem`, with warm starts.
+    """A CasADi ``nlpsol`` for one :class:`~ndmpc.control.problem.LocalProblem`, with warm starts.
 
     Parameters
     ----------

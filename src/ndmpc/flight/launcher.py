@@ -27,7 +27,9 @@ from typing import IO
 from ndmpc.bus.auth import Keys, make_shared_key, write_key_file
 from ndmpc.bus.router import READY
 from ndmpc.config import Scenario
+from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S, STARTUP_TIMEOUT_S
 from ndmpc.flight.supervisor import PROGRESS
+from ndmpc.flight.supervisor_process import SupervisorOptions
 from ndmpc.output.metrics import write_metrics
 
 GRACE_S = 20.0
@@ -40,7 +42,8 @@ class FlyOptions:
     Attributes
     ----------
     run_id : the run's id (default ``<scenario name>-<random>``).
-    rerun_connect, spawn_viewer, record : as the supervisor's (:class:`~ndmpc.flight.supervisor.SupervisorOptions`).
+    rerun_connect, spawn_viewer, record : as the supervisor's
+        (:class:`~ndmpc.flight.supervisor_process.SupervisorOptions`).
     startup_timeout_s : how long the supervisor waits for its peers [s].
     pace_ms : each sample lasts at least this long [ms].
     progress_every : samples between progress lines when stdout is not a terminal.
@@ -52,20 +55,23 @@ class FlyOptions:
     rerun_connect: str | None = None
     spawn_viewer: bool = False
     record: bool = True
-    startup_timeout_s: float = 60.0
+    startup_timeout_s: float = STARTUP_TIMEOUT_S
     pace_ms: float = 0.0
-    progress_every: int = 50
+    progress_every: int = PROGRESS_EVERY
     bar: bool | None = None
-    reconnect_s: float = 60.0
+    reconnect_s: float = RECONNECT_TIMEOUT_S
 
 
 def _spawn(argv: list[str], log: Path, *, pipe: bool = False) -> subprocess.Popen:
     """``ndmpc ARGV`` in its own process group (stopped as a whole), output to ``log`` (or to
     a pipe, read by this process)."""
     with open(log, "wb") as sink:
-        return subprocess.Popen([sys.executable, "-m", "ndmpc", *argv],
-                                stdout=subprocess.PIPE if pipe else sink, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+        return subprocess.Popen(
+            [sys.executable, "-m", "ndmpc", *argv],
+            stdout=subprocess.PIPE if pipe else sink,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
 
 
 def _drain(pipe: IO[bytes], log: Path) -> None:
@@ -134,15 +140,16 @@ def _progress_of(line: str) -> int | None:
     if not line.startswith(PROGRESS):
         return None
     try:
-        return int(line[len(PROGRESS):].split("/", 1)[0])
+        return int(line[len(PROGRESS) :].split("/", 1)[0])
     except ValueError:
         return None
 
 
 def _start_router(logs: Path) -> tuple[subprocess.Popen, str]:
     """A router on a free loopback port; returns it and its endpoint (from its ready line)."""
-    router = _spawn(["router", "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"], logs / "router.log",
-                    pipe=True)
+    router = _spawn(
+        ["router", "--listen", "tcp/127.0.0.1:0", "--no-multicast-scouting"], logs / "router.log", pipe=True
+    )
     line = router.stdout.readline().decode()
     if READY not in line:
         _stop(router)
@@ -150,20 +157,6 @@ def _start_router(logs: Path) -> tuple[subprocess.Popen, str]:
     (logs / "router.log").write_text(line)
     threading.Thread(target=_drain, args=(router.stdout, logs / "router.log"), daemon=True).start()
     return router, line.split(READY, 1)[1].split()[0]
-
-
-def _supervisor_argv(config: Path, out: Path, common: list[str], options: FlyOptions) -> list[str]:
-    argv = ["supervisor", "--config", str(config), "--out", str(out), *common,
-            "--startup-timeout", str(options.startup_timeout_s), "--progress-every", "1"]
-    if options.rerun_connect:
-        argv += ["--rerun-connect", options.rerun_connect]
-    if options.spawn_viewer:
-        argv.append("--spawn")
-    if not options.record:
-        argv.append("--no-rerun")
-    if options.pace_ms > 0:
-        argv += ["--pace-ms", str(options.pace_ms)]
-    return argv
 
 
 def _wait_for_supervisor(supervisor: subprocess.Popen, stopping: dict) -> int:
@@ -223,18 +216,42 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
         dead = len(scenario.faults.dead_agents)
         agents = f"{len(scenario.vehicles) - dead} agents" + (f" ({dead} dead: not started)" if dead else "")
         print(f"ndmpc fly: run {run}, router {endpoint}, {agents}, V0 and the supervisor; logs in {logs}/", flush=True)
-        common = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--run-id", run,
-                  "--key-file", str(key_file), "--reconnect-timeout", str(options.reconnect_s)]
+        common = [
+            "--mode",
+            "client",
+            "--connect",
+            endpoint,
+            "--no-multicast-scouting",
+            "--run-id",
+            run,
+            "--key-file",
+            str(key_file),
+            "--reconnect-timeout",
+            str(options.reconnect_s),
+        ]
         cfg = str(config)
         procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log"))
         for vid in scenario.ids:
             if vid not in scenario.faults.dead_agents:
                 procs.append(_spawn(["agent", "--config", cfg, "--id", str(vid), *common], logs / f"agent_{vid}.log"))
-        supervisor = _spawn(_supervisor_argv(config, out, common, options), logs / "supervisor.log", pipe=True)
+        # a progress line every sample: fly draws its own bar or lines from them
+        sup = SupervisorOptions(
+            out=out,
+            run_id=run,
+            startup_timeout_s=options.startup_timeout_s,
+            rerun_connect=options.rerun_connect,
+            spawn_viewer=options.spawn_viewer,
+            record=options.record,
+            pace_ms=options.pace_ms,
+            progress_every=1,
+            reconnect_s=options.reconnect_s,
+        )
+        supervisor = _spawn(["supervisor", "--config", cfg, *common, *sup.argv()], logs / "supervisor.log", pipe=True)
         procs.append(supervisor)
         bar = sys.stderr.isatty() if options.bar is None else options.bar
-        progress = _Progress(supervisor.stdout, logs / "supervisor.log", steps=scenario.steps,
-                             every=options.progress_every, bar=bar)
+        progress = _Progress(
+            supervisor.stdout, logs / "supervisor.log", steps=scenario.steps, every=options.progress_every, bar=bar
+        )
         rc = _wait_for_supervisor(supervisor, stopping)
         # leader and agents leave on the supervisor's stop message; one that died before it
         # could send one (killed during start-up) leaves them waiting: then do not wait long

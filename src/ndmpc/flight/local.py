@@ -7,7 +7,8 @@ Information pattern (SPEC section 4), sample by sample:
 2. every agent decides from its own configuration at k (no delay), the input applied at k-1,
    and the freshest broadcasts it holds (:class:`ndmpc.control.agent.Agent`);
 3. every vehicle, V0 included, broadcasts its configuration at k and its plan;
-4. all inputs of k are applied together (:class:`ndmpc.plant.world.World`).
+4. the plant closes the sample (:meth:`ndmpc.plant.sample.Plant.close`, the rule the
+   distributed flight's supervisor applies too): all inputs of k applied together.
 """
 
 from __future__ import annotations
@@ -15,17 +16,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-import numpy as np
-
-from ndmpc.config import Scenario
+from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.control.agent import Agent, make_agents
 from ndmpc.errors import UserError
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.reference import VirtualLeader
-from ndmpc.model import fallback_plan
 from ndmpc.output.record import FlightRecord
-from ndmpc.plant.network import Network
-from ndmpc.plant.world import World
+from ndmpc.plant.sample import Plant
 
 
 def simulate(
@@ -48,54 +45,42 @@ def simulate(
         pass their own to watch the solvers).
     """
     if scenario.network.mode == "real":
-        raise UserError(f"scenario {scenario.name!r}: network mode 'real' uses whatever the real network "
-                        "delivers; fly it with ndmpc fly (simulate emulates the network: mode 'emulated')")
+        raise UserError(
+            f"scenario {scenario.name!r}: network mode 'real' uses whatever the real network "
+            "delivers; fly it with ndmpc fly (simulate emulates the network: mode 'emulated')"
+        )
     K = scenario.steps
     agents = agents if agents is not None else make_agents(scenario)  # dead agents' are never asked
-    world = World(scenario)
-    net = Network(scenario)
+    plant = Plant(scenario)
     leader = VirtualLeader(scenario)
-    rec = FlightRecord.empty(scenario)
-    rec.q[0] = world.q
-    u_applied = np.zeros_like(world.q)
     dead = set(scenario.faults.dead_agents)
-    last_plan = np.zeros((len(world.ids), scenario.horizon, 4))
     ran = K
     for k in range(K):
         if should_stop is not None and should_stop():
             ran = k
             break
-        due = net.due(k)
-        u = np.zeros_like(world.q)
-        rec.plans[k, 0] = leader.plan(k)
-        u[0] = rec.plans[k, 0, 0]
+        due = plant.network.due(k)
+        q = plant.q
+        states = {VIRTUAL_LEADER_ID: Broadcast(VIRTUAL_LEADER_ID, k, q[0].copy(), leader.plan(k))}
+        diagnostics = {}
         for n, vid in enumerate(scenario.ids, start=1):
-            if vid in dead:  # no agent: the inner loop flies out the last plan and hovers
-                net.stats.undeliverable += len(due.get(vid, ()))
-                rec.plans[k, n] = fallback_plan(last_plan[n], u_applied[n], scenario.u_max, scenario.du_max)
-                rec.lost[k, n - 1] = rec.fallback[k, n - 1] = True
-            else:
-                dec = agents[vid].step(k, world.q[n], u_applied[n], due.get(vid, ()))
-                rec.plans[k, n] = dec.plan
-                rec.put_diagnostics(k, n - 1, dec.diagnostics)
-            u[n] = rec.plans[k, n, 0]
-        last_plan = rec.plans[k].copy()
-        net.send(k, [Broadcast(vid, k, world.q[n].copy(), rec.plans[k, n].copy()) for n, vid in enumerate(world.ids)
-                     if vid not in dead], world.q)
-        rec.u[k] = u
-        world.apply(u)
-        rec.q[k + 1] = world.q
-        u_applied = u
+            if vid in dead:  # no agent: the plant flies its vehicle on (out the last plan, then a hover)
+                plant.network.stats.undeliverable += len(due.get(vid, ()))
+                continue
+            dec = agents[vid].step(k, q[n], plant.u_applied[n], due.get(vid, ()))
+            states[vid] = Broadcast(vid, k, q[n].copy(), dec.plan.copy())
+            diagnostics[vid] = dec.diagnostics
+        plant.close(k, states, diagnostics, gone=dead)
         if progress is not None:
             progress(k)
     if network is not None:
-        network.update(net.report())
-    return rec if ran == K else rec.truncated(ran)
+        network.update(plant.network.report())
+    return plant.record if ran == K else plant.record.truncated(ran)
 
 
 def run_simulation(scenario: Scenario, *, show_progress: bool = False) -> tuple[FlightRecord, float, dict]:
     """:func:`simulate` with an optional tqdm bar; returns the record, wall time [s] and the
-    network's report (:meth:`Network.report`)."""
+    network's report (:meth:`~ndmpc.plant.network.Network.report`)."""
     bar = None
     if show_progress:
         from tqdm import tqdm

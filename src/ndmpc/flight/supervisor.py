@@ -11,8 +11,10 @@ together.
 Integrity (:mod:`ndmpc.bus.auth`): every state is authenticated, and believed only from the
 session that holds its vehicle's liveliness token (a second session claiming a vehicle is a
 conflict, reported; its states are dropped), and two different states of one vehicle and
-sample are a conflict too (the first stands). The plant obeys physics: an input beyond the
-vehicle's box or rate limits is clipped to them, and counted against its agent.
+sample are a conflict too (the first stands). The sample is closed by the plant
+(:class:`ndmpc.plant.sample.Plant`), which obeys physics: an input beyond the vehicle's box or
+rate limits is clipped to them, and counted against its agent. The supervisor itself is the
+bus and the clock; its counters are :class:`SupervisorStats`.
 
 Vehicle faults (``faults.on_agent_loss: continue``, the default): when an agent's or V0's
 process disappears (its liveliness token goes: milliseconds for a killed process on one host,
@@ -30,6 +32,8 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 import zenoh
@@ -46,18 +50,60 @@ from ndmpc.bus.messages import (
 )
 from ndmpc.bus.session import alive_tokens, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
-from ndmpc.model import clip_to_limits, fallback_plan
-from ndmpc.output.record import FlightRecord
-from ndmpc.plant.network import Network
-from ndmpc.plant.world import World
+from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S
+from ndmpc.plant.sample import Plant
 
-PROGRESS_EVERY = 50  # samples between progress lines on stdout, by default
 PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndmpc fly parses it)
-CLIP_TOL = 1e-9  # an input clipped by more than this is counted
+
+
+@dataclass
+class SupervisorStats:
+    """What the supervisor counts over a flight (``metrics.json``'s ``distributed`` block).
+
+    Attributes
+    ----------
+    bad_messages : messages dropped (unauthentic, malformed, from a session not pinned, conflicts).
+    bad_reasons : the same by ``<key kind>: <reason>``.
+    late_messages : states of a sample already closed.
+    conflicting_states : second, different states of one vehicle and sample.
+    bytes_in : bytes of every state received [B] (the zenoh callback thread adds to it).
+    bytes_ticks : bytes of every tick published [B].
+    wait_s : per sample, from the ticks published to the last state in [s].
+    compute_s : per sample, the longest a process took from tick to state [s].
+    cpu_s : CPU time of this process over the flight [s].
+    startup_s : from opening to every peer up and subscribed [s].
+    first_tick_unix : wall-clock time of sample 0's ticks [s since the epoch].
+    """
+
+    bad_messages: int = 0
+    bad_reasons: dict[str, int] = field(default_factory=dict)
+    late_messages: int = 0
+    conflicting_states: int = 0
+    bytes_in: int = 0
+    bytes_ticks: int = 0
+    wait_s: list[float] = field(default_factory=list)
+    compute_s: list[float] = field(default_factory=list)
+    cpu_s: float = 0.0
+    startup_s: float = float("nan")
+    first_tick_unix: float = float("nan")
+
+    def bad(self, key: str, reason: str) -> None:
+        """Count a dropped message by its key's kind and the first part of its reason."""
+        self.bad_messages += 1
+        label = f"{key}: {reason.split(':')[0]}"
+        self.bad_reasons[label] = self.bad_reasons.get(label, 0) + 1
 
 
 class StartupError(RuntimeError):
     """A peer never appeared; the message names it."""
+
+
+class PeerEvent(Enum):
+    """What a liveliness token's change means for the flight (:meth:`Peers.token`)."""
+
+    JOINED = "joined"  # the vehicle's first session (or, after a loss, its next one) pinned
+    LOST = "lost"  # the pinned session's token went
+    CONFLICT = "conflict"  # a second session claims a vehicle whose pinned one is up
 
 
 class Peers:
@@ -74,22 +120,22 @@ class Peers:
         self.conflicts: dict[int, set[str]] = {}
         self._lock = threading.Lock()  # zenoh's callback thread and the clock's
 
-    def token(self, vid: int, sid: str, present: bool) -> str | None:
-        """Take in a token's change; returns ``joined``, ``lost``, ``conflict`` or None (nothing
-        that the flight must act on)."""
+    def token(self, vid: int, sid: str, present: bool) -> PeerEvent | None:
+        """Take in a token's change; returns what it means, or None (nothing that the flight
+        must act on)."""
         with self._lock:
             held = self.pinned.get(vid)
             if present:
                 if held is None:
                     self.pinned[vid] = sid
-                    return "joined"
+                    return PeerEvent.JOINED
                 if held != sid and sid not in self.conflicts.setdefault(vid, set()):
                     self.conflicts[vid].add(sid)
-                    return "conflict"
+                    return PeerEvent.CONFLICT
                 return None
             if held == sid:
                 del self.pinned[vid]
-                return "lost"
+                return PeerEvent.LOST
             return None
 
     def believes(self, vid: int, sid: str) -> bool:
@@ -100,9 +146,20 @@ class Peers:
 class Supervisor:
     """One flight's supervisor over an open zenoh session, authenticating with ``auth``."""
 
-    def __init__(self, scenario: Scenario, session: zenoh.Session, run: str, *, auth: Keys, recorder=None,
-                 journal=None, pace_s: float = 0.0, stop: threading.Event | None = None,
-                 progress_every: int = PROGRESS_EVERY, reconnect_s: float = 60.0) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        session: zenoh.Session,
+        run: str,
+        *,
+        auth: Keys,
+        recorder=None,
+        journal=None,
+        pace_s: float = 0.0,
+        stop: threading.Event | None = None,
+        progress_every: int = PROGRESS_EVERY,
+        reconnect_s: float = RECONNECT_TIMEOUT_S,
+    ) -> None:
         self.sc = scenario
         self.auth = auth
         self.sid = new_session_id()
@@ -113,34 +170,20 @@ class Supervisor:
         self.run = run
         self.recorder = recorder
         self.journal = journal
-        self.world = World(scenario)
-        self.net = Network(scenario)
+        self.plant = Plant(scenario)  # ground truth, the network emulator, the record
+        self.world = self.plant.world
+        self.net = self.plant.network
+        self.record = self.plant.record
+        self.stats = SupervisorStats()
         self.dead = set(scenario.faults.dead_agents)  # agents that never run (faults.dead_agents)
         self.gone: set[int] = set(self.dead)  # vehicles whose process is gone (read by the clock thread)
         self.peers = Peers()
         self.membership: queue.SimpleQueue[tuple[str, int]] = queue.SimpleQueue()  # ("lost" | "back", id)
         self.events: list[dict] = []  # lost, rejoined, conflicts, pauses, with the sample they took effect
-        self.leader_lost_samples = 0
-        self.record = FlightRecord.empty(scenario)
-        self.record.q[0] = self.world.q
         self.inbox: queue.SimpleQueue[StateMessage] = queue.SimpleQueue()  # in C: one hand-off per state
-        self.bad_messages = 0
-        self.bad_reasons: dict[str, int] = {}
-        self.late_messages = 0
-        self.conflicting_states = 0
-        self.bytes_in = 0
-        self.bytes_ticks = 0
         self.stop_requested = stop or threading.Event()  # set by a signal or a peer that left
         self.stop_reason = ""
         self.k = 0
-        self.wait_s: list[float] = []  # per sample: from ticks published to the last state in
-        self.cpu_s = 0.0  # CPU time of this process over the flight (set by run)
-        self.compute_s: list[float] = []  # per sample: the longest a process took from tick to state
-        self.startup_s = float("nan")
-        self.first_tick_unix = float("nan")
-        # carried from sample to sample by fly
-        self._u_applied = np.zeros_like(self.world.q)  # (N + 1, 4) the inputs applied at k-1
-        self._last_plan = np.zeros((len(self.world.ids), scenario.horizon, 4))
         self._newest: dict[int, int] = {}  # the newest sample of each vehicle delivered to anyone
         self._digests: dict[tuple[int, int], bytes] = {}  # (vehicle, sample) -> the accepted state's digest
         # how long a digest is kept: a message is due at most tau + 2 jitter + 2 after it was sent
@@ -149,26 +192,21 @@ class Supervisor:
         self._rejoining: set[int] = set()
 
     # -- bus --------------------------------------------------------------------------------
-    def _bad(self, key: str, reason: str) -> None:
-        """Count a dropped message by its key's kind and the first part of its reason."""
-        self.bad_messages += 1
-        label = f"{key}: {reason.split(':')[0]}"
-        self.bad_reasons[label] = self.bad_reasons.get(label, 0) + 1
-
     def _on_state(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
-        self.bytes_in += len(raw)
+        self.stats.bytes_in += len(raw)
         sender = keys.parse_state_key(str(sample.key_expr))
         try:
             if sender is None or sender not in self.world.row:
                 raise BadMessage(f"key {sample.key_expr} is no vehicle of this run")
-            msg = decode_state(raw, run=self.run, horizon=self.sc.horizon, keys=self.auth, sender=sender,
-                               steps=self.sc.steps)
+            msg = decode_state(
+                raw, run=self.run, horizon=self.sc.horizon, keys=self.auth, sender=sender, steps=self.sc.steps
+            )
             if not self.peers.believes(sender, msg.sid):
                 raise BadMessage("not the session holding the vehicle's token")
             self.inbox.put(msg)
         except BadMessage as err:
-            self._bad("state", str(err))
+            self.stats.bad("state", str(err))
 
     def open(self, startup_timeout_s: float) -> None:
         t0 = time.monotonic()
@@ -179,8 +217,9 @@ class Supervisor:
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0, self.sid))
         # every token from now on: joins, losses, rejoins and second sessions (history: the
         # tokens already up are reported too)
-        self._peers = s.liveliness().declare_subscriber(f"{keys.PREFIX}/{self.run}/alive/**", self._on_peer,
-                                                        history=True)
+        self._peers = s.liveliness().declare_subscriber(
+            f"{keys.PREFIX}/{self.run}/alive/**", self._on_peer, history=True
+        )
         expected = {vid for vid in self.world.ids if vid not in self.dead}
         deadline = time.monotonic() + startup_timeout_s
         while time.monotonic() < deadline and not self.stop_requested.is_set():
@@ -204,7 +243,7 @@ class Supervisor:
         if not matched():
             raise StartupError(f"run {self.run!r}: peers are alive but not subscribed to their ticks")
         self._flying = True  # from now on a peer that leaves is lost, or ends the flight
-        self.startup_s = time.monotonic() - t0
+        self.stats.startup_s = time.monotonic() - t0
 
     def _on_peer(self, sample: zenoh.Sample) -> None:
         parsed = keys.parse_alive_key(str(sample.key_expr))
@@ -219,13 +258,17 @@ class Supervisor:
             return  # its agent is not part of this flight, whoever runs it
         what = self.peers.token(vid, sid, present)
         who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
-        if what == "conflict":
-            self.events.append({"event": "conflict", "who": who, "sample": self.k,
-                                "detail": "a second session claims this vehicle; its messages are refused"})
-            print(f"ndmpc supervisor: a second session claims {who}: refused", flush=True)
-        if not getattr(self, "_flying", False) or what not in ("joined", "lost"):
+        if what is PeerEvent.CONFLICT:
+            self._event(
+                "conflict",
+                who,
+                self.k,
+                f"a second session claims {who}: refused",
+                detail="a second session claims this vehicle; its messages are refused",
+            )
+        if not getattr(self, "_flying", False) or what not in (PeerEvent.JOINED, PeerEvent.LOST):
             return
-        if what == "lost":
+        if what is PeerEvent.LOST:
             if self.sc.faults.on_agent_loss == "end":
                 if not self.stop_requested.is_set():
                     self.stop_reason = f"{role} {vid} left" if role == "agent" else "leader left"
@@ -235,6 +278,11 @@ class Supervisor:
             self.membership.put(("lost", vid))
         else:
             self.membership.put(("back", vid))
+
+    def _event(self, event: str, who: str, k: int, say: str, detail: str | None = None) -> None:
+        """Keep a peer event of sample k (``metrics.json``'s ``peer_events``) and say it on stdout."""
+        self.events.append({"event": event, "who": who, "sample": k, **({"detail": detail} if detail else {})})
+        print(f"ndmpc supervisor: {say}", flush=True)
 
     def close(self, reason: str) -> None:
         try:
@@ -254,13 +302,11 @@ class Supervisor:
                 return
             who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
             if what == "lost":
-                self.events.append({"event": "lost", "who": who, "sample": k})
-                print(f"ndmpc supervisor: {who} lost at sample {k}; its vehicle hovers", flush=True)
+                self._event("lost", who, k, f"{who} lost at sample {k}; its vehicle hovers")
             elif vid in self.gone:
                 self.gone.discard(vid)
                 rejoining.add(vid)
-                self.events.append({"event": "rejoined", "who": who, "sample": k})
-                print(f"ndmpc supervisor: {who} rejoined at sample {k}", flush=True)
+                self._event("rejoined", who, k, f"{who} rejoined at sample {k}")
 
     def _everyone_gone(self) -> bool:
         return all(vid in self.gone for vid in self.world.ids)
@@ -277,14 +323,12 @@ class Supervisor:
         Returns whether the flight goes on; otherwise ``stop_reason`` names the loss."""
         lost = set(self.world.ids) - self.dead
         cause = "router lost" if self._router_lost() else "every peer lost"
-        self.events.append({"event": "paused", "who": cause, "sample": k})
-        print(f"ndmpc supervisor: {cause} at sample {k}; the clock waits up to {self.reconnect_s:.0f} s", flush=True)
+        self._event("paused", cause, k, f"{cause} at sample {k}; the clock waits up to {self.reconnect_s:.0f} s")
         deadline = time.monotonic() + self.reconnect_s
         while time.monotonic() < deadline and not self.stop_requested.is_set():
             self._membership(k, self._rejoining)
             if not lost & self.gone:
-                self.events.append({"event": "resumed", "who": cause, "sample": k})
-                print(f"ndmpc supervisor: every peer is back; resuming at sample {k}", flush=True)
+                self._event("resumed", cause, k, f"every peer is back; resuming at sample {k}")
                 return True
             time.sleep(0.05)
         if not self.stop_requested.is_set():
@@ -311,7 +355,7 @@ class Supervisor:
             expected = self._send_ticks(k)
             t_tick = time.monotonic()
             if k == 0:
-                self.first_tick_unix = time.time()
+                self.stats.first_tick_unix = time.time()
             got = self._collect(k, expected, t_tick)
             if self.stop_requested.is_set() and not expected - self.gone <= got.keys():
                 return k  # this sample never completed: the record keeps samples < k
@@ -333,8 +377,11 @@ class Supervisor:
         real = self.sc.network.mode == "real"
         due = {} if real else self.net.due(k)
         if k % self._digest_window == 0:
-            self._digests = {key: d for key, d in self._digests.items()
-                             if key[1] >= k - self._digest_window or self._newest.get(key[0]) == key[1]}
+            self._digests = {
+                key: d
+                for key, d in self._digests.items()
+                if key[1] >= k - self._digest_window or self._newest.get(key[0]) == key[1]
+            }
         for msgs in due.values():
             for b in msgs:
                 if self._newest.get(b.vehicle, -1) < b.k:
@@ -349,13 +396,15 @@ class Supervisor:
             if vid in self._rejoining:  # catch up: the newest data of every vehicle it listens to
                 if named is not None:
                     heard = self.net.audible(vid, world.q)
-                    named = [(s, self._newest[s], self._digests[(s, self._newest[s])]) for s in heard
-                             if s in self._newest] + named
+                    named = [
+                        (s, self._newest[s], self._digests[(s, self._newest[s])]) for s in heard if s in self._newest
+                    ] + named
                 self._rejoining.discard(vid)
-            payload = encode_tick(self.run, vid, k, world.q[n], self._u_applied[n], named, keys=self.auth,
-                                  sid=self.sid)
+            payload = encode_tick(
+                self.run, vid, k, world.q[n], self.plant.u_applied[n], named, keys=self.auth, sid=self.sid
+            )
             self._ticks[vid].put(payload)
-            self.bytes_ticks += len(payload)
+            self.stats.bytes_ticks += len(payload)
             expected.add(vid)
         return expected
 
@@ -374,7 +423,7 @@ class Supervisor:
             except queue.Empty:
                 continue
             if msg.broadcast.k != k:
-                self.late_messages += 1
+                self.stats.late_messages += 1
                 continue
             self._take(got, msg)
         while True:  # what is already waiting: a conflicting twin is counted now, not next sample
@@ -387,9 +436,9 @@ class Supervisor:
             else:
                 self.inbox.put(msg)  # a later sample's (cannot be: states answer ticks); keep it
                 break
-        self.wait_s.append(time.monotonic() - t_tick)
+        self.stats.wait_s.append(time.monotonic() - t_tick)
         steps = [m.step_ms for m in got.values() if np.isfinite(m.step_ms)]
-        self.compute_s.append(max(steps, default=0.0) / 1e3)
+        self.stats.compute_s.append(max(steps, default=0.0) / 1e3)
         return got
 
     def _take(self, got: dict[int, StateMessage], msg: StateMessage) -> None:
@@ -399,44 +448,19 @@ class Supervisor:
             got[vid] = msg
             self.received[vid] = msg.received
             self._digests[(vid, msg.broadcast.k)] = msg.digest
-        elif not (np.array_equal(first.broadcast.q, msg.broadcast.q)
-                  and np.array_equal(first.broadcast.plan, msg.broadcast.plan)):
-            self.conflicting_states += 1
-            self._bad("state", "conflict: a second, different state of this vehicle and sample")
+        elif not (
+            np.array_equal(first.broadcast.q, msg.broadcast.q)
+            and np.array_equal(first.broadcast.plan, msg.broadcast.plan)
+        ):
+            self.stats.conflicting_states += 1
+            self.stats.bad("state", "conflict: a second, different state of this vehicle and sample")
 
     def _apply(self, k: int, got: dict[int, StateMessage]) -> None:
-        """Apply every vehicle's input of sample k together, record the sample, and offer the
-        broadcasts that reached the supervisor to the network. A vehicle without a state (a
-        deadline miss, a process gone) flies the next element of its last plan (clipped); a
-        received input beyond the vehicle's box or rate limits is clipped to what it can do,
-        and counted against its agent."""
-        sc, world, rec = self.sc, self.world, self.record
-        u = np.empty_like(world.q)
-        sent = []
-        for n, vid in enumerate(world.ids):
-            msg = got.get(vid)
-            if msg is None:  # deadline miss or a lost process: the inner loop flies on
-                plan = fallback_plan(self._last_plan[n], self._u_applied[n], sc.u_max, sc.du_max)
-                lost = vid in self.gone
-                if vid == VIRTUAL_LEADER_ID:
-                    self.leader_lost_samples += int(lost)
-                else:
-                    rec.lost[k, n - 1] = lost
-                    rec.deadline_miss[k, n - 1] = not lost
-                    rec.fallback[k, n - 1] = True
-            else:
-                plan = msg.broadcast.plan
-                sent.append(msg.broadcast)
-                if vid != VIRTUAL_LEADER_ID:
-                    rec.put_diagnostics(k, n - 1, msg.diagnostics)
-            u[n] = clip_to_limits(plan[0], self._u_applied[n], sc.u_max, sc.du_max)
-            if vid != VIRTUAL_LEADER_ID and np.max(np.abs(u[n] - plan[0])) > CLIP_TOL:
-                rec.clipped[k, n - 1] = True
-            rec.plans[k, n] = plan
-            self._last_plan[n] = plan
-        if sc.network.mode != "real":
-            self.net.send(k, sent, world.q)
-        rec.u[k] = u
-        world.apply(u)
-        rec.q[k + 1] = world.q
-        self._u_applied = u
+        """Close sample k with the states that arrived (:meth:`ndmpc.plant.sample.Plant.close`:
+        the rule the single-process flight applies too)."""
+        self.plant.close(
+            k,
+            {vid: m.broadcast for vid, m in got.items()},
+            {vid: m.diagnostics for vid, m in got.items() if vid != VIRTUAL_LEADER_ID},
+            self.gone,
+        )

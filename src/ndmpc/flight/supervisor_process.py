@@ -21,8 +21,9 @@ import numpy as np
 from ndmpc.bus.auth import Keys
 from ndmpc.bus.session import SessionOptions, open_session
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S, STARTUP_TIMEOUT_S
 from ndmpc.errors import UserError
-from ndmpc.flight.supervisor import PROGRESS_EVERY, StartupError, Supervisor
+from ndmpc.flight.supervisor import StartupError, Supervisor
 from ndmpc.output.artefacts import write_artefacts
 from ndmpc.output.journal import JOURNAL, Journal
 from ndmpc.output.metrics import summary
@@ -49,14 +50,38 @@ class SupervisorOptions:
 
     out: Path
     run_id: str
-    startup_timeout_s: float = 60.0
+    startup_timeout_s: float = STARTUP_TIMEOUT_S
     rerun_connect: str | None = None
     spawn_viewer: bool = False
     record: bool = True
     pace_ms: float = 0.0
     progress_every: int = PROGRESS_EVERY
-    reconnect_s: float = 60.0
+    reconnect_s: float = RECONNECT_TIMEOUT_S
     force: bool = False
+
+    def argv(self) -> list[str]:
+        """The ``ndmpc supervisor`` arguments that give these options, less the session's
+        (``--run-id`` and ``--reconnect-timeout`` travel with the other session arguments,
+        :class:`~ndmpc.bus.session.SessionOptions`): what ``ndmpc fly`` spawns it with."""
+        argv = [
+            "--out",
+            str(self.out),
+            "--startup-timeout",
+            str(self.startup_timeout_s),
+            "--progress-every",
+            str(self.progress_every),
+        ]
+        if self.rerun_connect:
+            argv += ["--rerun-connect", self.rerun_connect]
+        if self.spawn_viewer:
+            argv.append("--spawn")
+        if not self.record:
+            argv.append("--no-rerun")
+        if self.pace_ms > 0:
+            argv += ["--pace-ms", str(self.pace_ms)]
+        if self.force:
+            argv.append("--force")
+        return argv
 
 
 def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions, auth: Keys) -> int:
@@ -67,7 +92,7 @@ def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions,
     SIGTERM and SIGINT are handled from the start: one that comes before the recording exists
     leaves nothing behind; one that comes later, in start-up or in flight, leaves a finalised
     recording and metrics covering every sample flown (none, in start-up)."""
-    from ndmpc.output.recording import Recorder
+    from ndmpc.output.rerun_log import Recorder
 
     stop = threading.Event()
     signalled: list[str] = []
@@ -82,12 +107,27 @@ def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions,
     with open_session(session) as zs:
         if stop.is_set():
             return exit_code(signalled[0])
-        recorder = Recorder(scenario, out / "flight.rrd", run_id=options.run_id, connect=options.rerun_connect,
-                            spawn=options.spawn_viewer, enabled=options.record)
+        recorder = Recorder(
+            scenario,
+            out / "flight.rrd",
+            run_id=options.run_id,
+            connect=options.rerun_connect,
+            spawn=options.spawn_viewer,
+            enabled=options.record,
+        )
         journal = Journal(out / JOURNAL, scenario, run_id=options.run_id)
-        sup = Supervisor(scenario, zs, options.run_id, auth=auth, recorder=recorder, journal=journal,
-                         pace_s=options.pace_ms / 1e3, stop=stop, progress_every=options.progress_every,
-                         reconnect_s=options.reconnect_s)
+        sup = Supervisor(
+            scenario,
+            zs,
+            options.run_id,
+            auth=auth,
+            recorder=recorder,
+            journal=journal,
+            pace_s=options.pace_ms / 1e3,
+            stop=stop,
+            progress_every=options.progress_every,
+            reconnect_s=options.reconnect_s,
+        )
         reason = "aborted"
         try:
             t0 = time.monotonic()
@@ -122,35 +162,45 @@ def _start_and_fly(sup: Supervisor, options: SupervisorOptions, stop: threading.
     if stop.is_set():
         return 0, 0.0, ""
     sc = sup.sc
-    print(f"ndmpc supervisor: run {options.run_id!r}: {len(sc.vehicles) - len(sup.dead)} agents and the leader are up "
-          f"after {sup.startup_s:.2f} s; flying {sc.steps} samples", flush=True)
+    print(
+        f"ndmpc supervisor: run {options.run_id!r}: {len(sc.vehicles) - len(sup.dead)} agents and the leader are up "
+        f"after {sup.stats.startup_s:.2f} s; flying {sc.steps} samples",
+        flush=True,
+    )
     t_fly, cpu_fly = time.monotonic(), time.process_time()
     try:
         flown, reason = sup.fly(), ""
     except Exception as err:  # a bug must not lose the samples already flown
         flown, reason = sup.k, f"error: {err!r}"
         print(f"ndmpc supervisor: flight aborted at sample {sup.k}: {err!r}", file=sys.stderr)
-    sup.cpu_s = time.process_time() - cpu_fly
+    sup.stats.cpu_s = time.process_time() - cpu_fly
     return flown, time.monotonic() - t_fly, reason
 
 
-def _write_outputs(sup: Supervisor, recorder, out: Path, flown: int, fly_s: float, reason: str, *,
-                   wall_s: float) -> dict:
+def _write_outputs(
+    sup: Supervisor, recorder, out: Path, flown: int, fly_s: float, reason: str, *, wall_s: float
+) -> dict:
     """Metrics, trajectories and figures of the samples flown, then the finished recording."""
     sc = sup.sc
     rec = sup.record if flown == sc.steps else sup.record.truncated(flown)
-    extra = {"network": network_metrics(sup), "recording": recorder.drain(),
-             "distributed": distributed_metrics(sup, sc, rec, flown, fly_s, reason, sup.run)}
+    extra = {
+        "network": network_metrics(sup),
+        "recording": recorder.drain(),
+        "distributed": distributed_metrics(sup, sc, rec, flown, fly_s, reason, sup.run),
+    }
     metrics = write_artefacts(rec, sc, out, wall_s=wall_s, extra=extra)
     recorder.finish(metrics)
     if metrics["recording"]["errors"]:
-        print(f"ndmpc supervisor: the recording lost {metrics['recording']['errors']} samples "
-              f"({metrics['recording']['last_error']})", file=sys.stderr)
+        print(
+            f"ndmpc supervisor: the recording lost {metrics['recording']['errors']} samples "
+            f"({metrics['recording']['last_error']})",
+            file=sys.stderr,
+        )
     return metrics
 
 
 def network_metrics(sup: Supervisor) -> dict:
-    """The ``network`` block: the emulated network's report (:meth:`Network.report`), its mode,
+    """The ``network`` block: the emulated network's report (:meth:`~ndmpc.plant.network.Network.report`), its mode,
     and what the real one lost beneath it as the agents counted it (SPEC 8): named broadcasts
     that never arrived (``real_losses``), those fetched from their sender's history instead,
     and the ages of the leader's data the agents actually used (``leader_age``: with a real
@@ -163,9 +213,11 @@ def network_metrics(sup: Supervisor) -> dict:
         "real_losses": sum(r.real_losses for r in agents.values()),
         "fetched": sum(r.fetched for r in agents.values()),
         "real_losses_by_agent": {str(v): r.real_losses for v, r in sorted(agents.items()) if r.real_losses},
-        "leader_age": {"p50": float(np.median(ages)) if ages.size else None,
-                       "max": int(ages.max()) if ages.size else None,
-                       "samples_by_age": {str(int(a)): int(c) for a, c in zip(values, counts, strict=True)}},
+        "leader_age": {
+            "p50": float(np.median(ages)) if ages.size else None,
+            "max": int(ages.max()) if ages.size else None,
+            "samples_by_age": {str(int(a)): int(c) for a, c in zip(values, counts, strict=True)},
+        },
     }
 
 
@@ -191,8 +243,9 @@ def claim_output_folder(out: Path, *, force: bool) -> Path:
     metrics, recording or journal), unless ``force``, which removes that flight's files first."""
     found = [name for name in FLIGHT_FILES if (out / name).exists()]
     if found and not force:
-        raise UserError(f"--out {out}: holds a flight already ({', '.join(found)}); choose another folder, or "
-                        f"--force to replace it")
+        raise UserError(
+            f"--out {out}: holds a flight already ({', '.join(found)}); choose another folder, or --force to replace it"
+        )
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -202,42 +255,43 @@ def claim_output_folder(out: Path, *, force: bool) -> Path:
     return out
 
 
-def distributed_metrics(sup: Supervisor, scenario: Scenario, rec: FlightRecord, flown: int, fly_s: float,
-                        reason: str, run_id: str) -> dict:
+def distributed_metrics(
+    sup: Supervisor, scenario: Scenario, rec: FlightRecord, flown: int, fly_s: float, reason: str, run_id: str
+) -> dict:
     """The ``distributed`` block of ``metrics.json``."""
-    wait = np.asarray(sup.wait_s[:flown])
+    wait = np.asarray(sup.stats.wait_s[:flown])
     agents = [vid for vid in scenario.ids if vid not in sup.dead]
     n_agents = max(1, len(agents))
     received_bytes = sum(sup.received[vid].bytes_in for vid in agents if vid in sup.received)
-    compute = np.asarray(sup.compute_s[:flown])
+    compute = np.asarray(sup.stats.compute_s[:flown])
     n_veh = len(scenario.vehicles) + 1
     return {
         "run_id": run_id,
         "stop_reason": reason,
         "samples_flown": flown,
-        "startup_s": sup.startup_s,
-        "first_tick_unix": sup.first_tick_unix,
+        "startup_s": sup.stats.startup_s,
+        "first_tick_unix": sup.stats.first_tick_unix,
         "fly_s": fly_s,
         # CPU time of the supervisor process over the flight (all its threads: Rerun included)
-        "supervisor_cpu_s": sup.cpu_s,
+        "supervisor_cpu_s": sup.stats.cpu_s,
         "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
         # the wait for the last state of a sample, less the longest time any process spent
         # from its tick to its state (decoding, prediction, solve, encoding): what the
         # messages and the synchronisation cost
         "messaging_ms_per_sample_p50": float(np.median(wait - compute) * 1e3) if flown else float("nan"),
         "compute_ms_per_sample_p50": float(np.median(compute) * 1e3) if flown else float("nan"),
-        "bad_messages": sup.bad_messages,
-        "bad_reasons": sup.bad_reasons,
-        "conflicting_states": sup.conflicting_states,
-        "late_messages": sup.late_messages,
+        "bad_messages": sup.stats.bad_messages,
+        "bad_reasons": sup.stats.bad_reasons,
+        "conflicting_states": sup.stats.conflicting_states,
+        "late_messages": sup.stats.late_messages,
         "peer_events": sup.events,
-        "leader_lost_samples": sup.leader_lost_samples,
+        "leader_lost_samples": sup.plant.leader_lost_samples,
         # what one vehicle sends a sample (its state: configuration, plan, diagnostics)
-        "bytes_sent_per_vehicle_sample": sup.bytes_in / max(1, flown * n_veh),
+        "bytes_sent_per_vehicle_sample": sup.stats.bytes_in / max(1, flown * n_veh),
         # what one agent receives a sample (its tick, the states of the cells and ancestors it
         # listens to, what it fetched), as the agents count it (SPEC 8: bounded by density)
         "bytes_received_per_agent_sample": received_bytes / max(1, flown * n_agents),
         # of which its tick (names only: no broadcast travels in a supervisor's message)
-        "tick_bytes_per_vehicle_sample": sup.bytes_ticks / max(1, flown * n_veh),
+        "tick_bytes_per_vehicle_sample": sup.stats.bytes_ticks / max(1, flown * n_veh),
         "payload_bytes_per_broadcast": 8 * (4 + 4 * scenario.horizon),
     }

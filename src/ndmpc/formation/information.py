@@ -89,9 +89,7 @@ def predict_aged(message: Broadcast, k: int, horizon: int, hold_age: int) -> tup
     return q, np.zeros((horizon, 4))
 
 
-def predict_aged_many(
-    messages: list[Broadcast], k: int, horizon: int, hold_age: int
-) -> tuple[np.ndarray, np.ndarray]:
+def predict_aged_many(messages: list[Broadcast], k: int, horizon: int, hold_age: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`predict_aged` of several vehicles at once (their plans of one length), in array
     operations: an agent predicts every other vehicle each sample, so this is the part of its
     work that grows with N.

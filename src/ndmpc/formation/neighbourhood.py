@@ -32,7 +32,7 @@ def cell_size_m(listen_radius_m: float) -> float:
 
 def cell_of(xy: np.ndarray, size_m: float) -> Cell:
     """The cell holding the horizontal position ``xy`` (2,) [m; earth frame]."""
-    return int(math.floor(float(xy[0]) / size_m)), int(math.floor(float(xy[1]) / size_m))
+    return math.floor(float(xy[0]) / size_m), math.floor(float(xy[1]) / size_m)
 
 
 def cells_meeting_disc(xy: np.ndarray, radius_m: float, size_m: float) -> set[Cell]:
@@ -51,8 +51,9 @@ def cells_meeting_disc(xy: np.ndarray, radius_m: float, size_m: float) -> set[Ce
     return out
 
 
-def within_listen_radius(positions: np.ndarray, senders: np.ndarray, receivers: np.ndarray,
-                         radius_m: float) -> np.ndarray:
+def within_listen_radius(
+    positions: np.ndarray, senders: np.ndarray, receivers: np.ndarray, radius_m: float
+) -> np.ndarray:
     """For each link ``senders[j] -> receivers[j]`` (row indices into ``positions`` (n, >=2)
     [m; earth frame]), whether the two are horizontally nearer than ``radius_m``."""
     if math.isinf(radius_m):

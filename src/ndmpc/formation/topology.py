@@ -35,7 +35,10 @@ def collision_set(own_xy: np.ndarray, known_xy: np.ndarray, reach_m: float) -> n
     worst delay (:attr:`ndmpc.config.Scenario.collision_reach_m`), a vehicle outside the set
     cannot come within the radius during the horizon: leaving it out is exact.
     """
-    dist = np.hypot(*(np.asarray(known_xy, dtype=float) - np.asarray(own_xy, dtype=float)[None, :]).T) \
-        if len(known_xy) else np.zeros(0)
+    dist = (
+        np.hypot(*(np.asarray(known_xy, dtype=float) - np.asarray(own_xy, dtype=float)[None, :]).T)
+        if len(known_xy)
+        else np.zeros(0)
+    )
     near = np.flatnonzero(dist < reach_m)
     return near[np.argsort(dist[near], kind="stable")]

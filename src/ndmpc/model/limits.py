@@ -18,7 +18,9 @@ def clip_to_limits(u: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_m
     return np.clip(np.clip(u, u_applied - du_max, u_applied + du_max), -u_max, u_max)
 
 
-def fallback_plan(previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> np.ndarray:
+def fallback_plan(
+    previous_plan: np.ndarray, u_applied: np.ndarray, u_max: np.ndarray, du_max: np.ndarray
+) -> np.ndarray:
     """SPEC 3's safe input: the previous plan shifted by one, each element clipped to the limits.
 
     Beyond the end of the previous plan the vehicle brakes to a hover (a zero input, reached

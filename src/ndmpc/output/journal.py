@@ -27,7 +27,7 @@ from ndmpc.output.record import AGENT_ARRAYS, FlightRecord
 
 JOURNAL = "flight.journal"
 SCHEMA = 1
-FSYNC_EVERY = 25
+FSYNC_EVERY = 25  #: samples between the journal's fsyncs
 _LEN = struct.Struct("<I")
 
 
@@ -57,9 +57,16 @@ class Journal:
 
     def append(self, k: int, record: FlightRecord) -> None:
         """Sample k of ``record``: ``q[k+1]``, ``u[k]``, ``plans[k]`` and each agent array's row."""
-        self._frame({"k": k, "q0": _arr(record.q[0]) if k == 0 else None, "q": _arr(record.q[k + 1]),
-                     "u": _arr(record.u[k]), "plans": _arr(record.plans[k]),
-                     "agent": {name: _arr(record.agent[name][k]) for name in AGENT_ARRAYS}})
+        self._frame(
+            {
+                "k": k,
+                "q0": _arr(record.q[0]) if k == 0 else None,
+                "q": _arr(record.q[k + 1]),
+                "u": _arr(record.u[k]),
+                "plans": _arr(record.plans[k]),
+                "agent": {name: _arr(record.agent[name][k]) for name in AGENT_ARRAYS},
+            }
+        )
         self._file.flush()  # in the OS's hands: a killed process loses nothing written
         self._written += 1
         if self._written % FSYNC_EVERY == 0:
@@ -85,7 +92,7 @@ def read_journal(path: Path) -> tuple[Scenario, FlightRecord, dict[str, Any]]:
         if pos + _LEN.size + n > len(data):
             break  # torn: the crash came while this frame was written
         try:
-            frames.append(msgpack.unpackb(data[pos + _LEN.size: pos + _LEN.size + n], raw=False))
+            frames.append(msgpack.unpackb(data[pos + _LEN.size : pos + _LEN.size + n], raw=False))
         except Exception:
             break
         pos += _LEN.size + n

@@ -15,9 +15,9 @@ from ndmpc.output.record import FlightRecord
 from ndmpc.provenance import environment
 
 FINAL_WINDOW = 100  # samples over which final errors are taken (the paper's figures' "final")
-END_WINDOW = 10  # samples that make "the end of the flight": a vehicle in place there is settled
-IN_PLACE_POSITION_M = 0.5  # a follower this close to its place (and IN_PLACE_YAW_RAD) is in place
-IN_PLACE_YAW_RAD = 0.3
+END_WINDOW = 10  #: samples that make "the end of the flight": a vehicle in place there is settled
+IN_PLACE_POSITION_M = 0.5  #: a follower this close to its place (and IN_PLACE_YAW_RAD) is in place
+IN_PLACE_YAW_RAD = 0.3  #: the heading error below which (and IN_PLACE_POSITION_M) a follower is in place [rad]
 VIOLATION_TOL = 1e-9
 
 
@@ -53,7 +53,11 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
     """The figures of ``metrics.json`` (see the README for each key)."""
     K = record.steps
     q = record.q[: K + 1]
-    sep = np.array([horizontal_separations(q[k, 1:]).min() for k in range(K + 1)]) if q.shape[1] > 2 else np.full(K + 1, np.inf)
+    sep = (
+        np.array([horizontal_separations(q[k, 1:]).min() for k in range(K + 1)])
+        if q.shape[1] > 2
+        else np.full(K + 1, np.inf)
+    )
     d = record.d
     e = d - record.d_des[None]
     e[..., 3] = wrap_angle(e[..., 3])
@@ -95,9 +99,14 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
         },
         "faults": fault_metrics(record),
         "robust": robust_metrics(record, scenario),
-        "plant": {"clipped_inputs": int(record.clipped.sum()),
-                  "agents": {str(int(v)): int(record.clipped[:, n].sum()) for n, v in enumerate(record.ids[1:])
-                             if record.clipped[:, n].any()}},
+        "plant": {
+            "clipped_inputs": int(record.clipped.sum()),
+            "agents": {
+                str(int(v)): int(record.clipped[:, n].sum())
+                for n, v in enumerate(record.ids[1:])
+                if record.clipped[:, n].any()
+            },
+        },
         "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
         "wall_s": float(wall_s),
         "environment": environment(),
@@ -108,18 +117,27 @@ def fault_metrics(record: FlightRecord) -> dict[str, Any]:
     """Fault modes and switches per agent, re-parented and lost samples (``metrics.json``:
     ``faults``). A switch is a change of mode or of the vehicle followed between two samples
     the agent flew."""
-    out: dict[str, Any] = {"switches": 0, "samples_in_mode": dict.fromkeys(MODES, 0), "lost_samples": 0,
-                           "rejoins": 0, "agents": {}}
+    out: dict[str, Any] = {
+        "switches": 0,
+        "samples_in_mode": dict.fromkeys(MODES, 0),
+        "lost_samples": 0,
+        "rejoins": 0,
+        "agents": {},
+    }
     for n, vid in enumerate(record.ids[1:]):
         mode, followed, lost = record.mode[:, n], record.followed[:, n], record.lost[:, n]
         flown = mode >= 0
         key = np.stack([mode, followed], axis=1)[flown]
         switches = int(np.sum(np.any(key[1:] != key[:-1], axis=1))) if key.shape[0] > 1 else 0
         rejoins = int(np.sum(lost[:-1] & ~lost[1:]))
-        agent = {"switches": switches, "lost_samples": int(lost.sum()), "rejoins": rejoins,
-                 "max_leader_age": int(record.leader_age[:, n].max(initial=-1)),
-                 "followed": sorted({int(f) for f in followed[flown]}),
-                 "samples_in_mode": {m: int(np.sum(mode == c)) for c, m in enumerate(MODES)}}
+        agent = {
+            "switches": switches,
+            "lost_samples": int(lost.sum()),
+            "rejoins": rejoins,
+            "max_leader_age": int(record.leader_age[:, n].max(initial=-1)),
+            "followed": sorted({int(f) for f in followed[flown]}),
+            "samples_in_mode": {m: int(np.sum(mode == c)) for c, m in enumerate(MODES)},
+        }
         out["agents"][str(int(vid))] = agent
         out["switches"] += switches
         out["lost_samples"] += agent["lost_samples"]
@@ -135,17 +153,25 @@ def robust_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]:
     resorts (every solve failed), and the collision sets' sizes (largest, median) and the
     members dropped for want of slots."""
     flown = np.isfinite(record.solve_ms)
-    out: dict[str, Any] = {"formulation": scenario.options.formulation, "relaxations": int(record.relaxed.sum()),
-                           "recoveries": int(record.recovery.sum()), "last_resorts": int(record.last_resort.sum()),
-                           "last_resort_fraction": float(record.last_resort.sum() / max(1, flown.sum())),
-                           "collision_set": {"max": int(record.neighbours[flown].max(initial=0)),
-                                             "median": float(np.median(record.neighbours[flown])) if flown.any() else 0.0,
-                                             "dropped": int(record.dropped.sum())},
-                           "agents": {}}
+    out: dict[str, Any] = {
+        "formulation": scenario.options.formulation,
+        "relaxations": int(record.relaxed.sum()),
+        "recoveries": int(record.recovery.sum()),
+        "last_resorts": int(record.last_resort.sum()),
+        "last_resort_fraction": float(record.last_resort.sum() / max(1, flown.sum())),
+        "collision_set": {
+            "max": int(record.neighbours[flown].max(initial=0)),
+            "median": float(np.median(record.neighbours[flown])) if flown.any() else 0.0,
+            "dropped": int(record.dropped.sum()),
+        },
+        "agents": {},
+    }
     for n, vid in enumerate(record.ids[1:]):
-        out["agents"][str(int(vid))] = {"relaxations": int(record.relaxed[:, n].sum()),
-                                        "recoveries": int(record.recovery[:, n].sum()),
-                                        "last_resorts": int(record.last_resort[:, n].sum())}
+        out["agents"][str(int(vid))] = {
+            "relaxations": int(record.relaxed[:, n].sum()),
+            "recoveries": int(record.recovery[:, n].sum()),
+            "last_resorts": int(record.last_resort[:, n].sum()),
+        }
     return out
 
 
@@ -174,8 +200,11 @@ def summary(metrics: dict, out: Path) -> str:
     end_pos = max(v["end_position_m"] for v in metrics["final_error"].values())
     end_yaw = max(v["end_yaw_rad"] for v in metrics["final_error"].values())
     reform = [v["reform_s"] for v in metrics["final_error"].values()]
-    reformed = (f"every follower in place from {max(reform):.0f} s on" if None not in reform
-                else f"{reform.count(None)} follower(s) not in place at the end")
+    reformed = (
+        f"every follower in place from {max(reform):.0f} s on"
+        if None not in reform
+        else f"{reform.count(None)} follower(s) not in place at the end"
+    )
     return (
         f"{metrics['scenario']}: {metrics['steps']} samples, {metrics['vehicles']} vehicles, "
         f"{metrics['wall_s']:.1f} s\n"
@@ -198,10 +227,12 @@ def _faults_line(metrics: dict) -> str:
     modes = f.get("samples_in_mode", {})
     if not (f.get("switches") or f.get("lost_samples") or net.get("lost") or net.get("cut")):
         return ""
-    return (f"  faults: {f['switches']} mode switches (agent-samples in predict {modes['predict']}, hold "
-            f"{modes['hold']}, reparent {modes['reparent']}), {f['lost_samples']} agent-samples lost, "
-            f"{f['rejoins']} rejoins; network lost {net.get('lost', 0)}, cut {net.get('cut', 0)} of "
-            f"{net.get('sent', 0)} messages\n")
+    return (
+        f"  faults: {f['switches']} mode switches (agent-samples in predict {modes['predict']}, hold "
+        f"{modes['hold']}, reparent {modes['reparent']}), {f['lost_samples']} agent-samples lost, "
+        f"{f['rejoins']} rejoins; network lost {net.get('lost', 0)}, cut {net.get('cut', 0)} of "
+        f"{net.get('sent', 0)} messages\n"
+    )
 
 
 def _robust_line(metrics: dict) -> str:
@@ -210,5 +241,7 @@ def _robust_line(metrics: dict) -> str:
     if r.get("formulation") != "robust":
         return ""
     cs = r["collision_set"]
-    return (f"  robust: {r['relaxations']} relaxed, {r['recoveries']} recoveries, {r['last_resorts']} last resorts; "
-            f"collision sets up to {cs['max']} (median {cs['median']:g}), {cs['dropped']} dropped\n")
+    return (
+        f"  robust: {r['relaxations']} relaxed, {r['recoveries']} recoveries, {r['last_resorts']} last resorts; "
+        f"collision sets up to {cs['max']} (median {cs['median']:g}), {cs['dropped']} dropped\n"
+    )

@@ -4,38 +4,38 @@ Saved as ``trajectories.npz`` (``numpy.load`` reads it; every array below, plus 
 ``leaders``). Row 0 of the vehicle axis is the virtual leader V0, row n the vehicle
 ``ids[n]``; K is the number of samples flown, p the horizon.
 
-=================  ==============  ===================================================================
-array              shape           meaning
-=================  ==============  ===================================================================
-ids                (N + 1,)        vehicle ids, 0 first (V0)
-leaders            (N + 1,)        each vehicle's leader id (V0's is -1)
-q                  (K + 1, N+1, 4) configurations [m, m, m, rad; earth frame], yaw unwrapped
-u                  (K, N + 1, 4)   applied inputs [normalised, Ts * (m/s, rad/s); body frame]
-plans              (K, N + 1, p, 4) published plans ``u[k..k+p-1|k]`` [normalised; body frame]
-d                  (K + 1, N, 4)   true displacement (16) of each vehicle's leader, follower's
-                                   frame [m, m, m, rad], yaw wrapped to (-pi, pi]
-d_des              (N, 4)          desired displacements d~
-solve_ms           (K, N)          wall time of each local solve [ms]
-success            (K, N)          the solver reported success
-rescued            (K, N)          the fast SQP solve failed and the Ipopt retry succeeded
-fallback           (K, N)          no solve gave a usable plan (SPEC 3's fallback; robust: the last resort)
-relaxed            (K, N)          robust: (25d) was relaxed
-recovery           (K, N)          robust: the recovery solve restored separation
-last_resort        (K, N)          robust: every solve failed, the vehicle braked
-neighbours         (K, N)          robust: the size of the agent's collision set
-dropped            (K, N)          robust: collision-set members left out for want of slots
-deadline_miss      (K, N)          distributed flight: the agent missed the sample's deadline
-iterations         (K, N)          solver iterations
-mode               (K, N)          fault mode of each agent (0 nominal, 1 predict, 2 hold, 3 reparent;
-                                   :mod:`ndmpc.control.policy`); -1 where the agent was gone
-followed           (K, N)          the vehicle each agent followed (its leader unless re-parented)
-leader_age         (K, N)          age of the agent's freshest data from its own leader [samples]
-lost               (K, N)          distributed flight: the agent's process was gone (its vehicle
-                                   flew the rest of its last plan, then hovered)
-clipped            (K, N)          distributed flight: the input received was beyond the vehicle's box
-                                   or rate limits, and clipped to them
-sample_time_s      ()              Ts [s]
-=================  ==============  ===================================================================
+=================  ================  ===================================================================
+array              shape             meaning
+=================  ================  ===================================================================
+ids                (N + 1,)          vehicle ids, 0 first (V0)
+leaders            (N + 1,)          each vehicle's leader id (V0's is -1)
+q                  (K + 1, N+1, 4)   configurations [m, m, m, rad; earth frame], yaw unwrapped
+u                  (K, N + 1, 4)     applied inputs [normalised, Ts * (m/s, rad/s); body frame]
+plans              (K, N + 1, p, 4)  published plans ``u[k..k+p-1|k]`` [normalised; body frame]
+d                  (K + 1, N, 4)     true displacement (16) of each vehicle's leader, follower's
+                                     frame [m, m, m, rad], yaw wrapped to (-pi, pi]
+d_des              (N, 4)            desired displacements d~
+solve_ms           (K, N)            wall time of each local solve [ms]
+success            (K, N)            the solver reported success
+rescued            (K, N)            the fast SQP solve failed and the Ipopt retry succeeded
+fallback           (K, N)            no solve gave a usable plan (SPEC 3's fallback; robust: the last resort)
+relaxed            (K, N)            robust: (25d) was relaxed
+recovery           (K, N)            robust: the recovery solve restored separation
+last_resort        (K, N)            robust: every solve failed, the vehicle braked
+neighbours         (K, N)            robust: the size of the agent's collision set
+dropped            (K, N)            robust: collision-set members left out for want of slots
+deadline_miss      (K, N)            distributed flight: the agent missed the sample's deadline
+iterations         (K, N)            solver iterations
+mode               (K, N)            fault mode of each agent (0 nominal, 1 predict, 2 hold, 3 reparent;
+                                     :mod:`ndmpc.control.policy`); -1 where the agent was gone
+followed           (K, N)            the vehicle each agent followed (its leader unless re-parented)
+leader_age         (K, N)            age of the agent's freshest data from its own leader [samples]
+lost               (K, N)            distributed flight: the agent's process was gone (its vehicle
+                                     flew the rest of its last plan, then hovered)
+clipped            (K, N)            distributed flight: the input received was beyond the vehicle's box
+                                     or rate limits, and clipped to them
+sample_time_s      ()                Ts [s]
+=================  ================  ===================================================================
 
 The per-agent arrays from ``solve_ms`` to ``leader_age`` are the fields of
 :class:`ndmpc.control.diagnostics.Diagnostics`, one array per field (its dtype and its
@@ -56,19 +56,39 @@ from ndmpc.model import displacement, wrap_angle
 
 # per (sample, agent): a solve's diagnostics, then what the supervisor knows of each agent
 SUPERVISOR_ARRAYS = ("deadline_miss", "lost", "clipped")
-AGENT_ARRAYS = (*diagnostics.FIELDS, *SUPERVISOR_ARRAYS)
+AGENT_ARRAYS = (*diagnostics.FIELDS, *SUPERVISOR_ARRAYS)  #: the (K, N) arrays of a record, per sample and agent
 ARRAYS = ("ids", "leaders", "q", "u", "plans", "d", "d_des", *AGENT_ARRAYS, "sample_time_s")
 # absent from records made before them (loaded as unknown)
-FAULT_ARRAYS = ("mode", "followed", "leader_age", "lost", "clipped", "relaxed", "recovery", "last_resort",
-                "neighbours", "dropped")
+FAULT_ARRAYS = (
+    "mode",
+    "followed",
+    "leader_age",
+    "lost",
+    "clipped",
+    "relaxed",
+    "recovery",
+    "last_resort",
+    "neighbours",
+    "dropped",
+)
 
 
 class FlightRecord:
     """Arrays of a flight (see the module docstring for shapes and units). The per-agent arrays
-    are attributes too (``record.success``), held in :attr:`agent`."""
+    are attributes too (``record.success``), held in ``agent``."""
 
-    def __init__(self, *, ids: np.ndarray, leaders: np.ndarray, q: np.ndarray, u: np.ndarray, plans: np.ndarray,
-                 d_des: np.ndarray, sample_time_s: float, **agent: np.ndarray) -> None:
+    def __init__(
+        self,
+        *,
+        ids: np.ndarray,
+        leaders: np.ndarray,
+        q: np.ndarray,
+        u: np.ndarray,
+        plans: np.ndarray,
+        d_des: np.ndarray,
+        sample_time_s: float,
+        **agent: np.ndarray,
+    ) -> None:
         unknown = set(agent) - set(AGENT_ARRAYS)
         missing = set(AGENT_ARRAYS) - set(agent)
         if unknown or missing:
@@ -113,8 +133,13 @@ class FlightRecord:
     def truncated(self, steps: int) -> FlightRecord:
         """The first ``steps`` samples (an interrupted flight keeps what ran)."""
         return FlightRecord(
-            ids=self.ids, leaders=self.leaders, q=self.q[: steps + 1], u=self.u[:steps],
-            plans=self.plans[:steps], d_des=self.d_des, sample_time_s=self.sample_time_s,
+            ids=self.ids,
+            leaders=self.leaders,
+            q=self.q[: steps + 1],
+            u=self.u[:steps],
+            plans=self.plans[:steps],
+            d_des=self.d_des,
+            sample_time_s=self.sample_time_s,
             **{name: a[:steps] for name, a in self.agent.items()},
         )
 
@@ -150,8 +175,11 @@ def unknown_agent_arrays(leaders: np.ndarray, steps: int) -> dict[str, np.ndarra
     "unknown" value (every agent following its own leader: ``leaders`` (N + 1,), V0's first),
     no deadline missed, no agent lost."""
     shape = (steps, len(leaders) - 1)
-    out = {name: np.full(shape, diagnostics.UNKNOWN[name], diagnostics.DTYPES[name])
-           for name in diagnostics.FIELDS if name != "followed"}
+    out = {
+        name: np.full(shape, diagnostics.UNKNOWN[name], diagnostics.DTYPES[name])
+        for name in diagnostics.FIELDS
+        if name != "followed"
+    }
     out["followed"] = np.tile(leaders[1:].astype(np.int32), (steps, 1))
     out.update({name: np.zeros(shape, bool) for name in SUPERVISOR_ARRAYS})
     return out

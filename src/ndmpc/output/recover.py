@@ -24,15 +24,21 @@ def recover(folder: Path, *, recording: bool = True) -> dict[str, Any]:
     if not journal.exists():
         raise UserError(f"recover: {folder} holds no {JOURNAL} (the supervisor writes it while it flies)")
     scenario, rec, meta = read_journal(journal)
-    extra = {"recovered": {"from": JOURNAL, "samples": meta["samples"], "run_id": meta["run_id"],
-                           "torn_bytes": meta["torn_bytes"]}}
+    extra = {
+        "recovered": {
+            "from": JOURNAL,
+            "samples": meta["samples"],
+            "run_id": meta["run_id"],
+            "torn_bytes": meta["torn_bytes"],
+        }
+    }
     metrics = write_artefacts(rec, scenario, folder, wall_s=float("nan"), extra=extra)
     if recording:
         rrd = folder / "flight.rrd"
         if rrd.exists() and not _verified(rrd):
             rrd.replace(folder / "flight.rrd.partial")
         if not rrd.exists():
-            from ndmpc.output.recording import Recorder
+            from ndmpc.output.rerun_log import Recorder
 
             recorder = Recorder(scenario, rrd, run_id=f"{meta['run_id']}-recovered")
             for k in range(rec.steps):

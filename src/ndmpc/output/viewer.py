@@ -12,6 +12,7 @@ directly.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import http.server
 import importlib.util
@@ -56,8 +57,10 @@ def _rerun() -> list[str]:
     spec = importlib.util.find_spec("rerun_cli")
     binary = Path(spec.origin).parent / "rerun" if spec is not None and spec.origin else None
     if binary is None or not binary.exists():
-        raise UserError("replay: the Rerun viewer binary (package rerun-sdk, module rerun_cli) is missing; "
-                        "reinstall ndmpc's dependencies")
+        raise UserError(
+            "replay: the Rerun viewer binary (package rerun-sdk, module rerun_cli) is missing; "
+            "reinstall ndmpc's dependencies"
+        )
     return [str(binary)]
 
 
@@ -89,15 +92,13 @@ def replay_native(recording: Path) -> int:
 
 def _die_with_parent() -> None:
     """In the viewer's process: receive SIGTERM when ``replay`` dies, however it dies."""
-    try:
+    with contextlib.suppress(OSError, AttributeError):  # not Linux: the forwarded signals still stop it
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):  # not Linux: the forwarded signals still stop it
-        pass
 
 
 def _redirect_server(options: WebOptions, viewer_port: int) -> http.server.ThreadingHTTPServer:
     class Redirect(http.server.BaseHTTPRequestHandler):
-        def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+        def do_GET(self) -> None:
             host = (self.headers.get("Host") or options.bind).rsplit(":", 1)[0] or "127.0.0.1"
             self.send_response(302)
             self.send_header("Location", viewer_url(host, viewer_port, options.grpc_port))
@@ -109,8 +110,9 @@ def _redirect_server(options: WebOptions, viewer_port: int) -> http.server.Threa
     try:
         return http.server.ThreadingHTTPServer((options.bind, options.port), Redirect)
     except OSError as err:
-        raise UserError(f"replay --web: cannot listen on {options.bind}:{options.port} ({err.strerror}); "
-                        f"pick another --port") from None
+        raise UserError(
+            f"replay --web: cannot listen on {options.bind}:{options.port} ({err.strerror}); pick another --port"
+        ) from None
 
 
 def replay_web(recording: Path | None, options: WebOptions) -> int:
@@ -119,16 +121,30 @@ def replay_web(recording: Path | None, options: WebOptions) -> int:
     from ndmpc.bus.session import free_tcp_port
 
     viewer_port = options.viewer_port or free_tcp_port(options.bind if options.bind != "0.0.0.0" else "127.0.0.1")
-    cmd = [*_rerun(), *([str(recording), "--web-viewer"] if recording is not None else ["--serve-web"]),
-           "--web-viewer-port", str(viewer_port), "--port", str(options.grpc_port), "--bind", options.bind]
+    cmd = [
+        *_rerun(),
+        *([str(recording), "--web-viewer"] if recording is not None else ["--serve-web"]),
+        "--web-viewer-port",
+        str(viewer_port),
+        "--port",
+        str(options.grpc_port),
+        "--bind",
+        options.bind,
+    ]
     server = _redirect_server(options, viewer_port)
     viewer = subprocess.Popen(cmd, preexec_fn=_die_with_parent)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     shown = "127.0.0.1" if options.bind in ("0.0.0.0", "::") else options.bind
     url = f"http://{shown}:{options.port}"
-    what = f"{recording}" if recording is not None else f"the live stream (connect with rerun+http://{shown}:{options.grpc_port}/proxy)"
-    print(f"ndmpc replay: {what} at {url} (the viewer itself: {viewer_url(shown, viewer_port, options.grpc_port)})",
-          flush=True)
+    what = (
+        f"{recording}"
+        if recording is not None
+        else f"the live stream (connect with rerun+http://{shown}:{options.grpc_port}/proxy)"
+    )
+    print(
+        f"ndmpc replay: {what} at {url} (the viewer itself: {viewer_url(shown, viewer_port, options.grpc_port)})",
+        flush=True,
+    )
     if options.open_browser and _can_open_browser():
         webbrowser.open(url)
 

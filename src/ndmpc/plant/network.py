@@ -85,16 +85,22 @@ class Network:
         self.burst_leave = np.array([p.burst_leave for p in params])
         self.duplicate = np.array([p.duplicate for p in params])
         self.reorder = np.array([p.reorder for p in params])
-        self.random = bool(np.any(self.jitter) or np.any(self.loss) or np.any(self.burst_enter)
-                           or np.any(self.duplicate) or np.any(self.reorder))
+        self.random = bool(
+            np.any(self.jitter)
+            or np.any(self.loss)
+            or np.any(self.burst_enter)
+            or np.any(self.duplicate)
+            or np.any(self.reorder)
+        )
         self.bad = np.zeros(len(self.links), bool)  # burst state of each link
         self.receiver = np.array([r for _, r in self.links], dtype=int)
         by_sender: dict[int, list[int]] = defaultdict(list)
         for n, (s, _) in enumerate(self.links):
             by_sender[s].append(n)
         self.by_sender = {s: np.array(ns, dtype=int) for s, ns in by_sender.items()}
-        self.cuts = [(c.from_step, c.to_step, set(c.vehicles), {tuple(x) for x in c.links})
-                     for c in scenario.network.cuts]
+        self.cuts = [
+            (c.from_step, c.to_step, set(c.vehicles), {tuple(x) for x in c.links}) for c in scenario.network.cuts
+        ]
         self._pending: dict[int, dict[int, list[Broadcast]]] = defaultdict(lambda: defaultdict(list))
         self.stats = NetworkStats()
         # per link: sent, lost, cut (arrays: the supervisor offers N^2 messages a sample)
@@ -102,8 +108,9 @@ class Network:
 
     def is_cut(self, k: int, sender: int, receiver: int) -> bool:
         """Whether the link sender -> receiver delivers nothing sent at sample k."""
-        return any(a <= k < b and (sender in vs or receiver in vs or (sender, receiver) in ls)
-                   for a, b, vs, ls in self.cuts)
+        return any(
+            a <= k < b and (sender in vs or receiver in vs or (sender, receiver) in ls) for a, b, vs, ls in self.cuts
+        )
 
     def _cut_mask(self, k: int, sender: int, links: np.ndarray) -> np.ndarray:
         """:meth:`is_cut` for the given links of one sender, as a mask."""
@@ -179,8 +186,9 @@ class Network:
     def _heard(self, links: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """Whether each of ``links`` carries a message sent with the vehicles at ``positions``
         (:meth:`send`'s): its sender is an ancestor of its receiver, or within the radius."""
-        return self.always[links] | within_listen_radius(np.asarray(positions), self.sender_row[links],
-                                                         self.receiver_row[links], self.listen_radius_m)
+        return self.always[links] | within_listen_radius(
+            np.asarray(positions), self.sender_row[links], self.receiver_row[links], self.listen_radius_m
+        )
 
     def audible(self, receiver: int, positions: np.ndarray) -> list[int]:
         """The senders ``receiver`` hears with the vehicles at ``positions`` (:meth:`send`'s)."""
@@ -195,6 +203,9 @@ class Network:
 
     def report(self) -> dict:
         """The ``network`` block of ``metrics.json``: totals and per-link counts."""
-        self.stats.by_link = {f"{s}->{r}": {"sent": int(c[0]), "lost": int(c[1]), "cut": int(c[2])}
-                              for (s, r), c in zip(self.links, self._link_counts, strict=True) if c[1] or c[2]}
+        self.stats.by_link = {
+            f"{s}->{r}": {"sent": int(c[0]), "lost": int(c[1]), "cut": int(c[2])}
+            for (s, r), c in zip(self.links, self._link_counts, strict=True)
+            if c[1] or c[2]
+        }
         return self.stats.as_dict()

@@ -31,8 +31,16 @@ LAST_RESORT_FRACTION = 0.01
 def faulty_network(scenario: Scenario) -> bool:
     """Whether the scenario's network is anything but the paper's (a plain delay of one sample)."""
     net = scenario.network
-    return bool(net.tau > 1 or net.jitter or net.loss or net.burst_enter or net.duplicate or net.reorder
-                or net.links or net.cuts)
+    return bool(
+        net.tau > 1
+        or net.jitter
+        or net.loss
+        or net.burst_enter
+        or net.duplicate
+        or net.reorder
+        or net.links
+        or net.cuts
+    )
 
 
 def lost_vehicles(metrics: dict[str, Any], scenario: Scenario) -> list[int]:
@@ -84,6 +92,12 @@ def along_the_tree(record: FlightRecord) -> list[dict[str, Any]]:
 
     rows = []
     for n, vid in enumerate(record.ids[1:]):
-        rows.append({"vehicle": int(vid), "depth": depth(int(vid)),
-                     "peak_m": float(pos[5:, n].max(initial=0.0)), "final_m": float(pos[-100:, n].max())})
+        rows.append(
+            {
+                "vehicle": int(vid),
+                "depth": depth(int(vid)),
+                "peak_m": float(pos[5:, n].max(initial=0.0)),
+                "final_m": float(pos[-100:, n].max()),
+            }
+        )
     return sorted(rows, key=lambda r: (r["depth"], r["vehicle"]))

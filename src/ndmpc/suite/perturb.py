@@ -25,15 +25,20 @@ import numpy as np
 
 from ndmpc.suite.runner import Job
 
-START_SCALE_M = (1e-6, 1e-2)  # the range of a start's displacement [m], log-uniform
+START_SCALE_M = (1e-6, 1e-2)  #: the range of a start's displacement [m], log-uniform
 YAW_PER_M = 0.1  # a start's heading moved by this many rad per metre of its displacement
 VARIANT_SEP = "~"  # a variant's name: <scenario>~<variant>
 
 
 def random_network(network: dict[str, Any]) -> bool:
     """Whether a scenario's network (its mapping) draws random numbers, so that its seed matters."""
-    return bool(network.get("jitter") or network.get("loss") or network.get("burst_enter")
-                or network.get("duplicate") or network.get("reorder"))
+    return bool(
+        network.get("jitter")
+        or network.get("loss")
+        or network.get("burst_enter")
+        or network.get("duplicate")
+        or network.get("reorder")
+    )
 
 
 def perturb(scenario: dict[str, Any], variant: int, *, seed: int = 0) -> dict[str, Any]:
@@ -51,8 +56,12 @@ def perturb(scenario: dict[str, Any], variant: int, *, seed: int = 0) -> dict[st
         move = direction / np.linalg.norm(direction) * length
         yaw = rng.choice([-1.0, 1.0]) * YAW_PER_M * 10.0 ** rng.uniform(lo, hi)
         start = [float(x) for x in vehicle["start"]]
-        vehicle["start"] = [start[0] + float(move[0]), start[1] + float(move[1]), start[2] + float(move[2]),
-                            start[3] + float(yaw)]
+        vehicle["start"] = [
+            start[0] + float(move[0]),
+            start[1] + float(move[1]),
+            start[2] + float(move[2]),
+            start[3] + float(yaw),
+        ]
     if random_network(data.get("network") or {}):
         data["seed"] = int(data.get("seed", 0)) + 7919 * variant  # a prime stride: no variant reuses another's
     return data
@@ -86,16 +95,30 @@ def scenario_verdicts(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for name, group in groups.items():
         reform = [r["reform_s"] for r in group]
-        out.append({
-            "scenario": name,
-            "variants": len(group),
-            "variants_passed": sum(bool(r["passed"]) for r in group),
-            "failed_variants": [base_name(r["scenario"])[1] for r in group if not r["passed"]],
-            "passed": all(bool(r["passed"]) for r in group),
-            "min_separation_m": min(r["min_separation_m"] for r in group),
-            "worst_end_position_m": max(r["worst_end_position_m"] for r in group),
-            "reform_s": None if any(v is None for v in reform) else max(reform),
-            "last_resorts_max": max(r["last_resorts"] for r in group),
-            "lost_vehicles_max": max(r["lost_vehicles"] for r in group),
-        })
+        out.append(
+            {
+                "scenario": name,
+                "variants": len(group),
+                "variants_passed": sum(bool(r["passed"]) for r in group),
+                "failed_variants": [base_name(r["scenario"])[1] for r in group if not r["passed"]],
+                "passed": all(bool(r["passed"]) for r in group),
+                "min_separation_m": min(r["min_separation_m"] for r in group),
+                "worst_end_position_m": max(r["worst_end_position_m"] for r in group),
+                "reform_s": None if any(v is None for v in reform) else max(reform),
+                "last_resorts_max": max(r["last_resorts"] for r in group),
+                "lost_vehicles_max": max(r["lost_vehicles"] for r in group),
+            }
+        )
     return out
+
+
+def suite_summary(rows: list[dict[str, Any]], verdicts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The suite's summary from its flights' ``rows`` and its :func:`scenario_verdicts`:
+    scenarios, passed (every variant), failed (their names), flights, flights_passed."""
+    return {
+        "scenarios": len(verdicts),
+        "passed": sum(v["passed"] for v in verdicts),
+        "failed": [v["scenario"] for v in verdicts if not v["passed"]],
+        "flights": len(rows),
+        "flights_passed": sum(bool(r["passed"]) for r in rows),
+    }

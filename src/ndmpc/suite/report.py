@@ -12,18 +12,51 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")  # files only
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from ndmpc.output.metrics import strict_json  # noqa: E402
-from ndmpc.suite.perturb import base_name, scenario_verdicts  # noqa: E402
+from ndmpc.output.metrics import strict_json
+from ndmpc.suite.perturb import base_name, scenario_verdicts, suite_summary
 
-COLUMNS = ("scenario", "variant", "formulation", "N", "tau", "jitter", "loss", "burst", "min_separation_m",
-           "worst_final_position_m", "worst_final_yaw_rad", "worst_end_position_m", "worst_end_yaw_rad", "reform_s",
-           "solves", "failures", "relaxations", "recoveries", "last_resorts", "lost_vehicles", "violations",
-           "solve_ms_p50", "solve_ms_p99", "wall_s", "passed")
-SCENARIO_COLUMNS = ("scenario", "variants", "variants_passed", "failed_variants", "passed", "min_separation_m",
-                    "worst_end_position_m", "reform_s", "last_resorts_max", "lost_vehicles_max")
+COLUMNS = (
+    "scenario",
+    "variant",
+    "formulation",
+    "N",
+    "tau",
+    "jitter",
+    "loss",
+    "burst",
+    "min_separation_m",
+    "worst_final_position_m",
+    "worst_final_yaw_rad",
+    "worst_end_position_m",
+    "worst_end_yaw_rad",
+    "reform_s",
+    "solves",
+    "failures",
+    "relaxations",
+    "recoveries",
+    "last_resorts",
+    "lost_vehicles",
+    "violations",
+    "solve_ms_p50",
+    "solve_ms_p99",
+    "wall_s",
+    "passed",
+)
+SCENARIO_COLUMNS = (
+    "scenario",
+    "variants",
+    "variants_passed",
+    "failed_variants",
+    "passed",
+    "min_separation_m",
+    "worst_end_position_m",
+    "reform_s",
+    "last_resorts_max",
+    "lost_vehicles_max",
+)
 STRING_DEPTH = 5  # formations with a leader chain at least this deep get a string-stability plot
 
 
@@ -37,9 +70,7 @@ def write_report(rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
     _write_csv(out / "suite.csv", COLUMNS, rows)
     verdicts = scenario_verdicts(rows)
     _write_csv(out / "scenarios.csv", SCENARIO_COLUMNS, verdicts)
-    summary = {"scenarios": len(verdicts), "passed": sum(v["passed"] for v in verdicts),
-               "failed": [v["scenario"] for v in verdicts if not v["passed"]],
-               "flights": len(rows), "flights_passed": sum(bool(r["passed"]) for r in rows)}
+    summary = suite_summary(rows, verdicts)
     report = {"summary": summary, "scenarios": verdicts, "rows": rows}
     (out / "suite.json").write_text(json.dumps(strict_json(report), indent=2, allow_nan=False) + "\n")
     robustness_map(rows, out / "robustness_map.png")

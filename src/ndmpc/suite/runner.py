@@ -78,8 +78,14 @@ def run_job(job: Job) -> dict[str, Any]:
     }
 
 
-def run_jobs(jobs: list[Job], *, engine: str = "local", workers: int | None = None, scheduler: str | None = None,
-             on_row: Callable[[dict[str, Any]], None] | None = None) -> list[dict[str, Any]]:
+def run_jobs(
+    jobs: list[Job],
+    *,
+    engine: str = "local",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
     """Run every job on ``engine``; ``on_row`` is called as each finishes (a progress bar).
     Returns the rows in the jobs' order."""
     workers = workers or os.cpu_count() or 1

@@ -21,10 +21,14 @@ Entities (timelines ``step`` = k and ``time`` = k Ts):
   (nominal, relaxed, recovery, last resort, gone);
 - ``events``: one text log, a line at every switch of mode or of the vehicle followed, when a
   process is lost or rejoins, and when a robust solve leaves nominal;
-- ``summary``: the flight's metrics as a text document, at the end.
+- ``summary``: the flight's metrics as a text document, at the end;
+- beyond :data:`~ndmpc.output.plots.PANELS_UP_TO` followers, also ``errors/position/*`` and
+  ``errors/yaw/*`` (the worst, median, 10 % and 90 % of the followers' errors ``|d - d~|``
+  at k) and ``errors/depth/d<n>`` (the median position error of depth n of the leader tree).
 
 One blueprint (:func:`blueprint`), sent once as the recording's default: the 3D scene with the
-event log and the summary beside it, the four displacement plots, the solver, age and
+event log and the summary beside it, the four displacement plots (beyond a handful of
+followers: the error bands and the errors by depth instead, what a person can read), the solver, age and
 separation plots, the state timelines; every plot shows the whole flight; legends are hidden
 (each vehicle's colour is its label's in the 3D scene). Rows are batched into chunks of up to
 :data:`CHUNK_ROWS` rows or one second (``ChunkBatcherConfig``), so a flight's recording holds
@@ -46,23 +50,44 @@ from ndmpc.config import Scenario
 from ndmpc.control.diagnostics import SOLVE_KINDS, solve_kind
 from ndmpc.control.policy import MODES
 from ndmpc.formation.reference import reference_trajectory
+from ndmpc.formation.topology import ancestors
 from ndmpc.model import displacement, horizontal_separations, rollout, wrap_angle
+from ndmpc.output.plots import PANELS_UP_TO
 from ndmpc.output.record import FlightRecord
 
 APPLICATION_ID = "ndmpc"
 TRAIL = 80  # samples of trail behind each vehicle
 COMPONENTS = ("x", "y", "z", "psi")
 UNITS = {"x": "m", "y": "m", "z": "m", "psi": "rad"}
-DESIRED_EVERY = 4  # samples between two dots of a desired value
-CHUNK_ROWS = 512  # rows per chunk at most (a chunk is also closed after a second)
+DESIRED_EVERY = 4  #: samples between two dots of a desired value
+CHUNK_ROWS = 512  #: rows per chunk at most (a chunk is also closed after a second)
 V0_COLOUR = (235, 235, 235)  # the virtual leader: white on the viewer's dark background
 # one colour per vehicle V1, V2, ... (matplotlib's tab10 without its grey), repeated beyond 9
-PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
-           (140, 86, 75), (227, 119, 194), (188, 189, 34), (23, 190, 207))
-FAULT_STATES = {"nominal": (44, 160, 44), "predict": (255, 200, 40), "hold": (255, 127, 14),
-                "reparent": (148, 103, 189), "gone": (214, 39, 40)}
-SOLVE_STATES = {"nominal": (44, 160, 44), "relaxed (25d)": (255, 200, 40), "recovery": (255, 127, 14),
-                "last resort": (214, 39, 40), "gone": (110, 110, 110)}
+PALETTE = (
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (188, 189, 34),
+    (23, 190, 207),
+)
+FAULT_STATES = {
+    "nominal": (44, 160, 44),
+    "predict": (255, 200, 40),
+    "hold": (255, 127, 14),
+    "reparent": (148, 103, 189),
+    "gone": (214, 39, 40),
+}
+SOLVE_STATES = {
+    "nominal": (44, 160, 44),
+    "relaxed (25d)": (255, 200, 40),
+    "recovery": (255, 127, 14),
+    "last resort": (214, 39, 40),
+    "gone": (110, 110, 110),
+}
 
 
 def colour(vid: int) -> tuple[int, int, int]:
@@ -79,16 +104,29 @@ def _whole_flight() -> list[rrb.VisibleTimeRange]:
 def _plot(name: str, origin: str) -> rrb.TimeSeriesView:
     # the data of the whole flight, and an X axis over all of it (not a window at the cursor)
     every = rrb.TimeRangeBoundary.infinite()
-    axis = rrb.archetypes.TimeAxis(view_range=rrb.TimeRange(start=every, end=every),
-                                   link=rrb.components.LinkAxis.Independent)
-    return rrb.TimeSeriesView(name=name, origin=origin, plot_legend=rrb.PlotLegend(visible=False),
-                              time_ranges=_whole_flight(), axis_x=axis)
+    axis = rrb.archetypes.TimeAxis(
+        view_range=rrb.TimeRange(start=every, end=every), link=rrb.components.LinkAxis.Independent
+    )
+    return rrb.TimeSeriesView(
+        name=name, origin=origin, plot_legend=rrb.PlotLegend(visible=False), time_ranges=_whole_flight(), axis_x=axis
+    )
+
+
+BANDS = ("worst", "p90", "median", "p10")  # the summary series of errors/position and errors/yaw
 
 
 def blueprint(ids: list[int], *, robust: bool = False) -> rrb.Blueprint:
     """The layout of a flight of vehicles ``ids`` (its followers; no view without one)."""
     if not ids:
         return rrb.Blueprint()
+    if len(ids) > PANELS_UP_TO:
+        errors = rrb.Grid(
+            _plot("position error |e_xyz| [m]: worst, 90 %, median, 10 %", "errors/position"),
+            _plot("heading error |e_psi| [rad]: worst, 90 %, median, 10 %", "errors/yaw"),
+            _plot("median position error by depth [m]", "errors/depth"),
+        )
+    else:
+        errors = rrb.Grid(*[_plot(f"d_{c} [{UNITS[c]}] (dots: desired)", f"displacement/{c}") for c in COMPONENTS])
     timelines = [rrb.StateTimelineView(name="fault mode", origin="modes/fault", time_ranges=_whole_flight())]
     if robust:
         timelines.append(rrb.StateTimelineView(name="robust solve", origin="modes/solve", time_ranges=_whole_flight()))
@@ -96,14 +134,17 @@ def blueprint(ids: list[int], *, robust: bool = False) -> rrb.Blueprint:
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial3DView(name="formation (Z up; colours as in every plot)", origin="world"),
-                rrb.Tabs(rrb.TextLogView(name="events", origin="events"),
-                         rrb.TextDocumentView(name="summary", origin="summary")),
+                rrb.Tabs(
+                    rrb.TextLogView(name="events", origin="events"),
+                    rrb.TextDocumentView(name="summary", origin="summary"),
+                ),
                 row_shares=[3, 1],
             ),
             rrb.Vertical(
-                rrb.Grid(*[_plot(f"d_{c} [{UNITS[c]}] (dots: desired)", f"displacement/{c}") for c in COMPONENTS]),
-                rrb.Horizontal(_plot("solve [ms]", "solver"), _plot("data age [k]", "network"),
-                               _plot("min sep. [m]", "safety")),
+                errors,
+                rrb.Horizontal(
+                    _plot("solve [ms]", "solver"), _plot("data age [k]", "network"), _plot("min sep. [m]", "safety")
+                ),
                 rrb.Horizontal(*timelines),
                 row_shares=[4, 2, 2],
             ),
@@ -118,8 +159,16 @@ def blueprint(ids: list[int], *, robust: bool = False) -> rrb.Blueprint:
 class Recorder:
     """Streams and saves a flight. ``sample`` is cheap (a queue put); ``finish`` flushes."""
 
-    def __init__(self, scenario: Scenario, path: Path, *, run_id: str, connect: str | None = None,
-                 spawn: bool = False, enabled: bool = True) -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        path: Path,
+        *,
+        run_id: str,
+        connect: str | None = None,
+        spawn: bool = False,
+        enabled: bool = True,
+    ) -> None:
         self.sc = scenario
         self.path = Path(path)
         self.enabled = enabled
@@ -133,8 +182,9 @@ class Recorder:
         if not enabled:
             return
         batching = rr.ChunkBatcherConfig(flush_tick=1.0, flush_num_rows=CHUNK_ROWS)
-        self.stream = rr.RecordingStream(APPLICATION_ID, recording_id=f"{run_id}-{scenario.name}-{scenario.seed}",
-                                         batcher_config=batching)
+        self.stream = rr.RecordingStream(
+            APPLICATION_ID, recording_id=f"{run_id}-{scenario.name}-{scenario.seed}", batcher_config=batching
+        )
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         if connect:
             sinks.append(rr.GrpcSink(connect))
@@ -151,27 +201,57 @@ class Recorder:
         s = self.stream
         ids = [0, *self.sc.ids]
         s.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        s.log("world", rr.AnnotationContext([rr.AnnotationInfo(id=n, label=f"V{v}", color=colour(v))
-                                             for n, v in enumerate(ids)]), static=True)
+        s.log(
+            "world",
+            rr.AnnotationContext([rr.AnnotationInfo(id=n, label=f"V{v}", color=colour(v)) for n, v in enumerate(ids)]),
+            static=True,
+        )
         q0, _ = reference_trajectory(self.sc, self.sc.steps)
         s.log("world/reference", rr.LineStrips3D([q0[:, :3]], colors=[[160, 160, 160]], radii=0.05), static=True)
         for v in self.sc.vehicles:
             c = colour(v.id)
             for comp in COMPONENTS:
-                s.log(f"displacement/{comp}/V{v.id}_desired",
-                      rr.SeriesPoints(colors=[c], names=f"V{v.id} desired", markers="circle", marker_sizes=1.5),
-                      static=True)
-                s.log(f"displacement/{comp}/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id} from V{v.leader}",
-                                                                      widths=1.5), static=True)
+                s.log(
+                    f"displacement/{comp}/V{v.id}_desired",
+                    rr.SeriesPoints(colors=[c], names=f"V{v.id} desired", markers="circle", marker_sizes=1.5),
+                    static=True,
+                )
+                s.log(
+                    f"displacement/{comp}/V{v.id}",
+                    rr.SeriesLines(colors=[c], names=f"V{v.id} from V{v.leader}", widths=1.5),
+                    static=True,
+                )
             s.log(f"solver/solve_ms/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id}"), static=True)
             s.log(f"network/message_age/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id}"), static=True)
-            s.log(f"modes/fault/V{v.id}", rr.StateConfiguration(values=list(FAULT_STATES), labels=list(FAULT_STATES),
-                                                               colors=list(FAULT_STATES.values())), static=True)
+            s.log(
+                f"modes/fault/V{v.id}",
+                rr.StateConfiguration(
+                    values=list(FAULT_STATES), labels=list(FAULT_STATES), colors=list(FAULT_STATES.values())
+                ),
+                static=True,
+            )
             if self.sc.robust:
-                s.log(f"modes/solve/V{v.id}", rr.StateConfiguration(
-                    values=list(SOLVE_STATES), labels=list(SOLVE_STATES), colors=list(SOLVE_STATES.values())),
-                    static=True)
+                s.log(
+                    f"modes/solve/V{v.id}",
+                    rr.StateConfiguration(
+                        values=list(SOLVE_STATES), labels=list(SOLVE_STATES), colors=list(SOLVE_STATES.values())
+                    ),
+                    static=True,
+                )
         s.log("safety/min_separation_m", rr.SeriesLines(colors=[V0_COLOUR], names="min separation"), static=True)
+        self._depth = np.array([len(ancestors(self.sc, v)) for v in self.sc.ids])
+        if len(self.sc.ids) > PANELS_UP_TO:
+            shades = {"worst": (230, 80, 60), "p90": (120, 160, 230), "median": (40, 110, 220), "p10": (120, 160, 230)}
+            for what in ("position", "yaw"):
+                for band in BANDS:
+                    s.log(f"errors/{what}/{band}", rr.SeriesLines(colors=[shades[band]], names=band), static=True)
+            for d in range(1, int(self._depth.max()) + 1):
+                shade = int(60 + 170 * (d - 1) / max(1, int(self._depth.max()) - 1))
+                s.log(
+                    f"errors/depth/d{d}",
+                    rr.SeriesLines(colors=[(shade, 200, 255 - shade)], names=f"depth {d}"),
+                    static=True,
+                )
 
     # -- producer side (supervisor loop) ---------------------------------------------------
     def sample(self, k: int, record: FlightRecord) -> None:
@@ -205,8 +285,7 @@ class Recorder:
         s.set_time("step", sequence=k)
         s.set_time("time", duration=k * sc.sample_time_s)
         labels = ["V0", *[f"V{v}" for v in sc.ids]]
-        s.log("world/vehicles", rr.Points3D(q_k[:, :3], labels=labels, radii=0.6,
-                                             class_ids=np.arange(len(ids))))
+        s.log("world/vehicles", rr.Points3D(q_k[:, :3], labels=labels, radii=0.6, class_ids=np.arange(len(ids))))
         heading = np.stack([np.cos(q_k[:, 3]), np.sin(q_k[:, 3]), np.zeros(len(ids))], axis=1) * 3.0
         s.log("world/headings", rr.Arrows3D(origins=q_k[:, :3], vectors=heading, class_ids=np.arange(len(ids))))
         for n, vid in enumerate(ids):
@@ -246,6 +325,21 @@ class Recorder:
                 self._kind[v.id] = shown_kind
         if len(sc.ids) > 1:
             s.log("safety/min_separation_m", rr.Scalars(horizontal_separations(q_k[1:]).min()))
+        if len(sc.ids) > PANELS_UP_TO:
+            self._log_error_bands(d)
+
+    def _log_error_bands(self, d: np.ndarray) -> None:
+        """The followers' errors at k in a few series (module docstring), from their
+        displacements ``d`` (N, 4) [follower frames]."""
+        s = self.stream
+        e = d - np.array([v.offset for v in self.sc.vehicles])
+        pos, yaw = np.linalg.norm(e[:, :3], axis=1), np.abs(wrap_angle(e[:, 3]))
+        for what, err in (("position", pos), ("yaw", yaw)):
+            p10, median, p90 = np.percentile(err, [10, 50, 90])
+            for band, value in zip(BANDS, (err.max(), p90, median, p10), strict=True):
+                s.log(f"errors/{what}/{band}", rr.Scalars(float(value)))
+        for depth in np.unique(self._depth):
+            s.log(f"errors/depth/d{depth}", rr.Scalars(float(np.median(pos[self._depth == depth]))))
 
     def drain(self) -> dict[str, Any]:
         """Log every queued sample (the logging thread ends) and report how it went:
@@ -263,8 +357,9 @@ class Recorder:
         self.drain()
         self._closed = True
         if metrics is not None:
-            self.stream.log("summary", rr.TextDocument(_summary_markdown(metrics), media_type="text/markdown"),
-                            static=True)
+            self.stream.log(
+                "summary", rr.TextDocument(_summary_markdown(metrics), media_type="text/markdown"), static=True
+            )
         self.stream.flush()
         self.stream.disconnect()
 

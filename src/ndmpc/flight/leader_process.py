@@ -15,6 +15,7 @@ from ndmpc.bus.endpoint import Step, serve
 from ndmpc.bus.messages import StateMessage
 from ndmpc.bus.session import SessionOptions, open_session
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.defaults import RECONNECT_TIMEOUT_S
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.reference import VirtualLeader
 
@@ -30,12 +31,32 @@ def leader_step(scenario: Scenario) -> Step:
     return step
 
 
-def run(scenario: Scenario, session: SessionOptions, *, run_id: str, auth: Keys, reconnect_s: float = 60.0) -> int:
+def run(
+    scenario: Scenario, session: SessionOptions, *, run_id: str, auth: Keys, reconnect_s: float = RECONNECT_TIMEOUT_S
+) -> int:
     cpu0 = time.process_time()
     with open_session(session) as zs:
-        stats = serve(zs, run=run_id, vid=VIRTUAL_LEADER_ID, role="leader", hearing=Hearing.of(scenario, VIRTUAL_LEADER_ID),
-                      step=leader_step(scenario), auth=auth, reconnect_s=reconnect_s)
-    print(json.dumps({"leader": 0, "stop_reason": stats.stop_reason, "samples": stats.samples,
-                      "bad_messages": stats.bad_messages, "bad_reasons": stats.bad_reasons,
-                      "cpu_s_flight": time.process_time() - cpu0}), file=sys.stderr)
+        stats = serve(
+            zs,
+            run=run_id,
+            vid=VIRTUAL_LEADER_ID,
+            role="leader",
+            hearing=Hearing.of(scenario, VIRTUAL_LEADER_ID),
+            step=leader_step(scenario),
+            auth=auth,
+            reconnect_s=reconnect_s,
+        )
+    print(
+        json.dumps(
+            {
+                "leader": 0,
+                "stop_reason": stats.stop_reason,
+                "samples": stats.samples,
+                "bad_messages": stats.bad_messages,
+                "bad_reasons": stats.bad_reasons,
+                "cpu_s_flight": time.process_time() - cpu0,
+            }
+        ),
+        file=sys.stderr,
+    )
     return 0

@@ -1,0 +1,100 @@
+"""The agent process of one vehicle (``ndmpc agent``): bus in, :class:`~ndmpc.control.agent.Agent`
+decides, bus out."""
+
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+
+import numpy as np
+
+from ndmpc.bus.auth import Keys
+from ndmpc.bus.dataplane import Hearing
+from ndmpc.bus.endpoint import EndpointStats, serve
+from ndmpc.bus.messages import StateMessage
+from ndmpc.bus.session import SessionOptions, open_session
+from ndmpc.config import Scenario
+from ndmpc.control.agent import Agent
+from ndmpc.defaults import RECONNECT_TIMEOUT_S
+from ndmpc.errors import UserError
+from ndmpc.formation.information import Broadcast
+
+
+def check_vehicle(scenario: Scenario, vid: int) -> None:
+    """Refuse, by name, an id that is not one of the scenario's vehicles."""
+    if vid not in scenario.ids:
+        raise UserError(
+            f"--id {vid}: scenario {scenario.name!r} has no vehicle {vid} "
+            f"(its vehicles: {', '.join(map(str, scenario.ids))})"
+        )
+
+
+def run(
+    scenario: Scenario,
+    vid: int,
+    session: SessionOptions,
+    *,
+    run_id: str,
+    auth: Keys,
+    reconnect_s: float = RECONNECT_TIMEOUT_S,
+) -> int:
+    """Fly vehicle ``vid``'s agent until the flight ends; prints its statistics as one JSON line
+    on stderr (the tests and benchmarks read it)."""
+    check_vehicle(scenario, vid)  # before any network or compile work
+    agent = Agent(scenario, vid)
+
+    def step(k: int, q: np.ndarray, u_applied: np.ndarray, delivered: list[Broadcast]) -> StateMessage:
+        dec = agent.step(k, q, u_applied, delivered)
+        return StateMessage(Broadcast(vid, k, q, dec.plan), dec.diagnostics)
+
+    cpu0 = time.process_time()
+    with open_session(session) as zs:
+        stats = serve(
+            zs,
+            run=run_id,
+            vid=vid,
+            role="agent",
+            hearing=Hearing.of(scenario, vid),
+            step=step,
+            auth=auth,
+            reconnect_s=reconnect_s,
+        )
+    print(json.dumps(agent_report(agent, stats, time.process_time() - cpu0)), file=sys.stderr)
+    return 0
+
+
+def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
+    """The agent's last log line: its solver's and its endpoint's counts."""
+    c = agent.controller.stats
+    return {
+        "agent": agent.id,
+        "stop_reason": stats.stop_reason,
+        "samples": stats.samples,
+        "solves": c.solves,
+        "failures": c.failures,
+        "fallbacks": c.fallbacks,
+        "rescues": c.rescues,
+        "clipped": c.clipped,
+        "solver_statuses": c.statuses,
+        "bad_messages": stats.bad_messages,
+        "bad_reasons": stats.bad_reasons,
+        "modes": c.modes,
+        "switches": c.switches,
+        "unheard": c.unheard,
+        "stale_ticks": stats.stale_ticks,
+        "skipped_ticks": stats.skipped_ticks,
+        "bytes_out": stats.bytes_out,
+        "bytes_in": stats.bytes_in,
+        "supervisor_absences": stats.supervisor_absences,
+        "real_losses": stats.real_losses,
+        "fetched": stats.fetched,
+        "subscription_changes": stats.subscription_changes,
+        "cells_max": stats.cells_max,
+        "states_dropped": stats.states_dropped,
+        "solve_ms_total": float(sum(c.solve_ms)),
+        "cpu_s_flight": cpu_s,
+        "cpu_s_flying": stats.cpu_s_flying,
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
