@@ -201,6 +201,27 @@ def crossing_scenario(n: int = 6, *, width_m: float = 60.0, steps: int = 250, se
     )
 
 
+def _led_by_v1(
+    name: str,
+    rng: np.random.Generator,
+    places: list[tuple[int, tuple[float, float], tuple[float, float]]],
+    *,
+    steps: int,
+    seed: int,
+) -> dict[str, Any]:
+    """An encounter scenario: V1 at V0's place (its start a draw near it, first), and each
+    ``(id, target, start)`` of ``places`` following V1, its start a draw near the given one (in
+    that order: the draws are the scenario's); V0 cruises at 0.5 m/s."""
+    targets, starts, leaders = {1: (0.0, 0.0)}, {1: _perturbed(rng, -2.0, 0.0)}, {1: 0}
+    for vid, target, start in places:
+        targets[vid] = (float(target[0]), float(target[1]))
+        starts[vid] = _perturbed(rng, float(start[0]), float(start[1]))
+        leaders[vid] = 1
+    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
+    vehicles = _vehicles_at(targets, leaders, starts)
+    return _checked(_base(name, steps=steps, seed=seed, reference=reference, vehicles=vehicles))
+
+
 def head_on_scenario(per_group: int = 4, *, gap_m: float = 80.0, steps: int = 250, seed: int = 0) -> dict[str, Any]:
     """Two groups that must pass through each other head-on: group A starts ``gap_m / 2`` ahead
     of V0 and belongs ``gap_m / 2`` behind it, group B the other way round, in one lane (each a
@@ -208,23 +229,12 @@ def head_on_scenario(per_group: int = 4, *, gap_m: float = 80.0, steps: int = 25
     rng = np.random.default_rng(seed)
     half = gap_m / 2
     ys = 12.0 * (np.arange(per_group) - (per_group - 1) / 2)
-    targets, starts, leaders = {1: (0.0, 0.0)}, {1: _perturbed(rng, -2.0, 0.0)}, {1: 0}
-    for group, (start_x, target_x) in enumerate(((half, -half), (-half, half))):
-        for j, y in enumerate(ys):
-            vid = 2 + group * per_group + j
-            targets[vid] = (target_x, float(y))
-            starts[vid] = _perturbed(rng, start_x, float(y))
-            leaders[vid] = 1
-    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(
-        _base(
-            f"headon{2 * per_group}",
-            steps=steps,
-            seed=seed,
-            reference=reference,
-            vehicles=_vehicles_at(targets, leaders, starts),
-        )
-    )
+    places = [
+        (2 + group * per_group + j, (target_x, y), (start_x, y))
+        for group, (start_x, target_x) in enumerate(((half, -half), (-half, half)))
+        for j, y in enumerate(ys)
+    ]
+    return _led_by_v1(f"headon{2 * per_group}", rng, places, steps=steps, seed=seed)
 
 
 def crossing_angle_scenario(
@@ -240,26 +250,13 @@ def crossing_angle_scenario(
     rng = np.random.default_rng(seed)
     lanes = 12.0 * (np.arange(per_group) - (per_group - 1) / 2)
     half_m = max(half_m, (lanes[-1] + 12.0) / np.sin(np.radians(angle_deg) / 2))
-    targets, starts, leaders = {1: (0.0, 0.0)}, {1: _perturbed(rng, -2.0, 0.0)}, {1: 0}
+    places = []
     for group, turn in enumerate((0.0, np.radians(angle_deg))):
         heading = np.array([-np.cos(turn), -np.sin(turn)])  # the direction of travel
         side = np.array([-heading[1], heading[0]])
         for j, lane in enumerate(lanes):
-            vid = 2 + group * per_group + j
-            start, target = -half_m * heading + lane * side, half_m * heading + lane * side
-            targets[vid] = (float(target[0]), float(target[1]))
-            starts[vid] = _perturbed(rng, float(start[0]), float(start[1]))
-            leaders[vid] = 1
-    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(
-        _base(
-            f"cross{round(angle_deg)}x{per_group}",
-            steps=steps,
-            seed=seed,
-            reference=reference,
-            vehicles=_vehicles_at(targets, leaders, starts),
-        )
-    )
+            places.append((2 + group * per_group + j, half_m * heading + lane * side, -half_m * heading + lane * side))
+    return _led_by_v1(f"cross{round(angle_deg)}x{per_group}", rng, places, steps=steps, seed=seed)
 
 
 SWAPS = ("pairs", "rotate", "reverse")
@@ -281,22 +278,8 @@ def swap_scenario(kind: str, n: int = 6, *, spacing_m: float = 14.0, steps: int 
         start_of = [(j + 1) % n for j in places]
     else:
         start_of = places[::-1]
-    targets, starts, leaders = {1: (0.0, 0.0)}, {1: _perturbed(rng, -2.0, 0.0)}, {1: 0}
-    for j in places:
-        vid = j + 2
-        targets[vid] = (-15.0, float(ys[j]))
-        starts[vid] = _perturbed(rng, -15.0, float(ys[start_of[j]]))
-        leaders[vid] = 1
-    reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(
-        _base(
-            f"swap_{kind}{n}",
-            steps=steps,
-            seed=seed,
-            reference=reference,
-            vehicles=_vehicles_at(targets, leaders, starts),
-        )
-    )
+    line = [(j + 2, (-15.0, ys[j]), (-15.0, ys[start_of[j]])) for j in places]
+    return _led_by_v1(f"swap_{kind}{n}", rng, line, steps=steps, seed=seed)
 
 
 def encounter_scenarios() -> dict[str, dict[str, Any]]:
