@@ -165,7 +165,7 @@ class FlightResult:
         from ndmpc.output.plots import figure3, figure4
 
         if kind == "trajectories":
-            return figure3(self.record)
+            return figure3(self.record, scenario=self.scenario)
         if kind == "displacements":
             return figure4(self.record)
         raise UserError(f"plot {kind!r}: choose trajectories or displacements")

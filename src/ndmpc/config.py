@@ -12,6 +12,7 @@ in seconds. The solver works in normalised units (SPEC section 1); the propertie
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 from typing import Annotated, Literal
@@ -37,7 +38,14 @@ MAX_ID = 1_000_000
 MAX_HORIZON = 20
 MAX_STEPS = 1_000_000
 Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
+Vec2 = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
+Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
 Vec4 = Annotated[list[Coordinate], Field(min_length=4, max_length=4)]
+MAX_OBSTACLES = 10_000
+MAX_OBSTACLE_RADIUS_M = 1e4
+#: moving obstacle j of the scenario (its index among the moving ones) sends its measured state
+#: as sender ``OBSTACLE_ID_BASE + j``: above every vehicle id, so networks and wire keys carry it
+OBSTACLE_ID_BASE = 2_000_000
 VehicleId = Annotated[int, Field(ge=1, le=MAX_ID)]
 VIRTUAL_LEADER_ID = 0
 
@@ -247,6 +255,33 @@ class Options(_Strict):
         "relative path is kept clear too: a short horizon sees a collision course before it can no "
         "longer be left within the rate limits (0: off)",
     )
+    obstacle_slots: int = Field(
+        8,
+        ge=1,
+        le=64,
+        description="robust: the most obstacles an agent's local problem avoids at once (the "
+        "nearest within reach; more are dropped and counted); a scenario without obstacles has none",
+    )
+    detour: bool = Field(
+        True,
+        description="robust: a vehicle whose way to its place is blocked by an obstacle trails its "
+        "leader (the leader's way is clear) until the way is clear again (docs/DESIGN.md, Obstacles)",
+    )
+    detour_trail_m: float | None = Field(
+        None,
+        gt=0,
+        le=1e4,
+        description="how far behind its leader a detouring vehicle flies [m]; None: 3 x the collision radius",
+    )
+    localisation: Literal["raw", "filtered"] = Field(
+        "raw",
+        description="what an agent takes for its own configuration: what it is told (raw, the "
+        "paper's), or the estimate of a filter that also estimates the drift its model does not "
+        "know and cancels it in its plan (filtered; ndmpc.control.estimator)",
+    )
+    filter_gains: Annotated[list[Annotated[float, Field(gt=0, lt=1)]], Field(min_length=2, max_length=2)] = Field(
+        default_factory=lambda: [0.3, 0.05], description="the filter's (k_q, k_b): k_b < k_q"
+    )
     uncertainty_cap_m: float = Field(
         2.0,
         ge=0,
@@ -289,6 +324,125 @@ class Leader(_Strict):
         return self
 
 
+class PathPoint(_Strict):
+    """Where a moving obstacle is at sample ``step`` (linear in between, the last one held)."""
+
+    step: int = Field(ge=0, le=MAX_STEPS)
+    at: list[Coordinate] = Field(min_length=2, max_length=3, description="[x, y] or [x, y, z] [m; earth frame]")
+
+
+class Obstacle(_Strict):
+    """One obstacle of the world (SPEC 9): a vertical cylinder, a sphere or a wall.
+
+    - ``cylinder``: ``center`` [x, y] (or a ``path`` of [x, y]), ``radius_m``, optional
+      ``z_m`` [bottom, top] (default: from the ground to the sky);
+    - ``sphere``: ``center`` [x, y, z] (or a ``path`` of [x, y, z]), ``radius_m``;
+    - ``wall``: a straight wall from ``ends[0]`` to ``ends[1]`` ([x, y] each), ``thickness_m``
+      thick (with round ends: a capsule), optional ``z_m``; static only.
+
+    ``uncertainty_m`` widens the margin every vehicle keeps from it (a position known only
+    that well).
+    """
+
+    kind: Literal["cylinder", "sphere", "wall"]
+    center: list[Coordinate] | None = Field(None, min_length=2, max_length=3)
+    radius_m: float | None = Field(None, gt=0, le=MAX_OBSTACLE_RADIUS_M)
+    z_m: list[Coordinate] | None = Field(None, min_length=2, max_length=2, description="[bottom, top] [m]")
+    path: list[PathPoint] | None = Field(None, min_length=1)
+    ends: list[Vec2] | None = Field(None, min_length=2, max_length=2)
+    thickness_m: float | None = Field(None, gt=0, le=MAX_OBSTACLE_RADIUS_M)
+    uncertainty_m: float = Field(0.0, ge=0, le=MAX_OBSTACLE_RADIUS_M)
+
+    @model_validator(mode="after")
+    def _shape(self) -> Obstacle:
+        dims = 3 if self.kind == "sphere" else 2
+        if self.kind == "wall":
+            if self.ends is None or self.thickness_m is None:
+                raise ValueError("a wall needs ends ([[x, y], [x, y]]) and thickness_m")
+            for name in ("center", "radius_m", "path"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name}: a wall has ends and thickness_m, not {name} (walls are static)")
+            if self.ends[0] == self.ends[1]:
+                raise ValueError("ends: a wall's two ends must differ (a pillar is a cylinder)")
+        else:
+            for name in ("ends", "thickness_m"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"{name}: only a wall has {name}")
+            if self.radius_m is None:
+                raise ValueError(f"a {self.kind} needs radius_m")
+            if (self.center is None) == (self.path is None):
+                raise ValueError(f"a {self.kind} needs either center (static) or path (moving), not both")
+            points = [self.center] if self.center is not None else [pt.at for pt in self.path]
+            for n, at in enumerate(points):
+                if len(at) != dims:
+                    where = "center" if self.center is not None else f"path.{n}.at"
+                    raise ValueError(f"{where}: a {self.kind} is placed by {dims} coordinates, got {len(at)}")
+            if self.path is not None:
+                steps = [pt.step for pt in self.path]
+                if steps != sorted(set(steps)):
+                    raise ValueError("path: the steps must increase strictly from point to point")
+        if self.z_m is not None:
+            if self.kind == "sphere":
+                raise ValueError("z_m: a sphere's height is its center's z")
+            if self.z_m[1] <= self.z_m[0]:
+                raise ValueError("z_m: the top must be above the bottom")
+        return self
+
+    @property
+    def moving(self) -> bool:
+        return self.path is not None
+
+
+class Wind(_Strict):
+    """A uniform wind over the flight: a mean plus gusts (each earth axis an independent
+    Ornstein-Uhlenbeck process of standard deviation ``gust_mps`` and correlation time
+    ``gust_time_s``), added to every vehicle's velocity."""
+
+    mean_mps: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="[m/s; earth frame]")
+    gust_mps: float = Field(0.0, ge=0, le=100.0, description="standard deviation of each gust component [m/s]")
+    gust_time_s: float = Field(5.0, gt=0, le=1e5, description="the gusts' correlation time [s]")
+
+
+class Noise(_Strict):
+    """Localisation error: what each agent is told of its own configuration is the truth plus a
+    bias plus seeded Gaussian noise (independent per vehicle, sample and axis)."""
+
+    position_m: float = Field(0.0, ge=0, le=100.0, description="standard deviation per axis [m]")
+    yaw_rad: float = Field(0.0, ge=0, le=1.0, description="standard deviation of the heading [rad]")
+    bias_m: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0], description="constant position bias [m; earth]")
+    yaw_bias_rad: float = Field(0.0, ge=-1.0, le=1.0)
+
+
+class PlantModel(_Strict):
+    """The world's ground truth where it is not the agents' model (SPEC 10); every key
+    optional, everything off by default (the paper's kinematics (14) exactly)."""
+
+    velocity_lag_s: Vec4 | None = Field(
+        None,
+        description="time constant of the low-level velocity loop per body axis (vx, vy, vz, wr) [s]; "
+        "0: that axis follows its command at once",
+    )
+    wind: Wind | None = None
+    noise: Noise | None = None
+    seed: int | None = Field(None, description="the disturbances' seed; None: the scenario's")
+
+    @model_validator(mode="after")
+    def _lags(self) -> PlantModel:
+        if self.velocity_lag_s is not None and any(t < 0 or t > 1e4 for t in self.velocity_lag_s):
+            raise ValueError("velocity_lag_s: every time constant must be in 0..1e4 s")
+        return self
+
+    @property
+    def active(self) -> bool:
+        """Whether anything differs from the agents' model."""
+        lag = self.velocity_lag_s is not None and any(t > 0 for t in self.velocity_lag_s)
+        wind = self.wind is not None and (any(self.wind.mean_mps) or self.wind.gust_mps > 0)
+        noise = self.noise is not None and (
+            self.noise.position_m > 0 or self.noise.yaw_rad > 0 or any(self.noise.bias_m) or self.noise.yaw_bias_rad
+        )
+        return bool(lag or wind or noise)
+
+
 class Vehicle(_Strict):
     id: VehicleId = Field(description="vehicle id (1 .. 1e6); 0 is the virtual leader V0")
     leader: int = Field(ge=0, le=MAX_ID, description="id of the vehicle this one follows (0 = V0)")
@@ -313,6 +467,8 @@ class Scenario(_Strict):
     solver: Solver = Solver()
     leader: Leader
     vehicles: list[Vehicle] = Field(min_length=1)
+    obstacles: list[Obstacle] = Field(default_factory=list, max_length=MAX_OBSTACLES)
+    plant: PlantModel = PlantModel()
 
     @field_validator("horizon")
     @classmethod
@@ -369,6 +525,24 @@ class Scenario(_Strict):
                     raise ValueError(
                         f"vehicles: start of {va.id} and {vb.id} are {dist:.3f} m apart horizontally, "
                         f"inside the collision radius {radius:.3f} m of the {self.options.formulation} formulation"
+                    )
+        return self
+
+    @model_validator(mode="after")
+    def _obstacles_flyable(self) -> Scenario:
+        if self.obstacles and not self.robust:
+            raise ValueError(
+                "obstacles: the paper formulation has no obstacle constraints (its one-step radius (21) "
+                "is for vehicles); fly obstacles with options.formulation: robust"
+            )
+        half = 0.5 * self.safety.d_safe_m
+        for j, ob in enumerate(self.obstacles):
+            for v in self.vehicles:
+                gap = obstacle_gap(ob, v.start[:3], step=0)
+                if gap < half:
+                    raise ValueError(
+                        f"obstacles.{j}: vehicle {v.id} starts {gap:.3f} m from its surface, closer than "
+                        f"its own radius d_safe/2 = {half:.3f} m"
                     )
         return self
 
@@ -460,7 +634,25 @@ class Scenario(_Strict):
             return float(self.network.listen_radius_m)
         if not self.robust:
             return math.inf
-        return self.collision_reach_m + 2.0 * self.speed_xy * (self.worst_delay + 1)
+        radius = self.collision_reach_m + 2.0 * self.speed_xy * (self.worst_delay + 1)
+        for n in self.moving_obstacles:  # heard before it can come within its reach
+            speed = obstacle_speed(self.obstacles[n])
+            radius = max(radius, self.obstacle_reach_m(n) + (self.speed_xy + speed) * (self.worst_delay + 1))
+        return radius
+
+    def obstacle_reach_m(self, n: int) -> float:
+        """Obstacle ``n`` enters an agent's problem while its horizontal distance from the
+        obstacle's segment (:func:`obstacle_segment`) is under this [m] (SPEC 9): its radius and
+        margin plus what the vehicle (and the obstacle, moving) can travel over the horizon,
+        the look-ahead and, for a moving one, the worst delay."""
+        ob = self.obstacles[n]
+        radius = obstacle_segment(ob)[4]
+        margin = self.safety.d_safe_m + ob.uncertainty_m
+        samples = self.horizon + self.options.lookahead_samples
+        if not ob.moving:
+            return radius + margin + self.speed_xy * samples
+        travel = (self.speed_xy + obstacle_speed(ob)) * (samples + self.worst_delay + 1)
+        return radius + margin + self.options.uncertainty_cap_m + travel
 
     @property
     def speed_xy(self) -> float:
@@ -479,6 +671,24 @@ class Scenario(_Strict):
         if self.options.effort_reference is not None:
             return self.options.effort_reference
         return "leader" if self.robust else "own"
+
+    @property
+    def problem_obstacles(self) -> int:
+        """How many obstacle slots one local problem has: none without obstacles, else
+        ``options.obstacle_slots`` or fewer if the scenario has fewer obstacles."""
+        return min(len(self.obstacles), self.options.obstacle_slots)
+
+    @property
+    def moving_obstacles(self) -> list[int]:
+        """Indices (in ``obstacles``) of the moving obstacles, in order: the j-th of them sends
+        as :data:`OBSTACLE_ID_BASE` + j."""
+        return [n for n, ob in enumerate(self.obstacles) if ob.moving]
+
+    @property
+    def detour_trail_m(self) -> float:
+        """``options.detour_trail_m`` resolved [m]."""
+        trail = self.options.detour_trail_m
+        return float(trail) if trail is not None else 3.0 * self.collision_radius_m
 
     @property
     def problem_others(self) -> int:
@@ -510,6 +720,81 @@ class Scenario(_Strict):
             if v.id == vid:
                 return v
         raise KeyError(f"no vehicle with id {vid}")
+
+
+def obstacle_segment(ob: Obstacle) -> tuple[float, float, float, float, float]:
+    """``(ax, ay, bx, by, r)``: what the agents avoid of an obstacle, horizontally, at its first
+    point: the points within ``r`` of the segment from ``(ax, ay)`` to ``(bx, by)`` [m; earth
+    frame]. A cylinder or a sphere (its widest section) is a disc (``a == b``), a wall a
+    capsule: its rectangle, ``thickness_m`` wide, with round ends."""
+    if ob.kind != "wall":
+        at = ob.center if ob.center is not None else ob.path[0].at
+        return float(at[0]), float(at[1]), float(at[0]), float(at[1]), float(ob.radius_m)
+    (x0, y0), (x1, y1) = ob.ends
+    return float(x0), float(y0), float(x1), float(y1), 0.5 * float(ob.thickness_m)
+
+
+def segment_distance(x: float, y: float, seg: tuple[float, float, float, float, float]) -> float:
+    """Distance from ``(x, y)`` to the segment of :func:`obstacle_segment`'s ``seg`` [m]."""
+    ax, ay, bx, by, _ = seg
+    ex, ey = bx - ax, by - ay
+    length2 = ex * ex + ey * ey
+    t = 0.0 if length2 == 0 else min(1.0, max(0.0, ((x - ax) * ex + (y - ay) * ey) / length2))
+    return math.hypot(x - ax - t * ex, y - ay - t * ey)
+
+
+def obstacle_extent(ob: Obstacle) -> tuple[float, float]:
+    """``(bottom, top)`` of an obstacle [m] at its first point (a sphere's: its center's z +- r)."""
+    if ob.kind == "sphere":
+        z = (ob.center if ob.center is not None else ob.path[0].at)[2]
+        return float(z - ob.radius_m), float(z + ob.radius_m)
+    if ob.z_m is not None:
+        return float(ob.z_m[0]), float(ob.z_m[1])
+    return -math.inf, math.inf
+
+
+def obstacle_gap(ob: Obstacle, point: list[float], *, step: int = 0) -> float:
+    """Distance from ``point`` [x, y, z] to an obstacle's surface at sample ``step`` [m]
+    (negative inside), as the flight's clearance measures it (:mod:`ndmpc.model.obstacles`)."""
+    x, y, z = (float(c) for c in point[:3])
+    if ob.kind == "sphere":
+        c = ob.center if ob.center is not None else path_position(ob, step)
+        return math.dist((x, y, z), c) - float(ob.radius_m)
+    if ob.kind == "wall":
+        seg = obstacle_segment(ob)
+        horizontal = segment_distance(x, y, seg) - seg[4]
+    else:
+        c = ob.center if ob.center is not None else path_position(ob, step)
+        horizontal = math.hypot(x - c[0], y - c[1]) - float(ob.radius_m)
+    lo, hi = obstacle_extent(ob)
+    dz = max(lo - z, 0.0, z - hi)
+    return horizontal if dz == 0 else math.hypot(max(horizontal, 0.0), dz)
+
+
+def obstacle_speed(ob: Obstacle) -> float:
+    """A moving obstacle's top horizontal speed along its path [m per sample] (0: static)."""
+    if not ob.moving:
+        return 0.0
+    return max(
+        (
+            math.hypot(b.at[0] - a.at[0], b.at[1] - a.at[1]) / (b.step - a.step)
+            for a, b in zip(ob.path, ob.path[1:], strict=False)
+        ),
+        default=0.0,
+    )
+
+
+def path_position(ob: Obstacle, step: float) -> list[float]:
+    """A moving obstacle's position at sample ``step`` (linear between its path's points, the
+    first held before it, the last after it)."""
+    pts = ob.path
+    if step <= pts[0].step:
+        return list(pts[0].at)
+    for a, b in itertools.pairwise(pts):
+        if step <= b.step:
+            w = (step - a.step) / (b.step - a.step)
+            return [pa + w * (pb - pa) for pa, pb in zip(a.at, b.at, strict=True)]
+    return list(pts[-1].at)
 
 
 def _format_errors(err: ValidationError) -> str:

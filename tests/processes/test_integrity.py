@@ -148,7 +148,8 @@ def test_the_plant_obeys_physics_whoever_asks(tmp_path: Path) -> None:
     assert stats.samples == 60
     m = json.loads((out / "metrics.json").read_text())
     assert m["violations"] == {"box": 0, "rate": 0}
-    assert m["plant"] == {"clipped_inputs": 60, "agents": {"2": 60}}
+    assert (m["plant"]["clipped_inputs"], m["plant"]["agents"]) == (60, {"2": 60})
+    assert not m["plant"]["disturbed"]  # the clipping is the agent's doing: the world is the model
     rec = FlightRecord.load(out / "trajectories.npz")
     assert rec.clipped[:, 1].all() and not rec.clipped[:, 0].any()
     np.testing.assert_allclose(np.abs(rec.u[:, 2]).max(axis=0), sc.u_max, rtol=0, atol=1e-12)

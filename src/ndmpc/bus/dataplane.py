@@ -88,6 +88,14 @@ class Hearing:
         start = tuple(float(x) for x in scenario.vehicle(vid).start)
         return cls(tuple(ancestors(scenario, vid)), radius, cell, scenario.horizon, scenario.steps, start)
 
+    @classmethod
+    def publisher(cls, scenario: Scenario) -> Hearing:
+        """A plane that only publishes (the supervisor's, for a moving obstacle): it hears no one,
+        and its cells are the agents'."""
+        radius = scenario.listen_radius_m
+        cell = cell_size_m(radius) if math.isfinite(radius) else math.inf
+        return cls((), 0.0, cell, scenario.horizon, scenario.steps)
+
     @property
     def everyone(self) -> bool:
         return math.isinf(self.radius_m)

@@ -16,14 +16,16 @@ import msgpack
 import numpy as np
 
 from ndmpc.bus.auth import Keys, NotAuthentic
+from ndmpc.config import MAX_ID, MAX_OBSTACLES, OBSTACLE_ID_BASE
 from ndmpc.control import diagnostics
 from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.policy import MODES
 from ndmpc.formation.information import Broadcast
 
-# 5: ticks name what the links deliver, states carry what their agent received; 4: authenticated,
-# with the sender's session; 3: the robust diagnostics; 2: one tick per vehicle
-SCHEMA = 5
+# 6: the obstacle diagnostics, moving obstacles' states (SPEC 9); 5: ticks name what the links
+# deliver, states carry what their agent received; 4: authenticated, with the sender's session;
+# 3: the robust diagnostics; 2: one tick per vehicle
+SCHEMA = 6
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
 DIGEST_BYTES = 8  # of a state's tag, named by the ticks that deliver it
 
@@ -88,7 +90,11 @@ def _header(data: Any, run: str, kind: str) -> dict:
 
 
 def sender_role(vid: int) -> str:
-    """The role name a vehicle's state comes from: ``leader`` for V0, ``agent<id>`` else."""
+    """The role name a state comes from: ``leader`` for V0, ``supervisor`` for a moving
+    obstacle's (:data:`~ndmpc.config.OBSTACLE_ID_BASE` and above: the world measures it),
+    ``agent<id>`` else."""
+    if vid >= OBSTACLE_ID_BASE:
+        return "supervisor"
     return "leader" if vid == 0 else f"agent{vid}"
 
 
@@ -154,14 +160,15 @@ def encode_state(run: str, msg: StateMessage, *, keys: Keys, sid: str) -> bytes:
             "sid": sid,
             "q": _f64(b.q),
             "plan": _f64(b.plan),
+            **({} if b.drift is None else {"drift": _f64(b.drift)}),
             "diag": diag,
             "rx": [int(r.real_losses), int(r.fetched), int(r.bytes_in)],
         },
     )
 
 
-def _digest(payload: bytes) -> bytes:
-    """What a tick names of a state: the last :data:`DIGEST_BYTES` of its tag."""
+def state_digest(payload: bytes) -> bytes:
+    """What a tick names of a state: the last ``DIGEST_BYTES`` of its tag."""
     return bytes(payload[-DIGEST_BYTES:])
 
 
@@ -176,7 +183,8 @@ def _state_body(
     k = _sample(d["k"], steps)
     q = _array(d.get("q"), (4,), "q")
     plan = _array(d.get("plan"), (horizon, 4), "plan")
-    return d, Broadcast(d["id"], k, q, plan)
+    drift = _array(d["drift"], (4,), "drift") if "drift" in d else None
+    return d, Broadcast(d["id"], k, q, plan, drift)
 
 
 def decode_broadcast(
@@ -186,7 +194,7 @@ def decode_broadcast(
     validated, and its digest; the diagnostics, which only the supervisor records, are not
     examined (an agent hears every neighbour every sample: this is its cost per message)."""
     _, b = _state_body(payload, run, horizon, keys, sender, steps)
-    return b, _digest(payload)
+    return b, state_digest(payload)
 
 
 def decode_state(
@@ -210,7 +218,7 @@ def decode_state(
     if not (isinstance(rx, list) and len(rx) == 3 and all(_typed(int, x) and 0 <= x < 2**62 for x in rx)):
         raise BadMessage("rx: expected [real_losses, fetched, bytes_in], counts")
     return StateMessage(
-        b, Diagnostics(**values), step_ms=diag[-1], sid=d["sid"], received=Received(*rx), digest=_digest(payload)
+        b, Diagnostics(**values), step_ms=diag[-1], sid=d["sid"], received=Received(*rx), digest=state_digest(payload)
     )
 
 
@@ -287,7 +295,9 @@ def decode_tick(payload: bytes, *, run: str, vid: int, keys: Keys, steps: int | 
         raise BadMessage("named: expected a flat list of (sender, sample, digest)")
     named = list(zip(flat[0::3], flat[1::3], flat[2::3], strict=True))
     for sender, stamp, _ in named:
-        if not 0 <= sender <= 10**6 or not 0 <= stamp < k:
+        if not (0 <= sender <= MAX_ID or OBSTACLE_ID_BASE <= sender < OBSTACLE_ID_BASE + MAX_OBSTACLES) or not (
+            0 <= stamp < k
+        ):
             raise BadMessage(f"named: broadcast ({sender}, {stamp}) cannot be delivered at sample {k}")
     return Tick(k, q, u, named, sid=d["sid"])
 

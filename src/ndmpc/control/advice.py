@@ -7,7 +7,14 @@
 - V0's turns ask a vehicle far from it for more than its limits: a formation turns rigidly
   about V0, so a vehicle ``r`` away moves sideways at ``r`` times V0's yaw rate and accelerates
   at ``r`` times V0's yaw acceleration;
-- a dead agent has followers (they can only re-parent).
+- a dead agent has followers (they can only re-parent);
+- V0's path passes an obstacle closer than a vehicle's margin (V1's place is V0's, and the
+  detour column follows V0's path, SPEC 9), a vehicle's place lies inside an obstacle for a
+  stretch of the flight (the formation deforms there), the wind is stronger than a vehicle can
+  fly against (SPEC 10).
+
+:func:`unreachable_places` is a refusal: a place inside a static obstacle at every sample of
+the flight can never be reached (``ndmpc check`` and both flights refuse it).
 """
 
 from __future__ import annotations
@@ -16,9 +23,11 @@ import math
 
 import numpy as np
 
-from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.config import VIRTUAL_LEADER_ID, ConfigError, Scenario
 from ndmpc.control.policy import FaultPolicy
+from ndmpc.formation.reference import reference_trajectory
 from ndmpc.model import rotate_body_to_earth
+from ndmpc.model.obstacles import surface_gap
 
 
 def formation_places(scenario: Scenario) -> dict[int, np.ndarray]:
@@ -35,7 +44,91 @@ def formation_places(scenario: Scenario) -> dict[int, np.ndarray]:
 
 def warnings(scenario: Scenario) -> list[str]:
     """Every warning of the module docstring that applies, one sentence each."""
-    return [*_horizon(scenario), *_spacing(scenario), *_turns(scenario), *_dead(scenario)]
+    return [
+        *_horizon(scenario),
+        *_spacing(scenario),
+        *_turns(scenario),
+        *_dead(scenario),
+        *_obstacles(scenario),
+        *_wind(scenario),
+    ]
+
+
+def place_tracks(scenario: Scenario) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """V0's positions and each vehicle's place over the flight, ``(K + 1, 3)`` each [m; earth
+    frame]: the formation carried rigidly along V0's reference."""
+    q0, _ = reference_trajectory(scenario, scenario.steps)
+    tracks = {}
+    for vid, place in formation_places(scenario).items():
+        xy = rotate_body_to_earth(q0[:, 3], np.tile(np.array([place[0], place[1], 0.0, 0.0]), (len(q0), 1)))
+        tracks[vid] = np.column_stack([q0[:, 0] + xy[:, 0], q0[:, 1] + xy[:, 1], q0[:, 2] + place[2]])
+    return q0[:, :3], tracks
+
+
+def unreachable_places(scenario: Scenario) -> list[str]:
+    """The places inside a static obstacle (within ``d_safe / 2`` of its surface) at every
+    sample of the flight, one sentence each."""
+    if not scenario.obstacles:
+        return []
+    _, tracks = place_tracks(scenario)
+    half = 0.5 * scenario.safety.d_safe_m
+    out = []
+    for j, ob in enumerate(scenario.obstacles):
+        if ob.moving:
+            continue
+        for vid, track in tracks.items():
+            if vid in scenario.faults.dead_agents:
+                continue
+            if np.all(surface_gap(ob, track) < half):
+                out.append(f"obstacles.{j}: V{vid}'s place in the formation lies inside it at every sample")
+    return out
+
+
+def refuse_unreachable(scenario: Scenario) -> None:
+    """Raise :class:`~ndmpc.config.ConfigError` naming the places :func:`unreachable_places` finds."""
+    problems = unreachable_places(scenario)
+    if problems:
+        raise ConfigError(f"{scenario.name}: cannot be flown: {'; '.join(problems)}")
+
+
+def _obstacles(sc: Scenario) -> list[str]:
+    if not sc.obstacles:
+        return []
+    v0, tracks = place_tracks(sc)
+    out = []
+    for j, ob in enumerate(sc.obstacles):
+        if ob.moving:
+            continue
+        gap = surface_gap(ob, v0)
+        if np.any(gap < sc.safety.d_safe_m):
+            k = int(np.argmin(gap))
+            out.append(
+                f"V0's path passes {gap[k]:.2f} m from obstacles.{j} at sample {k}, inside a vehicle's margin "
+                f"d_safe: the vehicle in V0's place and the detour column (which follows V0's path) cannot "
+                f"pass there; route V0 clear of it"
+            )
+        for vid, track in tracks.items():
+            inside = surface_gap(ob, track) < 0.5 * sc.safety.d_safe_m
+            if inside.any() and not inside.all():
+                out.append(
+                    f"V{vid}'s place lies inside obstacles.{j} for {int(inside.sum())} samples (from sample "
+                    f"{int(np.argmax(inside))}): the formation deforms there"
+                )
+    return out
+
+
+def _wind(sc: Scenario) -> list[str]:
+    wind = sc.plant.wind
+    if wind is None:
+        return []
+    strong = float(np.linalg.norm(wind.mean_mps[:2])) + 3.0 * wind.gust_mps
+    top = float(min(sc.limits.v_max[:2]))
+    if strong < top - max(abs(s.speed_mps) for s in sc.leader.reference):
+        return []
+    return [
+        f"plant.wind: {strong:.2f} m/s (mean + 3 gusts' deviations) with V0's speed is beyond what a vehicle "
+        f"flies ({top:g} m/s): it will be blown off its place"
+    ]
 
 
 def _horizon(sc: Scenario) -> list[str]:

@@ -15,13 +15,15 @@ import numpy as np
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.control.compiled_sqp import CompiledSqp
 from ndmpc.control.diagnostics import Diagnostics
-from ndmpc.control.last_resort import clearance, last_resort_plan
+from ndmpc.control.estimator import LocalisationFilter
+from ndmpc.control.last_resort import ObstacleRows, clearance, last_resort_plan
+from ndmpc.control.obstacles import BLOCKED_SAMPLES, CLEAR_SAMPLES, ObstaclesAhead, ObstacleView, column_place
 from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice
-from ndmpc.control.problem import LocalProblem, build_problem
+from ndmpc.control.problem import LocalProblem, build_problem, step_change_m
 from ndmpc.control.robust import OthersAhead, others_ahead
 from ndmpc.control.solver import LocalSolver, NlpSolver, SolveResult
 from ndmpc.formation.information import Broadcast, predict_aged, predict_aged_many
-from ndmpc.model import clip_to_limits, displacement, fallback_plan, formation_update
+from ndmpc.model import clip_to_limits, displacement, fallback_plan, formation_update, rotate_body_to_earth
 
 SLACK_TOL = 1e-6  # a relaxation slack above this counts as active
 SLACK_START = 1e-3  # the recovery solve starts this far inside its relaxed collision rows
@@ -39,6 +41,10 @@ class Decision:
     status : the solver's status text.
     choice : whom the agent followed and in which fault mode (:mod:`ndmpc.control.policy`).
     diagnostics : what the record and the wire keep of it (:class:`~ndmpc.control.diagnostics.Diagnostics`).
+    q : (4,) the configuration it decided from and publishes [earth frame]: what it was told,
+        or its filter's estimate (``options.localisation: filtered``).
+    drift : (4,) with the filter, the drift it expects: ``u = plan[0] - drift`` (``plan`` is
+        how it will move, :class:`~ndmpc.formation.information.Broadcast`); None without.
     """
 
     u: np.ndarray
@@ -47,6 +53,8 @@ class Decision:
     status: str
     choice: LeaderChoice
     diagnostics: Diagnostics
+    q: np.ndarray | None = None
+    drift: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -79,6 +87,8 @@ class ControllerStats:
     last_resorts: int = 0  # robust: every solve failed, the vehicle braked
     dropped: int = 0  # robust: collision-set members left out for want of slots, summed over samples
     unheard: int = 0  # robust: others left out as beyond hearing (silent since they left it), over samples
+    obstacles_dropped: int = 0  # robust: obstacles in reach left out for want of slots, over samples
+    detours: int = 0  # robust: samples flown after V0 on its path, the way to the place blocked
     statuses: dict[str, int] = field(default_factory=dict)
     modes: dict[str, int] = field(default_factory=lambda: dict.fromkeys(MODES, 0))  # samples in each
     switches: int = 0  # changes of fault mode or of the vehicle followed
@@ -98,10 +108,11 @@ class LocalProblems:
 
 def build_problems(scenario: Scenario) -> LocalProblems:
     """The scenario's local problems (:func:`~ndmpc.control.problem.build_problem`), with room for
-    :attr:`~ndmpc.config.Scenario.problem_others` others."""
-    n = scenario.problem_others
-    recovery = build_problem(scenario, n, stage="recovery") if scenario.robust else None
-    return LocalProblems(build_problem(scenario, n), recovery)
+    :attr:`~ndmpc.config.Scenario.problem_others` other vehicles and, after them,
+    :attr:`~ndmpc.config.Scenario.problem_obstacles` obstacles."""
+    n, m = scenario.problem_others, scenario.problem_obstacles
+    recovery = build_problem(scenario, n, stage="recovery", n_obstacles=m) if scenario.robust else None
+    return LocalProblems(build_problem(scenario, n, n_obstacles=m), recovery)
 
 
 def make_solver(problem: LocalProblem) -> LocalSolver:
@@ -229,6 +240,18 @@ class AgentController:
         self._lam_x: np.ndarray | None = None
         self._lam_g: np.ndarray | None = None
         self.stats = ControllerStats()
+        self.vehicle_slots = scenario.problem_others
+        self.step_change_m = step_change_m(scenario)  # the obstacle rows' delta
+        self.obstacle_view = ObstacleView(scenario, scenario.problem_obstacles) if scenario.problem_obstacles else None
+        self._obstacle_senders = sorted(self.obstacle_view.moving) if self.obstacle_view else []
+        self.filter = (
+            LocalisationFilter(scenario.vehicle(vehicle_id).start, tuple(scenario.options.filter_gains))
+            if scenario.options.localisation == "filtered"
+            else None
+        )
+        self.detour = False  # in the column behind V0 (module docstring of ndmpc.control.obstacles)
+        self._blocked_samples = self._clear_samples = 0
+        self._column_m = column_place(scenario, vehicle_id) * scenario.detour_trail_m
         # own configuration by sample (the prior's stamp, -1: the start), to judge who left its hearing
         self._own_q: dict[int, np.ndarray] = {-1: np.asarray(scenario.vehicle(vehicle_id).start, dtype=float)}
 
@@ -279,14 +302,22 @@ class AgentController:
             known = [news[vid] for vid in self.others if vid in news and not self._out_of_hearing(k, news[vid])]
             self.stats.unheard += sum(vid in news for vid in self.others) - len(known)
             ahead = others_ahead(
-                self.scenario, self.problem.shape.n_others, k, q_own, known, self.hold_age, own_velocity=u_applied[:2]
+                self.scenario, self.vehicle_slots, k, q_own, known, self.hold_age, own_velocity=u_applied[:2]
             )
+            root = self._root(k, q_own, news, choice)
+            if self.obstacle_view is not None:
+                heard = [news[s] for s in self._obstacle_senders if s in news and not self._out_of_hearing(k, news[s])]
+                obstacles = self.obstacle_view.ahead(k, q_own, heard, self.hold_age)
+                self.stats.obstacles_dropped += obstacles.dropped
+                ahead = ahead.with_obstacles(obstacles)
+                root = self._detour(common, root, obstacles)
             return self.problem.pack(
                 **common,
                 others_pos=ahead.pos,
                 others_r=ahead.radius,
                 others_active=ahead.active,
-                root=self._root(k, q_own, news, choice),
+                root=root,
+                obstacles_ext=ahead.ext[self.vehicle_slots :] if ahead.ext is not None else None,
             ), ahead
         others_d = np.zeros((len(self.others), 4))
         others_u = np.zeros((len(self.others), p, 4))
@@ -309,12 +340,61 @@ class AgentController:
         on = 0.0 if choice.leader == VIRTUAL_LEADER_ID else 1.0
         return displacement(q_root, q_own), self.policy.root_offset, u_root, on
 
+    def _detour(
+        self,
+        common: dict[str, np.ndarray],
+        root: tuple[np.ndarray, np.ndarray, np.ndarray, float],
+        obstacles: ObstaclesAhead,
+    ) -> tuple[np.ndarray, ...]:
+        """The detour rule (:mod:`ndmpc.control.obstacles`) applied to sample k's parameters:
+        ``common`` (``d0``, ``d_des``, ``u_leader``) and ``root`` as they are for the place, or,
+        once the straight way to the place has been blocked for
+        :data:`~ndmpc.control.obstacles.BLOCKED_SAMPLES` samples (and until it has been clear for
+        :data:`~ndmpc.control.obstacles.CLEAR_SAMPLES`), V0 followed on its path, at this
+        vehicle's place in the column behind it or, when that is farther ahead, ``detour_trail_m``
+        ahead of the vehicle (a target far ahead pulls it against the obstacle more than along
+        it), the root term off.
+
+        The place, in the own frame at k: the leader's predicted position ``d0`` less the
+        desired displacement turned from the formation's frame (``formation_error`` is zero
+        there)."""
+        if not self.scenario.options.detour:
+            return root
+        angle = root[1][3] - root[0][3]  # own heading less the formation's (formation_angles)
+        place = common["d0"][:2] - rotate_body_to_earth(-angle, common["d_des"])[:2]
+        if obstacles.blocks(place):
+            self._blocked_samples += 1
+            self._clear_samples = 0
+            self.detour = self.detour or self._blocked_samples >= BLOCKED_SAMPLES
+        else:
+            self._blocked_samples = 0
+            self._clear_samples += 1
+            self.detour = self.detour and self._clear_samples < CLEAR_SAMPLES
+        if not self.detour:
+            return root
+        self.stats.detours += 1
+        root_d0, root_des, u_root, _ = root
+        # V0 in the formation's frame: how far ahead of this vehicle along its path (x)
+        along = rotate_body_to_earth(angle, root_d0)[0]
+        behind = max(self._column_m, along - self.scenario.detour_trail_m)
+        common["d0"], common["u_leader"] = root_d0, u_root
+        common["d_des"] = np.array([behind, 0.0, root_des[2], root_des[3]])
+        return root_d0, root_des, u_root, 0.0
+
     def decide(self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast]) -> Decision:
         """Solve the local problem(s) of sample k and return the input to apply (never raises on
         a failed solve: it falls back, and counts it)."""
         u_applied = np.asarray(u_applied, dtype=float)
+        q_own = np.asarray(q_own, dtype=float)
+        drift = np.zeros(4)
+        if self.filter is not None:  # plan in what the vehicle flies: its command plus the drift
+            q_own = self.filter.update(q_own, u_applied)
+            drift = self.filter.drift_body()
+        command = u_applied
+        if self.filter is not None:  # (no addition without it: not even a zero's sign may change)
+            u_applied = u_applied + drift
         choice = self._choose(k, news)
-        params, ahead = self.parameters(k, np.asarray(q_own, dtype=float), u_applied, news, choice)
+        params, ahead = self.parameters(k, q_own, u_applied, news, choice)
         x0 = self._warm_start(params, choice)
         t0 = time.perf_counter()
         outcome = self._solve_robust(params, x0, ahead) if self.robust else self._solve(params, x0)
@@ -326,11 +406,15 @@ class AgentController:
         if res.success:
             # the recovery problem's multipliers do not fit the nominal one's (Ipopt's do: kept)
             plan = self._accept(res, u_applied, warm=not (self.robust and (rescued or recovery)))
+            if self.filter is not None:  # within the limits as commands
+                plan = self._commands(plan - drift[None, :], command) + drift[None, :]
             relaxed = self.robust and float(np.max(res.x[self.problem.shape.x_slices["t"]])) > SLACK_TOL
         elif self.robust:
-            plan = self._last_resort(u_applied, ahead)
+            plan = self._last_resort(command, ahead)
         else:
-            plan = self._fall_back(u_applied)
+            plan = self._fall_back(command)
+        if self.filter is not None and not res.success:
+            plan = plan + drift[None, :]
         self.plan = plan
         self.stats.relaxations += int(relaxed)
         self.stats.recoveries += int(recovery)
@@ -343,6 +427,8 @@ class AgentController:
             recovery=recovery,
             last_resort=self.robust and not res.success,
             neighbours=ahead.neighbours if ahead else 0,
+            obstacles=ahead.obstacles if ahead else 0,
+            detour=self.detour,
             dropped=ahead.dropped if ahead else 0,
             iterations=res.iterations,
             mode=choice.mode,
@@ -351,7 +437,18 @@ class AgentController:
         )
         if ahead is not None:
             self.stats.dropped += ahead.dropped
-        return Decision(plan[0].copy(), plan, res.f, res.status, choice, diag)
+        if self.filter is None:
+            return Decision(plan[0].copy(), plan, res.f, res.status, choice, diag, q_own)
+        return Decision(plan[0] - drift, plan, res.f, res.status, choice, diag, q_own, drift)
+
+    def _commands(self, plan: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
+        """``plan`` (p, 4) clipped, row by row from the command applied at k-1, to the limits
+        (a plan corrected for the drift may pass them by the drift's change)."""
+        out = np.empty_like(plan)
+        prev = u_applied
+        for h in range(plan.shape[0]):
+            prev = out[h] = clip_to_limits(plan[h], prev, self.u_max, self.du_max)
+        return out
 
     def _choose(self, k: int, news: dict[int, Broadcast]) -> LeaderChoice:
         """The fault policy's choice of sample k, counted (mode, and switches of mode or leader)."""
@@ -407,11 +504,23 @@ class AgentController:
             return SolveOutcome(res)
         p = self.horizon
         # the recovery problem's start: the nominal start, sigma just large enough for it
-        gap = clearance(
-            x0[: 4 * p].reshape(p, 4), ahead.pos, ahead.radius, ahead.active, self.scenario.options.lookahead_samples
-        )
-        sigma0 = np.where(np.isfinite(gap), np.maximum(0.0, -gap), 0.0) + SLACK_START
-        xr = np.concatenate([x0, sigma0])
+        groups = [slice(0, self.vehicle_slots)]  # the recovery's slacks: vehicles', then obstacles'
+        if self.problems.recovery.shape.n_obstacles:
+            groups.append(slice(self.vehicle_slots, None))
+        sigma0 = []
+        for group in groups:
+            active = np.zeros_like(ahead.active)
+            active[group] = ahead.active[group]
+            gap = clearance(
+                x0[: 4 * p].reshape(p, 4),
+                ahead.pos,
+                ahead.radius,
+                active,
+                self.scenario.options.lookahead_samples,
+                self._obstacle_rows(ahead),
+            )
+            sigma0.append(np.where(np.isfinite(gap), np.maximum(0.0, -gap), 0.0) + SLACK_START)
+        xr = np.concatenate([x0, *sigma0])
         res = self.recovery.solve(params, xr)
         self.stats.status(f"recovery:{res.status}")
         ipopt = False
@@ -464,9 +573,14 @@ class AgentController:
             ahead.radius,
             ahead.active,
             self.scenario.options.lookahead_samples,
+            self._obstacle_rows(ahead),
         )
         self.stats.status(f"last_resort:{name}")
         return self._replan(plan)
+
+    def _obstacle_rows(self, ahead: OthersAhead) -> ObstacleRows | None:
+        """How ``ahead``'s obstacle slots are scored in numpy, as the problem's rows form them."""
+        return None if ahead.ext is None else ObstacleRows(ahead.ext, self.vehicle_slots, self.step_change_m)
 
     def _replan(self, plan: np.ndarray) -> np.ndarray:
         """A plan no solve produced becomes the next warm start; the multipliers of a failed

@@ -35,6 +35,8 @@ class Diagnostics:
         separation as fast as the limits allow.
     last_resort : robust: every solve failed; the vehicle brakes on the clearest braking plan.
     neighbours : robust: the vehicles in the collision set (SPEC 8) at k.
+    obstacles : robust: the obstacle discs in reach at k (SPEC 9).
+    detour : robust: the way to its place was blocked; it trailed its leader (SPEC 9).
     dropped : robust: collision-set members left out, beyond ``options.collision_slots``.
     iterations : solver iterations (-1 where the solver does not report them).
     mode : fault mode (:data:`ndmpc.control.policy.MODES` index; -1 in the record: not flown).
@@ -50,6 +52,8 @@ class Diagnostics:
     recovery: bool = _diag(False, "?", False)
     last_resort: bool = _diag(False, "?", False)
     neighbours: int = _diag(0, "i4", -1)
+    obstacles: int = _diag(0, "i4", -1)
+    detour: bool = _diag(False, "?", False)
     dropped: int = _diag(0, "i4", 0)
     iterations: int = _diag(0, "i4", 0)
     mode: int = _diag(0, "i1", -1)

@@ -11,6 +11,8 @@ must stay ``r`` away from the other's.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ndmpc.model import clip_to_limits, fallback_plan
@@ -25,8 +27,29 @@ def own_track(plan: np.ndarray) -> np.ndarray:
     return np.vstack([np.zeros(2), np.cumsum(steps, axis=0)])
 
 
+@dataclass(frozen=True)
+class ObstacleRows:
+    """How the obstacle slots' rows are formed (:func:`ndmpc.control.problem.robust_collision_rows`).
+
+    Attributes
+    ----------
+    ext : (n, 2) each slot's segment from its point (0 for a vehicle or a disc) [m; own frame].
+    first : the first obstacle slot (the vehicles' before it).
+    step_change : the rows' ``delta`` (:func:`ndmpc.control.problem.step_change_m`) [m].
+    """
+
+    ext: np.ndarray
+    first: int
+    step_change: float
+
+
 def clearance(
-    plan: np.ndarray, others_pos: np.ndarray, others_r: np.ndarray, active: np.ndarray, lookahead: int = 0
+    plan: np.ndarray,
+    others_pos: np.ndarray,
+    others_r: np.ndarray,
+    active: np.ndarray,
+    lookahead: int = 0,
+    obstacles: ObstacleRows | None = None,
 ) -> np.ndarray:
     """Per step h = 1..p, the least ``|M| - L/2 - r`` over the active others (module docstring;
     ``>= 0``: the segment is clear); +inf where there is no active other. With ``lookahead``
@@ -40,6 +63,7 @@ def clearance(
     others_r : (n, p) radii [m].
     active : (n,) 1 for a vehicle of the collision set.
     lookahead : ``options.lookahead_samples`` (0: no look-ahead).
+    obstacles : the obstacle slots' rows (SPEC 9); None: every slot is a vehicle's.
     """
     p = plan.shape[0]
     on = np.asarray(active) > 0.5
@@ -49,11 +73,33 @@ def clearance(
     mid = 0.5 * (rel[:, 1:] + rel[:, :-1])
     chord = rel[:, 1:] - rel[:, :-1]
     gap = np.linalg.norm(mid, axis=-1) - 0.5 * np.linalg.norm(chord, axis=-1) - others_r[on]
+    e = np.zeros((int(on.sum()), 1, 2)) if obstacles is None else np.asarray(obstacles.ext, dtype=float)[on][:, None, :]
+    if obstacles is not None:  # obstacles: the step's end at sqrt(r^2 + (L + delta)^2/4)
+        ob = np.flatnonzero(on) >= obstacles.first
+        length = np.linalg.norm(chord, axis=-1)
+        reach = np.sqrt(others_r[on] ** 2 + 0.25 * (length + obstacles.step_change) ** 2)
+        end = rel[:, 1:]
+        ob_gap = np.linalg.norm(end + _segment_t(-end, e)[..., None] * e, axis=-1) - reach
+        now = rel[:, 0]  # and where it is now, for the first step
+        ob_gap[:, 0] = np.minimum(
+            ob_gap[:, 0],
+            np.linalg.norm(now + _segment_t(-now, e[:, 0])[:, None] * e[:, 0], axis=-1)
+            - np.sqrt(others_r[on][:, 0] ** 2 + 0.25 * length[:, 0] ** 2),
+        )
+        gap = np.where(ob[:, None], ob_gap, gap)
     gap = gap.min(axis=0)
     if lookahead:
-        ahead = lookahead_distance(rel[:, -1], chord[:, -1], lookahead) - others_r[on][:, -1]
+        start = rel[:, -1] + _segment_t(-rel[:, -1], e[:, 0])[:, None] * e[:, 0]
+        ahead = lookahead_distance(start, chord[:, -1], lookahead) - others_r[on][:, -1]
         gap[-1] = min(gap[-1], float(ahead.min()))
     return gap
+
+
+def _segment_t(w: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """Where along segments ``e`` (..., 2) points ``w`` (..., 2) are nearest, in 0..1."""
+    length2 = np.einsum("...c,...c->...", e, e)
+    dot = np.einsum("...c,...c->...", w, np.broadcast_to(e, w.shape))
+    return np.clip(dot / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
 
 
 def lookahead_distance(start: np.ndarray, step: np.ndarray, samples: int) -> np.ndarray:
@@ -93,12 +139,17 @@ def last_resort_plan(
     others_r: np.ndarray,
     active: np.ndarray,
     lookahead: int = 0,
+    obstacles: ObstacleRows | None = None,
 ) -> tuple[str, np.ndarray]:
     """The braking plan that stays clearest of the others (the first of :func:`braking_plans`
     whose every segment, and look-ahead (:func:`clearance`), is clear, else the one with the
     largest least clearance)."""
     scored = [
-        (name, plan, float(clearance(plan, others_pos, others_r, active, lookahead).min()))
+        (
+            name,
+            plan,
+            float(clearance(plan, others_pos, others_r, active, lookahead, obstacles).min()),
+        )
         for name, plan in braking_plans(previous_plan, u_applied, u_max, du_max)
     ]
     clear = [(name, plan) for name, plan, gap in scored if gap >= 0]

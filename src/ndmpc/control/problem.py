@@ -20,9 +20,10 @@ others_u         (n, p, 4)  l's inputs over the horizon (only with ``collision: 
 Constraints ``g`` in order: rate (p x 4, linear), contraction (p), collision (n or n x p).
 
 **robust** (SPEC 7). ``x = [U, a, s, t (p)]`` and, for the recovery stage, ``sigma (p)`` after
-them; ``t_h >= 0`` relaxes the contraction row h by an exact penalty (``W_CONTRACTION t_h`` in
-the cost, zero whenever (25d) can be met), ``sigma_h >= 0`` every collision row of step h
-(``W_SEPARATION sigma_h``: the recovery stage restores separation as fast as the limits allow).
+them (``2 p`` with obstacles: the vehicles' rows' slacks, then the obstacles'); ``t_h >= 0``
+relaxes the contraction row h by an exact penalty (``W_CONTRACTION t_h`` in the cost, zero
+whenever (25d) can be met), ``sigma_h >= 0`` every collision row of step h (``W_SEPARATION
+sigma_h``: the recovery stage restores separation as fast as the limits allow).
 The parameters replace ``others_d``/``others_u`` by the others' predicted path and margins:
 
 ===============  ============  ==================================================================
@@ -85,7 +86,8 @@ class ProblemShape:
     """What the NLP's structure depends on (the compiled artefact is cached by this).
 
     ``collision`` is ``one_step`` or ``horizon`` (paper) or ``robust``; ``stage`` is
-    ``nominal`` or ``recovery`` (robust only).
+    ``nominal`` or ``recovery`` (robust only); ``n_obstacles`` obstacle slots follow the
+    ``n_others`` vehicle slots (robust only, SPEC 9).
     """
 
     horizon: int
@@ -93,14 +95,24 @@ class ProblemShape:
     effort_reference: str
     collision: str
     stage: str = "nominal"
+    n_obstacles: int = 0
 
     @property
     def robust(self) -> bool:
         return self.collision == "robust"
 
     @property
+    def n_sigma(self) -> int:
+        """The recovery stage's slacks: one a step for the vehicles' rows and, with obstacles,
+        one a step for theirs (a slack shared with a vehicle's conflict would let a vehicle cut
+        through a wall for free)."""
+        if self.stage != "recovery":
+            return 0
+        return self.horizon * (2 if self.n_obstacles else 1)
+
+    @property
     def n_x(self) -> int:
-        extra = (self.horizon if self.robust else 0) + (self.horizon if self.stage == "recovery" else 0)
+        extra = (self.horizon if self.robust else 0) + self.n_sigma
         return 4 * self.horizon + 8 + extra
 
     @property
@@ -111,7 +123,7 @@ class ProblemShape:
         if self.robust:
             out["t"] = slice(4 * p + 8, 5 * p + 8)
         if self.stage == "recovery":
-            out["sigma"] = slice(5 * p + 8, 6 * p + 8)
+            out["sigma"] = slice(5 * p + 8, 5 * p + 8 + self.n_sigma)
         return out
 
 
@@ -145,10 +157,17 @@ class LocalProblem:
         others_pos: np.ndarray | None = None,
         others_r: np.ndarray | None = None,
         root: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
+        obstacles_ext: np.ndarray | None = None,
     ) -> np.ndarray:
         """Pack the information of sample k into the parameter vector (shapes as the tables;
         ``root`` is ``(root_d0, root_des, u_root, root_on)``)."""
-        given = {"others_d": others_d, "others_u": others_u, "others_pos": others_pos, "others_r": others_r}
+        given = {
+            "others_d": others_d,
+            "others_u": others_u,
+            "others_pos": others_pos,
+            "others_r": others_r,
+            "obstacles_ext": obstacles_ext,
+        }
         if root is not None:
             given.update(zip(("root_d0", "root_des", "u_root", "root_on"), root, strict=True))
         parts = {
@@ -278,10 +297,10 @@ def tracking_cost(scenario: Scenario, root_d: list[ca.SX], root_des: ca.SX, angl
     return f
 
 
-def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal") -> LocalProblem:
-    """Build the NLP (25) for one agent that knows ``n_others`` other vehicles, in the
-    scenario's formulation (``stage``: ``nominal``, or ``recovery`` for the robust one's
-    separation-restoring solve).
+def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", n_obstacles: int = 0) -> LocalProblem:
+    """Build the NLP (25) for one agent that knows ``n_others`` other vehicles (and, robust,
+    ``n_obstacles`` obstacles), in the scenario's formulation (``stage``: ``nominal``, or
+    ``recovery`` for the robust one's separation-restoring solve).
 
     Weights, limits and distances come from the scenario and are baked into the expressions;
     everything that changes from sample to sample is a parameter.
@@ -290,13 +309,15 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal") 
         raise ValueError(f"stage {stage!r}: the {scenario.options.formulation} formulation has no such stage")
     p_h = scenario.horizon
     collision = "robust" if scenario.robust else scenario.options.collision
-    shape = ProblemShape(p_h, n_others, scenario.effort_reference, collision, stage)
+    shape = ProblemShape(
+        p_h, n_others, scenario.effort_reference, collision, stage, n_obstacles if scenario.robust else 0
+    )
 
     U = ca.SX.sym("U", 4, p_h)  # column h is u[k+h|k]
     a = ca.SX.sym("a", 4)
     s = ca.SX.sym("s", 4)
     t = ca.SX.sym("t", p_h) if shape.robust else None
-    sigma = ca.SX.sym("sigma", p_h) if stage == "recovery" else None
+    sigma = ca.SX.sym("sigma", shape.n_sigma) if stage == "recovery" else None
     x = ca.vertcat(ca.reshape(U, -1, 1), a, s, *([t] if t is not None else []), *([sigma] if sigma is not None else []))
     slices = parameter_slices(shape)
     P = ca.SX.sym("P", max(sl.stop for sl in slices.values()))
@@ -325,7 +346,7 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal") 
     if shape.robust:
         f += W_CONTRACTION * ca.sum1(t) + W_SLACK_CURVATURE * ca.sumsqr(t)
         f += par("root_on") * scenario.options.root_weight * tracking_cost(scenario, root_d, par("root_des"), angles)
-        g_coll = robust_collision_rows(scenario, shape, U, par, sigma) if n_others else []
+        g_coll = robust_collision_rows(scenario, shape, U, par, sigma) if n_others + shape.n_obstacles else []
         if sigma is not None:
             f += W_SEPARATION * ca.sum1(sigma) + W_SLACK_CURVATURE * ca.sumsqr(sigma)
     else:
@@ -352,15 +373,18 @@ def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
     p_h, n = shape.horizon, shape.n_others
     names_sizes = [("d0", 4), ("d_des", 4), ("u_leader", 4 * p_h), ("u_applied", 4), ("u_prev_plan", 4 * (p_h - 1))]
     if shape.robust:
+        slots = n + shape.n_obstacles
         names_sizes += [
             ("root_d0", 4),
             ("root_des", 4),
             ("u_root", 4 * p_h),
             ("root_on", 1),
-            ("others_pos", 2 * (p_h + 1) * n),
-            ("others_r", p_h * n),
-            ("others_active", n),
+            ("others_pos", 2 * (p_h + 1) * slots),
+            ("others_r", p_h * slots),
+            ("others_active", slots),
         ]
+        if shape.n_obstacles:
+            names_sizes.append(("obstacles_ext", 2 * shape.n_obstacles))
     else:
         names_sizes += [("others_d", 4 * n), ("others_active", n)]
         if shape.collision == "horizon":
@@ -422,29 +446,73 @@ def own_positions(U: ca.SX) -> list[ca.SX]:
 def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par, sigma: ca.SX | None) -> list[ca.SX]:
     """The robust formulation's collision rows (each ``>= 0``), l by l and step by step:
     ``|M| - L/2 - r_lh (+ sigma_h)``, the segment between samples h-1 and h kept clear (module
-    docstring), against l's predicted path ``others_pos`` with radius ``others_r``."""
+    docstring), against l's predicted path ``others_pos`` with radius ``others_r``.
+
+    An obstacle slot (after the ``n_others`` vehicles') holds a segment, ``obstacles_ext`` from
+    the point its path gives (0: a disc), and one row a step: the step's end at least
+    ``sqrt(r^2 + (L + delta)^2 / 4)`` from the obstacle's segment, ``L`` the step's length and
+    ``delta`` (:func:`step_change_m`) the most a step's length can exceed the one before; and for
+    the first step one more, where the vehicle is now at ``sqrt(r^2 + L^2/4)``. Both ends of
+    every step of length ``L`` are then at least ``sqrt(r^2 + L^2/4)`` away (the first end by
+    the row before), and so no point between them comes within
+    ``r``: were one within ``r`` of some point c of the obstacle, the end nearer to c's foot on
+    the step would be within ``sqrt(r^2 + L^2/4)`` of c. ``|M| - L/2`` would hold too, but a
+    vehicle pressed against a wall by a place behind it could then slide along the wall only
+    where the pull along it exceeds half the push into it (seen: stuck at a slanted wall's end);
+    this bound costs a sliding vehicle about ``(L + delta)^2 / 8r`` of room, not ``L/2``. Its
+    look-ahead row takes the segment's point nearest the horizon's end as the point that
+    moves."""
     n, p_h = shape.n_others, shape.horizon
-    pos = ca.reshape(par("others_pos"), 2 * (p_h + 1), n)  # column l: x0, y0, x1, y1, ...
-    radius = ca.reshape(par("others_r"), p_h, n)
+    slots = n + shape.n_obstacles
+    pos = ca.reshape(par("others_pos"), 2 * (p_h + 1), slots)  # column l: x0, y0, x1, y1, ...
+    radius = ca.reshape(par("others_r"), p_h, slots)
     active = par("others_active")
+    ext = ca.reshape(par("obstacles_ext"), 2, shape.n_obstacles) if shape.n_obstacles else None
     own = own_positions(U)
     lookahead = scenario.options.lookahead_samples
+    delta = step_change_m(scenario)
     rows = []
-    for l in range(n):
+    for l in range(slots):
         rel = [pos[2 * h : 2 * h + 2, l] - own[h] for h in range(p_h + 1)]
+        e = ext[:, l - n] if l >= n else None
         for h in range(1, p_h + 1):
-            mid = 0.5 * (rel[h - 1] + rel[h])
             chord = rel[h] - rel[h - 1]
-            row = ca.sqrt(ca.sumsqr(mid) + _DIST_EPS) - 0.5 * ca.sqrt(ca.sumsqr(chord) + _DIST_EPS) - radius[h - 1, l]
-            if sigma is not None:
-                row = row + sigma[h - 1]
-            rows.append(active[l] * row)
+            if e is None:  # a vehicle: |M| - L/2 >= r
+                mid = 0.5 * (rel[h - 1] + rel[h])
+                row = (
+                    ca.sqrt(ca.sumsqr(mid) + _DIST_EPS) - 0.5 * ca.sqrt(ca.sumsqr(chord) + _DIST_EPS) - radius[h - 1, l]
+                )
+                rows.append(active[l] * (row if sigma is None else row + sigma[h - 1]))
+                continue
+            # an obstacle: the step's end at sqrt(r^2 + (L + delta)^2 / 4) from it (docstring)
+            length = ca.sqrt(ca.sumsqr(chord) + _DIST_EPS)
+            ends = [(rel[h], delta)] if h > 1 else [(rel[0], 0.0), (rel[1], delta)]  # now: this step's own
+            for end, extra in ends:
+                near = end + _segment_t(-end, e) * e  # from the vehicle to the obstacle's nearest point
+                row = ca.sqrt(ca.sumsqr(near) + _DIST_EPS) - ca.sqrt(
+                    radius[h - 1, l] ** 2 + 0.25 * (length + extra) ** 2
+                )
+                rows.append(active[l] * (row if sigma is None else row + sigma[p_h + h - 1]))
         if lookahead:
-            row = lookahead_distance(rel[p_h], rel[p_h] - rel[p_h - 1], lookahead) - radius[p_h - 1, l]
+            start = rel[p_h] if e is None else rel[p_h] + _segment_t(-rel[p_h], e) * e
+            row = lookahead_distance(start, rel[p_h] - rel[p_h - 1], lookahead) - radius[p_h - 1, l]
             if sigma is not None:
-                row = row + sigma[p_h - 1]
+                row = row + sigma[p_h - 1 + (p_h if e is not None else 0)]
             rows.append(active[l] * row)
     return rows
+
+
+def step_change_m(scenario: Scenario) -> float:
+    """The most a vehicle's horizontal step can be longer than its step before [m]: the rate
+    limit's ``|Ts^2 a_max_xy|`` plus the turn of a step at top speed by the largest yaw step,
+    ``|u_max_xy| u_max_psi``."""
+    return float(np.hypot(*scenario.du_max[:2]) + scenario.speed_xy * scenario.u_max[3])
+
+
+def _segment_t(w: ca.SX, e: ca.SX) -> ca.SX:
+    """Where along the segment ``e`` (2,) the point ``w`` (2,) (relative to its first end) is
+    nearest, in 0..1 (0 for a point: ``e = 0``)."""
+    return ca.fmin(1, ca.fmax(0, ca.dot(w, e) / (ca.sumsqr(e) + _DIST_EPS)))
 
 
 def lookahead_distance(start: ca.SX, step: ca.SX, samples: int) -> ca.SX:

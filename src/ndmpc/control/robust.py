@@ -55,6 +55,24 @@ class OthersAhead:
     ids: tuple[int, ...]
     neighbours: int
     dropped: int
+    obstacles: int = 0
+    ext: np.ndarray | None = None
+
+    def with_obstacles(self, view) -> OthersAhead:
+        """These vehicles' slots followed by the obstacle slots of ``view``
+        (:class:`ndmpc.control.obstacles.ObstaclesAhead`): the problem's rows treat both alike;
+        ``obstacles`` counts those in reach, ``ext`` (n, 2) holds each slot's segment (0 for a
+        vehicle or a disc; :func:`ndmpc.control.problem.robust_collision_rows`)."""
+        return OthersAhead(
+            np.concatenate([self.pos, view.pos]),
+            np.concatenate([self.radius, view.radius]),
+            np.concatenate([self.active, view.active]),
+            self.ids,
+            self.neighbours,
+            self.dropped,
+            view.in_reach,
+            np.concatenate([np.zeros((self.pos.shape[0], 2)), view.ext]),
+        )
 
 
 CLOSING_MIN = 0.5  #: closing speed above which the right-hand rule applies [m per sample]

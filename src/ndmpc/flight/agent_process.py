@@ -47,7 +47,7 @@ def run(
 
     def step(k: int, q: np.ndarray, u_applied: np.ndarray, delivered: list[Broadcast]) -> StateMessage:
         dec = agent.step(k, q, u_applied, delivered)
-        return StateMessage(Broadcast(vid, k, q, dec.plan), dec.diagnostics)
+        return StateMessage(Broadcast(vid, k, dec.q, dec.plan, dec.drift), dec.diagnostics)
 
     cpu0 = time.process_time()
     with open_session(session) as zs:

@@ -61,14 +61,15 @@ def simulate(
             break
         due = plant.network.due(k)
         q = plant.q
+        told = plant.measured  # each agent's configuration as it is told (the truth, but for the plant's noise)
         states = {VIRTUAL_LEADER_ID: Broadcast(VIRTUAL_LEADER_ID, k, q[0].copy(), leader.plan(k))}
         diagnostics = {}
         for n, vid in enumerate(scenario.ids, start=1):
             if vid in dead:  # no agent: the plant flies its vehicle on (out the last plan, then a hover)
                 plant.network.stats.undeliverable += len(due.get(vid, ()))
                 continue
-            dec = agents[vid].step(k, q[n], plant.u_applied[n], due.get(vid, ()))
-            states[vid] = Broadcast(vid, k, q[n].copy(), dec.plan.copy())
+            dec = agents[vid].step(k, told[n], plant.u_applied[n], due.get(vid, ()))
+            states[vid] = Broadcast(vid, k, dec.q.copy(), dec.plan.copy(), dec.drift)
             diagnostics[vid] = dec.diagnostics
         plant.close(k, states, diagnostics, gone=dead)
         if progress is not None:

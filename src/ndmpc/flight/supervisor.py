@@ -40,13 +40,17 @@ import zenoh
 
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
+from ndmpc.bus.dataplane import DataPlane, Hearing
+from ndmpc.bus.endpoint import EndpointStats
 from ndmpc.bus.messages import (
     BadMessage,
     Received,
     StateMessage,
     decode_state,
+    encode_state,
     encode_stop,
     encode_tick,
+    state_digest,
 )
 from ndmpc.bus.session import alive_tokens, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
@@ -211,7 +215,16 @@ class Supervisor:
     def open(self, startup_timeout_s: float) -> None:
         t0 = time.monotonic()
         s = self.session
-        self._sub = s.declare_subscriber(keys.state(self.run, "*", "*"), self._on_state)
+        # REMOTE: the moving obstacles' states it publishes itself are not handed back to it
+        self._sub = s.declare_subscriber(
+            keys.state(self.run, "*", "*"), self._on_state, allowed_origin=zenoh.Locality.REMOTE
+        )
+        self._obstacle_planes = [
+            DataPlane(
+                s, run=self.run, vid=oid, hearing=Hearing.publisher(self.sc), auth=self.auth, stats=EndpointStats()
+            )
+            for oid in self.plant.obstacles.ids
+        ]
         self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids if vid not in self.dead}
         self._stop = publisher(s, keys.stop(self.run))
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0, self.sid))
@@ -291,6 +304,8 @@ class Supervisor:
             peers = [self._peers] if hasattr(self, "_peers") else []
             for h in (*peers, self._token, self._sub, self._stop, *self._ticks.values()):
                 h.undeclare()
+            for plane in getattr(self, "_obstacle_planes", ()):
+                plane.close()
 
     # -- the clock --------------------------------------------------------------------------
     def _membership(self, k: int, rejoining: set[int]) -> None:
@@ -395,13 +410,13 @@ class Supervisor:
             named = None if real else [(b.vehicle, b.k, self._digests[(b.vehicle, b.k)]) for b in msgs]
             if vid in self._rejoining:  # catch up: the newest data of every vehicle it listens to
                 if named is not None:
-                    heard = self.net.audible(vid, world.q)
+                    heard = self.net.audible(vid, self.plant.positions)
                     named = [
                         (s, self._newest[s], self._digests[(s, self._newest[s])]) for s in heard if s in self._newest
                     ] + named
                 self._rejoining.discard(vid)
             payload = encode_tick(
-                self.run, vid, k, world.q[n], self.plant.u_applied[n], named, keys=self.auth, sid=self.sid
+                self.run, vid, k, self.plant.measured[n], self.plant.u_applied[n], named, keys=self.auth, sid=self.sid
             )
             self._ticks[vid].put(payload)
             self.stats.bytes_ticks += len(payload)
@@ -464,3 +479,12 @@ class Supervisor:
             {vid: m.diagnostics for vid, m in got.items() if vid != VIRTUAL_LEADER_ID},
             self.gone,
         )
+        self._publish_obstacles(k)
+
+    def _publish_obstacles(self, k: int) -> None:
+        """Send every moving obstacle's measured state of k (SPEC 9) under its cell's key, as
+        the supervisor's, and keep its digest for the ticks that deliver it."""
+        for plane, b in zip(self._obstacle_planes, self.plant.obstacle_states, strict=True):
+            payload = encode_state(self.run, StateMessage(b), keys=self.auth, sid=self.sid)
+            plane.publish(k, b.q, payload)
+            self._digests[(b.vehicle, k)] = state_digest(payload)

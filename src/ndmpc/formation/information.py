@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, Scenario
 from ndmpc.model import step
 
 
@@ -26,13 +26,17 @@ class Broadcast:
     vehicle : sender id (0 is V0).
     k : the sample the content belongs to.
     q : (4,) [m, m, m, rad; earth frame] configuration at k.
-    plan : (p, 4) [normalised; sender's body frame] ``u[k..k+p-1|k]``.
+    plan : (p, 4) [normalised; sender's body frame] ``u[k..k+p-1|k]``: how it will move.
+    drift : (4,) [normalised; sender's body frame] what it expects the world to add to its
+        command (its filter's estimate, :mod:`ndmpc.control.estimator`): its command is
+        ``plan[0] - drift``; None: nothing (the paper's model).
     """
 
     vehicle: int
     k: int
     q: np.ndarray
     plan: np.ndarray
+    drift: np.ndarray | None = None
 
 
 def plan_element(plan: np.ndarray, index: int) -> np.ndarray:
@@ -70,8 +74,12 @@ def prior_broadcast(vehicle: int, q0: np.ndarray, horizon: int) -> Broadcast:
 
 
 def priors(scenario: Scenario, sources: list[int]) -> dict[int, Broadcast]:
-    """:func:`prior_broadcast` of each source: everyone at rest at its start."""
+    """:func:`prior_broadcast` of each source: everyone at rest at its start (a moving obstacle
+    at the first point of its path: the scenario says where it starts, the network how it moves)."""
     starts = {VIRTUAL_LEADER_ID: scenario.leader.start, **{v.id: v.start for v in scenario.vehicles}}
+    for j, n in enumerate(scenario.moving_obstacles):
+        at = list(scenario.obstacles[n].path[0].at)
+        starts[OBSTACLE_ID_BASE + j] = (at + [0.0] * (3 - len(at)))[:3] + [0.0]
     return {s: prior_broadcast(s, np.asarray(starts[s]), scenario.horizon) for s in sources}
 
 

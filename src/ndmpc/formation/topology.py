@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, Scenario
 
 
 def ancestors(scenario: Scenario, vehicle_id: int) -> list[int]:
@@ -20,11 +20,13 @@ def ancestors(scenario: Scenario, vehicle_id: int) -> list[int]:
 
 
 def listens_to(scenario: Scenario, vehicle_id: int) -> list[int]:
-    """The vehicles whose broadcasts agent ``vehicle_id`` receives: every ancestor up to V0 (its
-    leader, and whom it may re-parent to) and every other vehicle (for the collision
-    constraint (21), l = 1..N, l != i)."""
+    """The senders whose broadcasts agent ``vehicle_id`` receives: every ancestor up to V0 (its
+    leader, and whom it may re-parent to), every other vehicle (for the collision
+    constraint (21), l = 1..N, l != i) and every moving obstacle (its measured state, sent by
+    the supervisor as :data:`~ndmpc.config.OBSTACLE_ID_BASE` + j; SPEC 9)."""
     others = [v for v in scenario.ids if v != vehicle_id]
-    return sorted({*ancestors(scenario, vehicle_id), *others})
+    obstacles = [OBSTACLE_ID_BASE + j for j in range(len(scenario.moving_obstacles))]
+    return sorted({*ancestors(scenario, vehicle_id), *others}) + obstacles
 
 
 def collision_set(own_xy: np.ndarray, known_xy: np.ndarray, reach_m: float) -> np.ndarray:

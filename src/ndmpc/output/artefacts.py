@@ -27,6 +27,6 @@ def write_artefacts(
     record.save(out / "trajectories.npz")
     write_metrics(metrics, out / "metrics.json")
     if record.steps >= 1:
-        figure3(record, out / "fig3.png")
+        figure3(record, out / "fig3.png", scenario)
         figure4(record, out / "fig4.png")
     return metrics

@@ -56,7 +56,8 @@ class Journal:
         self._file.write(_LEN.pack(len(raw)) + raw)
 
     def append(self, k: int, record: FlightRecord) -> None:
-        """Sample k of ``record``: ``q[k+1]``, ``u[k]``, ``plans[k]`` and each agent array's row."""
+        """Sample k of ``record``: ``q[k+1]``, ``u[k]``, ``plans[k]``, each agent array's row and
+        the world's (what the agents were told, the wind, the moving obstacles)."""
         self._frame(
             {
                 "k": k,
@@ -65,6 +66,12 @@ class Journal:
                 "u": _arr(record.u[k]),
                 "plans": _arr(record.plans[k]),
                 "agent": {name: _arr(record.agent[name][k]) for name in AGENT_ARRAYS},
+                "world": {
+                    "q_measured": _arr(record.q_measured[k]),
+                    "wind": _arr(record.wind[k]),
+                    "obstacle_track": _arr(record.obstacle_track[k + 1]),
+                    "obstacle_track0": _arr(record.obstacle_track[0]) if k == 0 else None,
+                },
             }
         )
         self._file.flush()  # in the OS's hands: a killed process loses nothing written
@@ -110,4 +117,10 @@ def read_journal(path: Path) -> tuple[Scenario, FlightRecord, dict[str, Any]]:
         rec.q[k + 1], rec.u[k], rec.plans[k] = _unarr(frame["q"]), _unarr(frame["u"]), _unarr(frame["plans"])
         for name, row in frame["agent"].items():
             rec.agent[name][k] = _unarr(row)
+        world = frame.get("world")  # absent from journals written before the world (SPEC 9, 10)
+        if world:
+            rec.q_measured[k], rec.wind[k] = _unarr(world["q_measured"]), _unarr(world["wind"])
+            rec.obstacle_track[k + 1] = _unarr(world["obstacle_track"])
+            if world["obstacle_track0"] is not None:
+                rec.obstacle_track[0] = _unarr(world["obstacle_track0"])
     return scenario, rec, {"run_id": header["run_id"], "samples": len(samples), "torn_bytes": len(data) - pos}

@@ -11,6 +11,7 @@ import numpy as np
 from ndmpc.config import Scenario
 from ndmpc.control.policy import MODES
 from ndmpc.model import horizontal_separations, wrap_angle
+from ndmpc.model.obstacles import clearances
 from ndmpc.output.record import FlightRecord
 from ndmpc.provenance import environment
 
@@ -99,6 +100,7 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
         },
         "faults": fault_metrics(record),
         "robust": robust_metrics(record, scenario),
+        **obstacle_metrics(record, scenario),
         "plant": {
             "clipped_inputs": int(record.clipped.sum()),
             "agents": {
@@ -106,10 +108,57 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
                 for n, v in enumerate(record.ids[1:])
                 if record.clipped[:, n].any()
             },
+            **disturbance_metrics(record, scenario),
         },
         "leader_heading_change_deg": float(np.degrees(psi0[-1] - psi0[0])),
         "wall_s": float(wall_s),
         "environment": environment(),
+    }
+
+
+def obstacle_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]:
+    """The obstacles' figures (SPEC 9): ``min_obstacle_clearance_m``, the least distance from a
+    vehicle's centre to an obstacle's surface over the flight, its samples and the segments
+    between them (:func:`ndmpc.model.obstacles.clearances`; a vehicle is safe while it is at
+    least ``d_safe / 2``, its own radius), its sample, the same per vehicle, and the samples
+    each agent flew detouring (the column behind V0), and the vehicles still detouring over the
+    last 10 samples (``blocked_at_the_end``: stuck behind an obstacle, a dead end or V0's own path
+    through one; ``ndmpc check`` warns of the latter)."""
+    K = record.steps
+    c = clearances(scenario, record.q[: K + 1, 1:])
+    worst = float(c.min()) if c.size else float("inf")
+    end = record.detour[max(0, K - END_WINDOW) : K]
+    stuck = [int(v) for n, v in enumerate(record.ids[1:]) if end.size and end[:, n].all()]
+    return {
+        "min_obstacle_clearance_m": worst,
+        "min_obstacle_clearance_step": int(np.unravel_index(np.argmin(c), c.shape)[0]) if np.isfinite(worst) else -1,
+        "obstacles": {
+            "count": len(scenario.obstacles),
+            "moving": len(scenario.moving_obstacles),
+            "clearance_m": {str(int(v)): float(c[:, n].min()) for n, v in enumerate(record.ids[1:])},
+            "detour_samples": {str(int(v)): int(record.detour[:, n].sum()) for n, v in enumerate(record.ids[1:])},
+            "blocked_at_the_end": stuck,
+        },
+    }
+
+
+def disturbance_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]:
+    """What the plant applied beyond the model (SPEC 10): the wind's mean and largest speed
+    [m/s], the localisation error's RMS and largest norm [m] (the configurations the agents
+    were told less the truth), and the declared lags [s]."""
+    K = record.steps
+    wind = np.linalg.norm(record.wind[:K], axis=1) if K else np.zeros(0)
+    told = record.q_measured[:K, 1:, :3] - record.q[:K, 1:, :3]
+    err = np.linalg.norm(told, axis=-1)
+    err = err[np.isfinite(err)]
+    lag = scenario.plant.velocity_lag_s
+    return {
+        "disturbed": scenario.plant.active,
+        "wind_mean_mps": float(wind.mean()) if wind.size else 0.0,
+        "wind_max_mps": float(wind.max()) if wind.size else 0.0,
+        "localisation_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else 0.0,
+        "localisation_max_m": float(err.max()) if err.size else 0.0,
+        "velocity_lag_s": list(lag) if lag is not None else None,
     }
 
 
@@ -212,12 +261,33 @@ def summary(metrics: dict, out: Path) -> str:
         f"  at the end (last {END_WINDOW} samples): {end_pos:.3f} m, {end_yaw:.3f} rad; {reformed}\n"
         f"  min separation {metrics['min_separation_m']:.2f} m; violations box {metrics['violations']['box']}, "
         f"rate {metrics['violations']['rate']}\n"
-        f"  solves {s['solves']}, failures {s['failures']}, fallbacks {s['fallbacks']}, "
+        + _obstacle_line(metrics)
+        + f"  solves {s['solves']}, failures {s['failures']}, fallbacks {s['fallbacks']}, "
         f"deadline misses {s['deadline_misses']}, rescued {s['sqp_rescued_by_ipopt']}; "
         f"solve ms p50 {s['solve_ms']['p50']:.3f} p99 {s['solve_ms']['p99']:.3f}\n"
         + _faults_line(metrics)
         + _robust_line(metrics)
         + f"  artefacts in {out}/"
+    )
+
+
+def _obstacle_line(metrics: dict) -> str:
+    """The obstacles' line of :func:`summary` (empty without obstacles)."""
+    ob = metrics.get("obstacles", {})
+    if not ob.get("count"):
+        return ""
+    detours = sum(ob["detour_samples"].values())
+    stuck = ob.get("blocked_at_the_end", [])
+    blocked = (
+        f"  STUCK: {', '.join(f'V{v}' for v in stuck)} still blocked by an obstacle at the end (a dead end, "
+        f"or V0's path through one: ndmpc check says)\n"
+        if stuck
+        else ""
+    )
+    return (
+        f"  {ob['count']} obstacle(s) ({ob['moving']} moving): min clearance "
+        f"{metrics['min_obstacle_clearance_m']:.2f} m at sample {metrics['min_obstacle_clearance_step']}; "
+        f"{detours} detour sample(s)\n" + blocked
     )
 
 

@@ -18,6 +18,7 @@ matplotlib.use("Agg")  # files only: no display is needed or wanted
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ndmpc.config import Scenario, obstacle_extent
 from ndmpc.model import horizontal_separations
 from ndmpc.output.record import FlightRecord
 
@@ -43,8 +44,10 @@ def _finish(fig: Figure, path: str | Path | None) -> Figure | None:
     return None
 
 
-def figure3(record: FlightRecord, path: str | Path | None = None) -> Figure | None:
-    """Trajectories projected on the Y-X and X-Z planes, formation frozen at 0, K/2, K."""
+def figure3(record: FlightRecord, path: str | Path | None = None, scenario: Scenario | None = None) -> Figure | None:
+    """Trajectories projected on the Y-X and X-Z planes, formation frozen at 0, K/2, K; with
+    ``scenario``, its obstacles too (static ones filled, moving ones' tracks dotted, each
+    placed at the frozen samples)."""
     q = record.q
     ids = [int(v) for v in record.ids]
     colours = ["black", *_colours(len(ids) - 1)]
@@ -66,6 +69,8 @@ def figure3(record: FlightRecord, path: str | Path | None = None) -> Figure | No
                 m = row[lead]
                 ax_yx.plot(q[k, [n, m], 1], q[k, [n, m], 0], ":", color="grey", lw=0.8)
         ax_yx.annotate(f"k={k}", (q[k, 0, 1], q[k, 0, 0]), textcoords="offset points", xytext=(6, 6), fontsize=8)
+    if scenario is not None and scenario.obstacles:
+        _draw_obstacles(ax_yx, ax_xz, scenario, record)
     ax_yx.set_xlabel("y [m]")
     ax_yx.set_ylabel("x [m]")
     ax_yx.set_title("(a) trajectories projected on the Y-X plane")
@@ -80,6 +85,56 @@ def figure3(record: FlightRecord, path: str | Path | None = None) -> Figure | No
     fig.suptitle("Fig. 3: formation frozen at k = " + ", ".join(map(str, frozen_samples(record.steps))))
     fig.tight_layout()
     return _finish(fig, path)
+
+
+OBSTACLE_FACE = (0.55, 0.4, 0.3, 0.45)
+
+
+def _draw_obstacles(ax_yx, ax_xz, scenario: Scenario, record: FlightRecord) -> None:
+    """Fig. 3's obstacles: discs and walls on the Y-X plane (y right to left, as the axes),
+    their vertical extents on the X-Z plane."""
+    from matplotlib.patches import Circle, Polygon, Rectangle
+
+    z_top = float(np.nanmax(record.q[..., 2])) + 5.0
+    for ob in scenario.obstacles:
+        lo, hi = obstacle_extent(ob)
+        lo, hi = (0.0 if np.isinf(lo) else lo), (z_top if np.isinf(hi) else hi)
+        if ob.kind == "wall":
+            (x0, y0), (x1, y1) = ob.ends
+            n = np.array([-(y1 - y0), x1 - x0]) / np.hypot(x1 - x0, y1 - y0) * 0.5 * ob.thickness_m
+            corners = [(x0 + n[0], y0 + n[1]), (x1 + n[0], y1 + n[1]), (x1 - n[0], y1 - n[1]), (x0 - n[0], y0 - n[1])]
+            ax_yx.add_patch(Polygon([(y, x) for x, y in corners], closed=True, color=OBSTACLE_FACE, lw=0))
+            ax_xz.add_patch(
+                Rectangle(
+                    (min(x0, x1) - 0.5 * ob.thickness_m, lo),
+                    abs(x1 - x0) + ob.thickness_m,
+                    hi - lo,
+                    color=OBSTACLE_FACE,
+                    lw=0,
+                )
+            )
+            continue
+        if ob.moving:
+            j = scenario.moving_obstacles.index(ob_index(scenario, ob))
+            track = record.obstacle_track[:, j]
+            ax_yx.plot(track[:, 1], track[:, 0], ":", color=OBSTACLE_FACE[:3], lw=1.0)
+            places = [track[k] for k in frozen_samples(record.steps)]
+        else:
+            c = ob.center
+            places = [np.array([c[0], c[1], c[2] if ob.kind == "sphere" else 0.0])]
+        for at in places:
+            ax_yx.add_patch(Circle((at[1], at[0]), ob.radius_m, color=OBSTACLE_FACE, lw=0))
+            if ob.kind == "sphere":
+                ax_xz.add_patch(Circle((at[0], at[2]), ob.radius_m, color=OBSTACLE_FACE, lw=0))
+            else:
+                ax_xz.add_patch(
+                    Rectangle((at[0] - ob.radius_m, lo), 2 * ob.radius_m, hi - lo, color=OBSTACLE_FACE, lw=0)
+                )
+
+
+def ob_index(scenario: Scenario, ob) -> int:
+    """The index of ``ob`` in ``scenario.obstacles`` (by identity)."""
+    return next(n for n, o in enumerate(scenario.obstacles) if o is ob)
 
 
 def figure4(record: FlightRecord, path: str | Path | None = None) -> Figure | None:

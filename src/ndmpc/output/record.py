@@ -34,6 +34,10 @@ lost               (K, N)            distributed flight: the agent's process was
                                      flew the rest of its last plan, then hovered)
 clipped            (K, N)            distributed flight: the input received was beyond the vehicle's box
                                      or rate limits, and clipped to them
+q_measured         (K, N + 1, 4)     the configuration each agent was told at k (the truth with the
+                                     plant's localisation noise and bias, SPEC 10) [m, rad; earth frame]
+wind               (K, 3)            the wind applied over each sample [m/s; earth frame]
+obstacle_track     (K + 1, M, 3)     the moving obstacles' positions [m; earth frame] (SPEC 9)
 sample_time_s      ()                Ts [s]
 =================  ================  ===================================================================
 
@@ -57,7 +61,8 @@ from ndmpc.model import displacement, wrap_angle
 # per (sample, agent): a solve's diagnostics, then what the supervisor knows of each agent
 SUPERVISOR_ARRAYS = ("deadline_miss", "lost", "clipped")
 AGENT_ARRAYS = (*diagnostics.FIELDS, *SUPERVISOR_ARRAYS)  #: the (K, N) arrays of a record, per sample and agent
-ARRAYS = ("ids", "leaders", "q", "u", "plans", "d", "d_des", *AGENT_ARRAYS, "sample_time_s")
+WORLD_ARRAYS = ("q_measured", "wind", "obstacle_track")  #: what the plant did beyond the model (absent: nothing)
+ARRAYS = ("ids", "leaders", "q", "u", "plans", "d", "d_des", *AGENT_ARRAYS, *WORLD_ARRAYS, "sample_time_s")
 # absent from records made before them (loaded as unknown)
 FAULT_ARRAYS = (
     "mode",
@@ -70,6 +75,8 @@ FAULT_ARRAYS = (
     "last_resort",
     "neighbours",
     "dropped",
+    "obstacles",
+    "detour",
 )
 
 
@@ -87,6 +94,9 @@ class FlightRecord:
         plans: np.ndarray,
         d_des: np.ndarray,
         sample_time_s: float,
+        q_measured: np.ndarray | None = None,
+        wind: np.ndarray | None = None,
+        obstacle_track: np.ndarray | None = None,
         **agent: np.ndarray,
     ) -> None:
         unknown = set(agent) - set(AGENT_ARRAYS)
@@ -95,6 +105,10 @@ class FlightRecord:
             raise TypeError(f"FlightRecord: unknown arrays {sorted(unknown)}, missing {sorted(missing)}")
         self.ids, self.leaders, self.q, self.u, self.plans = ids, leaders, q, u, plans
         self.d_des, self.sample_time_s = d_des, sample_time_s
+        K = u.shape[0]
+        self.q_measured = q[:K].copy() if q_measured is None else q_measured
+        self.wind = np.zeros((K, 3)) if wind is None else wind
+        self.obstacle_track = np.zeros((K + 1, 0, 3)) if obstacle_track is None else obstacle_track
         self.agent: dict[str, np.ndarray] = {name: agent[name] for name in AGENT_ARRAYS}
 
     def __getattr__(self, name: str) -> np.ndarray:
@@ -107,6 +121,7 @@ class FlightRecord:
     def empty(cls, scenario: Scenario, steps: int | None = None) -> FlightRecord:
         """A record of ``steps`` samples (default: the scenario's) where nothing is known yet."""
         K = scenario.steps if steps is None else steps
+        m = len(scenario.moving_obstacles)
         n = len(scenario.vehicles)
         p = scenario.horizon
         leaders = np.array([-1, *[v.leader for v in scenario.vehicles]])
@@ -118,6 +133,9 @@ class FlightRecord:
             plans=np.full((K, n + 1, p, 4), np.nan),
             d_des=np.array([v.offset for v in scenario.vehicles], dtype=float),
             sample_time_s=scenario.sample_time_s,
+            q_measured=np.full((K, n + 1, 4), np.nan),
+            wind=np.zeros((K, 3)),
+            obstacle_track=np.full((K + 1, m, 3), np.nan),
             **unknown_agent_arrays(leaders, K),
         )
 
@@ -140,6 +158,9 @@ class FlightRecord:
             plans=self.plans[:steps],
             d_des=self.d_des,
             sample_time_s=self.sample_time_s,
+            q_measured=self.q_measured[:steps],
+            wind=self.wind[:steps],
+            obstacle_track=self.obstacle_track[: steps + 1],
             **{name: a[:steps] for name, a in self.agent.items()},
         )
 
@@ -160,7 +181,7 @@ class FlightRecord:
     def load(cls, path: str | Path) -> FlightRecord:
         with np.load(path) as z:
             kwargs: dict[str, Any] = {name: z[name] for name in ARRAYS if name != "d" and name in z}
-        missing = [name for name in ARRAYS if name != "d" and name not in kwargs]
+        missing = [name for name in ARRAYS if name != "d" and name not in kwargs and name not in WORLD_ARRAYS]
         if set(missing) - set(FAULT_ARRAYS):
             raise ValueError(f"{path}: not a flight record (no {', '.join(missing)})")
         if missing:  # a record from before the fault arrays: nothing known about them

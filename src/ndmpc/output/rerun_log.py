@@ -20,8 +20,15 @@ Entities (timelines ``step`` = k and ``time`` = k Ts):
   nominal, predict, hold, reparent, gone) and, with the robust formulation, ``modes/solve/Vi``
   (nominal, relaxed, recovery, last resort, gone);
 - ``events``: one text log, a line at every switch of mode or of the vehicle followed, when a
-  process is lost or rejoins, and when a robust solve leaves nominal;
+  process is lost or rejoins, when a robust solve leaves nominal, and when a vehicle starts or
+  ends a detour around an obstacle;
 - ``summary``: the flight's metrics as a text document, at the end;
+- with obstacles (SPEC 9): ``world/obstacles/static`` (cylinders, spheres, walls: static),
+  ``world/obstacles/moving`` (moving ones, at each sample) and ``safety/obstacle_clearance/Vi``
+  (each vehicle's distance to the nearest obstacle's surface at k and on to k + 1);
+- with the plant's disturbances (SPEC 10): ``plant/wind/{x,y,z}`` [m/s] and ``world/wind`` (an
+  arrow at V0, 10 x the wind), and ``world/measured`` (what each agent was told of its
+  position, with its error ``plant/localisation_m/Vi``);
 - beyond :data:`~ndmpc.output.plots.PANELS_UP_TO` followers, also ``errors/position/*`` and
   ``errors/yaw/*`` (the worst, median, 10 % and 90 % of the followers' errors ``|d - d~|``
   at k) and ``errors/depth/d<n>`` (the median position error of depth n of the leader tree).
@@ -46,12 +53,13 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from ndmpc.config import Scenario
+from ndmpc.config import Obstacle, Scenario, obstacle_extent
 from ndmpc.control.diagnostics import SOLVE_KINDS, solve_kind
 from ndmpc.control.policy import MODES
 from ndmpc.formation.reference import reference_trajectory
 from ndmpc.formation.topology import ancestors
 from ndmpc.model import displacement, horizontal_separations, rollout, wrap_angle
+from ndmpc.model.obstacles import clearances
 from ndmpc.output.plots import PANELS_UP_TO
 from ndmpc.output.record import FlightRecord
 
@@ -115,8 +123,9 @@ def _plot(name: str, origin: str) -> rrb.TimeSeriesView:
 BANDS = ("worst", "p90", "median", "p10")  # the summary series of errors/position and errors/yaw
 
 
-def blueprint(ids: list[int], *, robust: bool = False) -> rrb.Blueprint:
-    """The layout of a flight of vehicles ``ids`` (its followers; no view without one)."""
+def blueprint(ids: list[int], *, robust: bool = False, obstacles: bool = False, plant: bool = False) -> rrb.Blueprint:
+    """The layout of a flight of vehicles ``ids`` (its followers; no view without one), with the
+    obstacles' clearance plot and the plant's plots where the flight has them."""
     if not ids:
         return rrb.Blueprint()
     if len(ids) > PANELS_UP_TO:
@@ -143,7 +152,15 @@ def blueprint(ids: list[int], *, robust: bool = False) -> rrb.Blueprint:
             rrb.Vertical(
                 errors,
                 rrb.Horizontal(
-                    _plot("solve [ms]", "solver"), _plot("data age [k]", "network"), _plot("min sep. [m]", "safety")
+                    _plot("solve [ms]", "solver"),
+                    _plot("data age [k]", "network"),
+                    _plot("min sep. [m]", "safety/min_separation_m"),
+                    *([_plot("obstacle clearance [m]", "safety/obstacle_clearance")] if obstacles else []),
+                    *(
+                        [_plot("wind [m/s]", "plant/wind"), _plot("localisation error [m]", "plant/localisation_m")]
+                        if plant
+                        else []
+                    ),
                 ),
                 rrb.Horizontal(*timelines),
                 row_shares=[4, 2, 2],
@@ -177,6 +194,7 @@ class Recorder:
         self._drained = False
         self._state: dict[int, tuple[int, int]] = {}  # agent -> (mode shown, vehicle followed)
         self._kind: dict[int, int] = {}  # agent -> robust solve kind shown last
+        self._detour: dict[int, bool] = {}  # agent -> detouring (SPEC 9) shown last
         self.errors = 0  # samples the viewer side failed to log (reported in metrics.json)
         self.last_error = ""
         if not enabled:
@@ -188,7 +206,9 @@ class Recorder:
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         if connect:
             sinks.append(rr.GrpcSink(connect))
-        bp = blueprint(scenario.ids, robust=scenario.robust)
+        bp = blueprint(
+            scenario.ids, robust=scenario.robust, obstacles=bool(scenario.obstacles), plant=scenario.plant.active
+        )
         if spawn:
             self.stream.spawn(connect=False)
             sinks.append(rr.GrpcSink())
@@ -239,6 +259,7 @@ class Recorder:
                     static=True,
                 )
         s.log("safety/min_separation_m", rr.SeriesLines(colors=[V0_COLOUR], names="min separation"), static=True)
+        self._static_world()
         self._depth = np.array([len(ancestors(self.sc, v)) for v in self.sc.ids])
         if len(self.sc.ids) > PANELS_UP_TO:
             shades = {"worst": (230, 80, 60), "p90": (120, 160, 230), "median": (40, 110, 220), "p10": (120, 160, 230)}
@@ -253,14 +274,36 @@ class Recorder:
                     static=True,
                 )
 
+    def _static_world(self) -> None:
+        """The static obstacles, and the series styles of the obstacles' and the plant's plots."""
+        s, sc = self.stream, self.sc
+        static = [ob for ob in sc.obstacles if not ob.moving]
+        top = float(max([sc.leader.start[2], *(v.start[2] for v in sc.vehicles)])) + 20.0
+        for kind, archetype in _obstacle_archetypes(static, top).items():
+            s.log(f"world/obstacles/static/{kind}", archetype, static=True)
+        for v in sc.vehicles:
+            c = colour(v.id)
+            if sc.obstacles:
+                s.log(f"safety/obstacle_clearance/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id}"), static=True)
+            if sc.plant.active:
+                s.log(f"plant/localisation_m/V{v.id}", rr.SeriesLines(colors=[c], names=f"V{v.id}"), static=True)
+        if sc.plant.active:
+            for comp, c in zip("xyz", ((230, 80, 60), (60, 200, 90), (80, 140, 230)), strict=True):
+                s.log(f"plant/wind/{comp}", rr.SeriesLines(colors=[c], names=f"wind {comp}"), static=True)
+
     # -- producer side (supervisor loop) ---------------------------------------------------
     def sample(self, k: int, record: FlightRecord) -> None:
         if not self.enabled or self._drained:
             return
         lo = max(0, k + 1 - TRAIL)
         kind = solve_kind(record.relaxed[k], record.recovery[k], record.last_resort[k])
-        faults = np.stack([record.mode[k], record.followed[k], record.leader_age[k], record.lost[k], kind]).astype(int)
-        self._queue.put((k, record.q[lo : k + 2].copy(), record.plans[k].copy(), record.solve_ms[k].copy(), faults))
+        faults = np.stack(
+            [record.mode[k], record.followed[k], record.leader_age[k], record.lost[k], kind, record.detour[k]]
+        ).astype(int)
+        world = (record.obstacle_track[k].copy(), record.q_measured[k].copy(), record.wind[k].copy())
+        self._queue.put(
+            (k, record.q[lo : k + 2].copy(), record.plans[k].copy(), record.solve_ms[k].copy(), faults, world)
+        )
 
     # -- consumer side ---------------------------------------------------------------------
     def _run(self) -> None:
@@ -274,9 +317,18 @@ class Recorder:
                 self.errors += 1
                 self.last_error = repr(err)
 
-    def _log(self, k: int, q_hist: np.ndarray, plans: np.ndarray, solve_ms: np.ndarray, faults: np.ndarray) -> None:
-        """``faults`` (5, N): mode, vehicle followed, leader data age, lost, robust solve kind,
-        per agent at k."""
+    def _log(
+        self,
+        k: int,
+        q_hist: np.ndarray,
+        plans: np.ndarray,
+        solve_ms: np.ndarray,
+        faults: np.ndarray,
+        world: tuple[np.ndarray, np.ndarray, np.ndarray],
+    ) -> None:
+        """``faults`` (6, N): mode, vehicle followed, leader data age, lost, robust solve kind,
+        detour, per agent at k; ``world``: the moving obstacles' positions (M, 3), what the agents were
+        told (N + 1, 4) and the wind (3,) at k."""
         s, sc = self.stream, self.sc
         ids = [0, *sc.ids]
         row = {v: n for n, v in enumerate(ids)}
@@ -305,7 +357,11 @@ class Recorder:
                     s.log(f"displacement/{comp}/V{v.id}_desired", rr.Scalars(v.offset[c]))
             if np.isfinite(solve_ms[n]):
                 s.log(f"solver/solve_ms/V{v.id}", rr.Scalars(solve_ms[n]))
-            mode, followed, age, lost, kind = faults[:, n]
+            mode, followed, age, lost, kind, detour = faults[:, n]
+            if bool(detour) != self._detour.get(v.id, False):
+                say = "its way blocked: detour on V0's path" if detour else "its way clear: back to its place"
+                s.log("events", rr.TextLog(f"V{v.id}: {say}", level="WARN" if detour else "INFO"))
+                self._detour[v.id] = bool(detour)
             if age >= 0:
                 s.log(f"network/message_age/V{v.id}", rr.Scalars(age))
             shown = -1 if lost else int(mode)
@@ -327,6 +383,33 @@ class Recorder:
             s.log("safety/min_separation_m", rr.Scalars(horizontal_separations(q_k[1:]).min()))
         if len(sc.ids) > PANELS_UP_TO:
             self._log_error_bands(d)
+        self._log_world(q_hist[-2:], *world)
+
+    def _log_world(self, q_pair: np.ndarray, obstacles: np.ndarray, told: np.ndarray, wind: np.ndarray) -> None:
+        """The obstacles and the plant at k (module docstring); ``q_pair`` (2, N + 1, 4) the
+        configurations at k and k + 1."""
+        s, sc = self.stream, self.sc
+        if sc.moving_obstacles:
+            moving = [sc.obstacles[n] for n in sc.moving_obstacles]
+            top = float(q_pair[0, :, 2].max()) + 20.0
+            placed = [
+                ob.model_copy(update={"path": None, "center": list(at[: 3 if ob.kind == "sphere" else 2])})
+                for ob, at in zip(moving, obstacles, strict=True)
+            ]
+            for kind, archetype in _obstacle_archetypes(placed, top).items():
+                s.log(f"world/obstacles/moving/{kind}", archetype)
+        if sc.obstacles:
+            gap = clearances(sc, q_pair[:, 1:])[0]
+            for n, vid in enumerate(sc.ids):
+                s.log(f"safety/obstacle_clearance/V{vid}", rr.Scalars(float(gap[n])))
+        if sc.plant.active:
+            for c, comp in enumerate("xyz"):
+                s.log(f"plant/wind/{comp}", rr.Scalars(float(wind[c])))
+            s.log("world/wind", rr.Arrows3D(origins=[q_pair[0, 0, :3]], vectors=[10.0 * wind], colors=[[90, 200, 255]]))
+            err = np.linalg.norm(told[1:, :3] - q_pair[0, 1:, :3], axis=1)
+            for n, vid in enumerate(sc.ids):
+                s.log(f"plant/localisation_m/V{vid}", rr.Scalars(float(err[n])))
+            s.log("world/measured", rr.Points3D(told[1:, :3], radii=0.25, colors=[[255, 255, 255, 120]]))
 
     def _log_error_bands(self, d: np.ndarray) -> None:
         """The followers' errors at k in a few series (module docstring), from their
@@ -364,6 +447,46 @@ class Recorder:
         self.stream.disconnect()
 
     close = finish
+
+
+OBSTACLE_COLOUR = (170, 120, 90, 160)  # obstacles: translucent brown
+
+
+def _obstacle_archetypes(obstacles: list[Obstacle], top: float) -> dict[str, Any]:
+    """Rerun archetypes for placed obstacles (``center`` set), by kind: cylinders (an unbounded
+    extent drawn from 0 to ``top`` [m]), spheres as ellipsoids, walls as boxes (their round
+    ends left out)."""
+    out: dict[str, Any] = {}
+    cyl = [ob for ob in obstacles if ob.kind == "cylinder"]
+    if cyl:
+        ext = [obstacle_extent(ob) for ob in cyl]
+        lo = [max(0.0, a) if np.isinf(a) else a for a, _ in ext]
+        hi = [top if np.isinf(b) else b for _, b in ext]
+        out["cylinders"] = rr.Cylinders3D(
+            lengths=[h - l for l, h in zip(lo, hi, strict=True)],
+            radii=[ob.radius_m for ob in cyl],
+            centers=[[ob.center[0], ob.center[1], 0.5 * (l + h)] for ob, l, h in zip(cyl, lo, hi, strict=True)],
+            colors=[OBSTACLE_COLOUR],
+        )
+    sph = [ob for ob in obstacles if ob.kind == "sphere"]
+    if sph:
+        out["spheres"] = rr.Ellipsoids3D(
+            centers=[ob.center for ob in sph], half_sizes=[[ob.radius_m] * 3 for ob in sph], colors=[OBSTACLE_COLOUR]
+        )
+    walls = [ob for ob in obstacles if ob.kind == "wall"]
+    if walls:
+        centres, halves, angles = [], [], []
+        for ob in walls:
+            (x0, y0), (x1, y1) = ob.ends
+            lo, hi = obstacle_extent(ob)
+            lo, hi = (0.0 if np.isinf(lo) else lo), (top if np.isinf(hi) else hi)
+            centres.append([0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.5 * (lo + hi)])
+            halves.append([0.5 * float(np.hypot(x1 - x0, y1 - y0)), 0.5 * ob.thickness_m, 0.5 * (hi - lo)])
+            angles.append(rr.RotationAxisAngle(axis=[0, 0, 1], radians=float(np.arctan2(y1 - y0, x1 - x0))))
+        out["walls"] = rr.Boxes3D(
+            centers=centres, half_sizes=halves, rotation_axis_angles=angles, colors=[OBSTACLE_COLOUR]
+        )
+    return out
 
 
 def _switch_text(vid: int, before: tuple[int, int], now: tuple[int, int], age: int) -> str:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ndmpc.config import VIRTUAL_LEADER_ID, LinkFaults, Scenario
+from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, LinkFaults, Scenario
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.neighbourhood import within_listen_radius
 from ndmpc.formation.topology import ancestors, listens_to
@@ -72,7 +72,10 @@ class Network:
         self.seed = scenario.seed
         self.links: list[tuple[int, int]] = [(s, r) for r in scenario.ids for s in listens_to(scenario, r)]
         self.listen_radius_m = scenario.listen_radius_m
-        row = {vid: n for n, vid in enumerate([VIRTUAL_LEADER_ID, *scenario.ids])}  # the World's rows
+        # the rows of send()'s positions: the World's (V0, then the vehicles), then the moving obstacles
+        senders = [VIRTUAL_LEADER_ID, *scenario.ids]
+        senders += [OBSTACLE_ID_BASE + j for j in range(len(scenario.moving_obstacles))]
+        row = {vid: n for n, vid in enumerate(senders)}
         self.sender_row = np.array([row[s] for s, _ in self.links], dtype=int)
         self.receiver_row = np.array([row[r] for _, r in self.links], dtype=int)
         lineage = {r: set(ancestors(scenario, r)) for r in scenario.ids}
@@ -139,8 +142,9 @@ class Network:
         """Offer every broadcast of sample k to the links of its sender that are within hearing
         (all links of all senders in one array pass).
 
-        ``positions`` : (N + 1, 4) every vehicle's true configuration at k, in the World's rows
-        (V0 first, then the scenario's vehicles) [m, rad; earth frame].
+        ``positions`` : (N + 1 + M, 4) every vehicle's true configuration at k, in the World's
+        rows (V0 first, then the scenario's vehicles), then the M moving obstacles' [m, rad;
+        earth frame] (:attr:`ndmpc.plant.sample.Plant.positions`).
         """
         u = self._draws(k)  # every link's draws, heard or not: the network stays a function of the config
         sending = [b for b in broadcasts if b.vehicle in self.by_sender]

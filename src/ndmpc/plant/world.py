@@ -1,5 +1,6 @@
 """Ground truth, shared by the single-process and distributed flights: the kinematics (14)
-integrated for V0 and every vehicle."""
+integrated for V0 and every vehicle (with the velocities the plant flies and the wind's drift,
+:mod:`ndmpc.plant.disturbance`)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,10 @@ class World:
         self.q = np.array([scenario.leader.start] + [v.start for v in scenario.vehicles], dtype=float)
         self.k = 0
 
-    def apply(self, u: np.ndarray) -> None:
-        """Apply all inputs of the current sample together: ``u`` (N + 1, 4) [body frames]."""
+    def apply(self, u: np.ndarray, drift: np.ndarray | None = None) -> None:
+        """Apply all inputs of the current sample together: ``u`` (N + 1, 4) [body frames], the
+        velocities flown; ``drift`` (N + 1, 3) [m; earth frame] what the wind adds."""
         self.q = step(self.q, u)
+        if drift is not None:
+            self.q[:, :3] += drift
         self.k += 1

@@ -1,7 +1,9 @@
 """What a flight of the robustness suite must show (SPEC 7, the robust-flight issue), judged
 from its metrics and record: one function per question, and :func:`judge` for all of them.
 
-- **safe**: the minimum horizontal separation over the flight is at least ``d_safe``;
+- **safe**: the minimum horizontal separation over the flight is at least ``d_safe``, and no
+  vehicle came closer than ``d_safe / 2`` (its own radius) to an obstacle's surface, at a
+  sample or between two (``min_obstacle_clearance_m``, SPEC 9);
 - **no vehicle lost**: every follower (a dead agent's vehicle excepted: it hovers by design)
   is back in its place by the end of the flight: within 0.5 m and 0.3 rad over its last 10
   samples (:data:`ndmpc.output.metrics.END_WINDOW`), or, over a faulty network, within a tenth
@@ -61,7 +63,8 @@ def judge(metrics: dict[str, Any], scenario: Scenario) -> dict[str, Any]:
     """Every criterion of the module docstring, and ``passed`` when all hold."""
     lost = lost_vehicles(metrics, scenario)
     checks = {
-        "safe": metrics["min_separation_m"] >= scenario.safety.d_safe_m,
+        "safe": metrics["min_separation_m"] >= scenario.safety.d_safe_m
+        and metrics.get("min_obstacle_clearance_m", float("inf")) >= 0.5 * scenario.safety.d_safe_m,
         "no_vehicle_lost": not lost,
         "within_limits": metrics["violations"] == {"box": 0, "rate": 0},
         "rarely_desperate": metrics["robust"]["last_resort_fraction"] < LAST_RESORT_FRACTION,

@@ -9,7 +9,8 @@ holds for every nearby flight: :func:`perturbed_jobs` gives, for each job, the j
 - every vehicle's start moved horizontally and vertically by a seeded random vector whose
   length is log-uniform between :data:`START_SCALE_M` (a few micrometres to a centimetre), and
   its heading by a tenth of that in radians per metre (micro- to milliradians);
-- where the network is random (losses, jitter, bursts, duplicates, reorders), another seed.
+- where the network is random (losses, jitter, bursts, duplicates, reorders), another seed;
+- where the plant is (gusts, localisation noise: SPEC 10), another plant seed.
 
 V0's start and reference are the task, not a perturbation: they stay. A scenario passes when
 every one of its variants passes (:func:`scenario_verdicts`).
@@ -64,7 +65,17 @@ def perturb(scenario: dict[str, Any], variant: int, *, seed: int = 0) -> dict[st
         ]
     if random_network(data.get("network") or {}):
         data["seed"] = int(data.get("seed", 0)) + 7919 * variant  # a prime stride: no variant reuses another's
+    plant = data.get("plant") or {}
+    if random_plant(plant):  # the gusts' and the noise's draws too (SPEC 10)
+        base = plant.get("seed") if plant.get("seed") is not None else int(data.get("seed", 0))
+        data["plant"] = {**plant, "seed": int(base) + 7919 * variant}
     return data
+
+
+def random_plant(plant: dict[str, Any]) -> bool:
+    """Whether a scenario's ``plant`` (its mapping) draws random numbers: gusts or noise."""
+    wind, noise = plant.get("wind") or {}, plant.get("noise") or {}
+    return bool(wind.get("gust_mps") or noise.get("position_m") or noise.get("yaw_rad"))
 
 
 def perturbed_jobs(jobs: list[Job], count: int, *, seed: int = 0) -> list[Job]:

@@ -27,7 +27,13 @@ COLUMNS = (
     "jitter",
     "loss",
     "burst",
+    "obstacles",
+    "wind_mps",
+    "gust_mps",
+    "lag_s",
+    "noise_m",
     "min_separation_m",
+    "min_obstacle_clearance_m",
     "worst_final_position_m",
     "worst_final_yaw_rad",
     "worst_end_position_m",
@@ -95,8 +101,10 @@ def _cell(value: Any) -> Any:
 
 
 def robustness_map(rows: list[dict[str, Any]], path: Path) -> None:
-    """Left: the fraction of flights that passed for each (delay, loss) met; right: over N."""
-    fig, (ax_net, ax_n) = plt.subplots(1, 2, figsize=(12, 4.8))
+    """Left: the fraction of flights that passed for each (delay, loss) met; middle: over N;
+    right: over the plant's disturbances (wind, gusts, lag, noise: SPEC 10)."""
+    fig, (ax_net, ax_n, ax_w) = plt.subplots(1, 3, figsize=(18, 4.8), gridspec_kw={"width_ratios": [4, 3, 3]})
+    _disturbance_panel(ax_w, rows)
     taus = sorted({r["tau"] + r["jitter"] for r in rows})
     losses = sorted({r["loss"] for r in rows})
     grid = np.full((len(losses), len(taus)), np.nan)
@@ -129,6 +137,26 @@ def robustness_map(rows: list[dict[str, Any]], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _disturbance_panel(ax, rows: list[dict[str, Any]]) -> None:
+    """The fraction of flights passed for each disturbance met (a bar each, labelled wind /
+    gust [m/s], lag [s], noise [m]; the number above: its flights)."""
+
+    def label(r: dict[str, Any]) -> str:
+        w, g, lag, n = (r.get(key, 0) for key in ("wind_mps", "gust_mps", "lag_s", "noise_m"))
+        return f"w{w:.2g} g{g:.2g}\nl{lag:.2g} n{n:.2g}"
+
+    labels = sorted({label(r) for r in rows})
+    passed = [np.mean([r["passed"] for r in rows if label(r) == lab]) for lab in labels]
+    ax.bar(labels, passed, color=["tab:green" if p == 1 else "tab:red" for p in passed])
+    for x, lab in enumerate(labels):
+        ax.text(x, passed[x] + 0.02, str(sum(label(r) == lab for r in rows)), ha="center", fontsize=7)
+    ax.set_ylim(0, 1.15)
+    ax.tick_params(axis="x", labelsize=7)
+    ax.set_xlabel("wind w, gusts g [m/s], lag l [s], noise n [m]")
+    ax.set_ylabel("fraction passed")
+    ax.set_title("flights passed, by the plant's disturbances")
 
 
 def string_stability(rows: list[dict[str, Any]], path: Path) -> None:

@@ -18,6 +18,8 @@ from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from ndmpc.config import parse_scenario
 from ndmpc.errors import UserError
 from ndmpc.flight.local import simulate
@@ -33,6 +35,18 @@ class Job:
 
     name: str
     scenario: dict[str, Any]
+
+
+def plant_columns(sc) -> dict[str, float]:
+    """The suite table's disturbance columns (SPEC 10): the mean wind's and the gusts' speeds
+    [m/s], the largest lag [s], the localisation's deviation [m]."""
+    pm = sc.plant
+    return {
+        "wind_mps": float(np.linalg.norm(pm.wind.mean_mps)) if pm.wind else 0.0,
+        "gust_mps": pm.wind.gust_mps if pm.wind else 0.0,
+        "lag_s": max(pm.velocity_lag_s) if pm.velocity_lag_s else 0.0,
+        "noise_m": pm.noise.position_m if pm.noise else 0.0,
+    }
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -55,6 +69,9 @@ def run_job(job: Job) -> dict[str, Any]:
         "jitter": sc.network.jitter,
         "loss": sc.network.loss,
         "burst": sc.network.burst_enter > 0,
+        "obstacles": len(sc.obstacles),
+        **plant_columns(sc),
+        "min_obstacle_clearance_m": m["min_obstacle_clearance_m"],
         "faulty_network": faulty_network(sc),
         "min_separation_m": m["min_separation_m"],
         "worst_final_position_m": max((e["position_m"] for e in followers.values()), default=0.0),

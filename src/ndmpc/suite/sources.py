@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import itertools
+import math
 from pathlib import Path
 from typing import Any
 
@@ -78,17 +79,47 @@ def sweep_jobs(config: str | Path, params: dict[str, list[Any]]) -> list[Job]:
     return unique_names(named)
 
 
+#: short keys of the plant's disturbances (SPEC 10): ``wind`` a crosswind of that speed [m/s]
+#: (to V0's left at its start), ``gust`` the gusts' deviation [m/s], ``lag`` the velocity loop's
+#: time constant on every axis [s], ``noise`` the localisation's deviation per axis [m]
+PLANT_KEYS = ("wind", "gust", "lag", "noise")
+OPTIONAL_SECTIONS = ("plant", "wind", "noise")  # sections a key may create where the scenario has none
+
+
 def _set(data: dict[str, Any], key: str, value: Any) -> dict[str, Any]:
     if key == "N":  # another formation size: the generated grid, the rest of the scenario kept
         grid = grid_scenario(int(value), steps=data["steps"], seed=data["seed"])
         return {**data, "vehicles": grid["vehicles"], "leader": grid["leader"], "name": f"{data['name']}-N{value}"}
+    if key in PLANT_KEYS:
+        return _set_plant(data, key, float(value))
     node = data
     parts = key.split(".")
+    created = False
     for part in parts[:-1]:
+        if node.get(part) is None and part in OPTIONAL_SECTIONS:
+            node[part], created = {}, True
         if not isinstance(node.get(part), dict):
             raise UserError(f"--param {key}: {part!r} is not a section of the scenario")
         node = node[part]
-    if parts[-1] not in node:
+    if parts[-1] not in node and not created:
         raise UserError(f"--param {key}: the scenario has no key {parts[-1]!r} there")
     node[parts[-1]] = value
     return data
+
+
+def _set_plant(data: dict[str, Any], key: str, value: float) -> dict[str, Any]:
+    """:data:`PLANT_KEYS` into the scenario's ``plant`` section (created where absent)."""
+    plant = dict(data.get("plant") or {})
+    if key == "lag":
+        plant["velocity_lag_s"] = [value] * 4
+    elif key == "noise":
+        plant["noise"] = {**(plant.get("noise") or {}), "position_m": value}
+    else:
+        wind = dict(plant.get("wind") or {})
+        if key == "gust":
+            wind["gust_mps"] = value
+        else:
+            psi = float(data["leader"]["start"][3])
+            wind["mean_mps"] = [-value * math.sin(psi), value * math.cos(psi), 0.0]
+        plant["wind"] = wind
+    return {**data, "plant": plant}
