@@ -1,8 +1,9 @@
 """How the distributed flight grows with the number of agents.
 
-    python -m benchmarks.scaling [--sizes 5 10 25 50 100] [--steps 150]
+    python -m benchmarks.scaling [--sizes 5 10 25 50 100] [--steps 150] [--obstacles M]
 
-For each N, a generated grid formation (``ndmpc make-scenario N``, the robust default) is
+For each N, a generated grid formation (``ndmpc make-scenario N``, the robust default; with
+``--obstacles M``, M pillars scattered over its path, ``ndmpc make-scenario N --obstacles M``) is
 flown by ``ndmpc simulate`` and by ``ndmpc fly`` (N agents + V0 + supervisor + router, all
 separate processes, no Rerun recording) in the same run. Prints per-sample wall time of both,
 the part of fly's sample that is messaging and synchronisation, launch to first sample, peak
@@ -27,7 +28,7 @@ import yaml
 from benchmarks.common import ROOT, flight_cpu_s, machine, table, write_json
 from ndmpc.config import parse_scenario
 from ndmpc.flight.local import simulate
-from ndmpc.scenarios import grid_scenario
+from ndmpc.scenarios import grid_scenario, with_forest
 
 
 def fly_once(cfg: Path, out: Path, n: int) -> dict:
@@ -55,12 +56,15 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 25, 50, 100])
     ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--obstacles", type=int, default=0, help="a forest of this many pillars over each grid's path")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
     args = ap.parse_args()
     rows, results = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for n in args.sizes:
             data = grid_scenario(n, steps=args.steps)
+            if args.obstacles:
+                data = with_forest(data, args.obstacles)
             cfg = Path(tmp) / f"grid{n}.yaml"
             cfg.write_text(yaml.safe_dump(data))
             sc = parse_scenario(data)

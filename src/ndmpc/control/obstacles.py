@@ -2,13 +2,13 @@
 
 For agent i at sample k:
 
-1. the obstacles in reach: every one (a disc, or a wall's capsule: :mod:`ndmpc.model.obstacles`) whose vertical extent
-   meets the vehicle's altitude (give or take its own radius and what it can climb over the
-   horizon and the look-ahead) and whose centre is within the obstacle's reach
+1. the obstacles in reach: every one (a disc, or a wall's capsule: :mod:`ndmpc.model.obstacles`)
+   whose vertical extent meets the vehicle's altitude (give or take its own radius and what it
+   can climb over the horizon and the look-ahead) and whose segment is within the obstacle's reach
    (:meth:`ndmpc.config.Scenario.obstacle_reach_m`), nearest surface first; the first
    ``options.obstacle_slots`` fill the problem's obstacle slots, the rest are dropped and
    counted;
-2. their paths over k..k+p in i's frame at k: a static disc stays where it is; a moving one is
+2. their paths over k..k+p in i's frame at k: a static obstacle stays where it is; a moving one is
    predicted from its freshest measured state (its position and its velocity of that sample,
    sent by the supervisor over the network like a vehicle's state, SPEC 4's prediction);
 3. the radius against each: its own plus ``d_safe`` (a vehicle is a disc of radius
@@ -17,9 +17,10 @@ For agent i at sample k:
    can miss since its measurement: ``turn_m`` a sample after a change of velocity, up to
    ``options.uncertainty_cap_m``.
 
-The slots sit after the vehicles' in the same rows (:func:`ndmpc.control.problem.robust_collision_rows`):
-the segment between samples kept clear, the look-ahead past the horizon, the recovery solve's
-slack and the last resort's clearance all hold for obstacles as for vehicles.
+The slots sit after the vehicles' (:func:`ndmpc.control.problem.robust_collision_rows`): each
+step between samples kept clear (by rows of their own), the look-ahead past the horizon, the
+recovery solve's slacks (their own) and the last resort's scoring hold for obstacles as for
+vehicles.
 
 **The detour rule** (``options.detour``; docs/DESIGN.md, Obstacles): a horizon of a few samples
 sees no way around a wall, and a vehicle pressed against an obstacle with its place straight
@@ -44,7 +45,7 @@ import numpy as np
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.formation.information import Broadcast, predict_aged_many
 from ndmpc.model import rotate_earth_to_body
-from ndmpc.model.obstacles import StaticDiscs, moving_obstacles, segment_segment_distance
+from ndmpc.model.obstacles import StaticObstacles, moving_obstacles, segment_segment_distance
 
 BLOCKED_SAMPLES = 10  #: a vehicle whose way has been blocked this long joins the column
 CLEAR_SAMPLES = 3  #: a detouring vehicle takes its place again after its way is clear this long
@@ -60,8 +61,8 @@ class ObstaclesAhead:
         [m; own frame at k].
     ext : (m, 2) from that point to the segment's other end (0 for a disc) [m; own frame].
     radius : (m, p) the radius kept from each over step h [m].
-    active : (m,) 1 for a slot that holds a disc in reach.
-    in_reach : how many discs were in reach (before the slots' limit).
+    active : (m,) 1 for a slot that holds an obstacle in reach.
+    in_reach : how many obstacles were in reach (before the slots' limit).
     dropped : those left out for want of slots.
     """
 
@@ -84,8 +85,8 @@ class ObstaclesAhead:
 
 
 class ObstacleView:
-    """What one agent knows of the scenario's obstacles: the static discs and the moving
-    obstacles' shapes (module docstring); :meth:`ahead` is sample k's view.
+    """What one agent knows of the scenario's obstacles: the static ones and the moving
+    ones' shapes (module docstring); :meth:`ahead` is sample k's view.
 
     Parameters
     ----------
@@ -96,13 +97,13 @@ class ObstacleView:
         self.scenario = scenario
         self.slots = slots
         sc = scenario
-        self.static = StaticDiscs.of(sc)
+        self.static = StaticObstacles.of(sc)
         self.static_reach = np.array([sc.obstacle_reach_m(int(n)) for n in self.static.source])
         self.moving = {m.sender: m for m in moving_obstacles(sc)}
         self.moving_reach = {
             m.sender: sc.obstacle_reach_m(n) for m, n in zip(self.moving.values(), sc.moving_obstacles, strict=True)
         }
-        # a disc matters within the vehicle's own radius and its climb over horizon and look-ahead
+        # an obstacle matters within the vehicle's own radius and its climb over horizon and look-ahead
         self.z_margin = 0.5 * sc.safety.d_safe_m + sc.u_max[2] * (sc.horizon + sc.options.lookahead_samples)
         self.d_safe = sc.safety.d_safe_m
 

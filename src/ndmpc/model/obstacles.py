@@ -23,7 +23,7 @@ from ndmpc.config import OBSTACLE_ID_BASE, Obstacle, Scenario, obstacle_extent, 
 
 
 @dataclass(frozen=True)
-class StaticDiscs:
+class StaticObstacles:
     """The static obstacles, one row each, as segments with a radius.
 
     Attributes
@@ -45,7 +45,7 @@ class StaticDiscs:
     source: np.ndarray
 
     @classmethod
-    def of(cls, scenario: Scenario) -> StaticDiscs:
+    def of(cls, scenario: Scenario) -> StaticObstacles:
         rows = []
         for n, ob in enumerate(scenario.obstacles):
             if ob.moving:
@@ -175,7 +175,7 @@ class ObstacleWorld:
         self.track = (
             np.stack([path_positions(ob, steps) for ob in moving], axis=1) if moving else np.zeros((steps.size, 0, 3))
         )
-        self.static = StaticDiscs.of(scenario)
+        self.static = StaticObstacles.of(scenario)
 
     def state(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """``(q, v)``: (M, 4) the moving obstacles' configurations at k (heading 0) and (M, 4)
