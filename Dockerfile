@@ -39,9 +39,11 @@ ENV PYTHONUNBUFFERED=1 \
 RUN command -v gcc >/dev/null || (apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
     && rm -rf /var/lib/apt/lists/*) \
  && groupadd --gid "$GID" ndmpc && useradd --uid "$UID" --gid "$GID" --create-home --shell /bin/sh ndmpc \
- && mkdir -m 1777 /keys
-# /keys: compose's flight-key volume starts as a copy of it, writable by whatever NDMPC_UID runs
-# the router (sticky: one user's key cannot be replaced by another's)
+ && mkdir -m 1777 /keys /keys/supervisor /keys/leader \
+ && for i in $(seq 1 32); do mkdir -m 1777 "/keys/agent$i"; done
+# /keys/<role>: compose's key volume of each role starts as a copy of its folder, writable by
+# whatever NDMPC_UID runs the supervisor, which writes every role's key (sticky: one user's key
+# cannot be replaced by another's); a compose file with more than 32 agents needs more folders
 COPY --from=build /opt/venv /opt/venv
 COPY --from=build /opt/ndmpc-cache /opt/ndmpc-cache
 USER ndmpc

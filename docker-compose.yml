@@ -14,9 +14,11 @@
 # folder ships with the repository, so it is the cloner's). Settings by environment:
 # NDMPC_CONFIG, NDMPC_RUN_ID, NDMPC_RERUN_CONNECT, NDMPC_IMAGE, NDMPC_BASE_IMAGE (README).
 #
-# Every message of the flight is authenticated with a flight key (README, Security): the router
-# makes a fresh one for each `up`, before it answers, into the volume `flight-key`, which only the
-# flight's containers mount (`docker compose down -v` removes it). A finished flight's folder is never
+# Every message of the flight is authenticated with role keys (README, Security): the supervisor
+# makes a fresh master key for each `up` (kept in its own container) and writes each role's key
+# into that role's volume (key-leader, key-agent1 ...), which only that role's container mounts
+# besides the supervisor's; the others start once it has (its healthcheck). The router holds no
+# key. `docker compose down -v` removes the volumes. A finished flight's folder is never
 # overwritten: a second flight needs another NDMPC_RUN_ID (or remove runs/<run id>).
 
 x-ndmpc: &ndmpc
@@ -32,30 +34,24 @@ x-ndmpc: &ndmpc
     NDMPC_ZENOH_MODE: client
     NDMPC_ZENOH_CONNECT: tcp/router:7447
     NDMPC_NO_MULTICAST: "1"
-    NDMPC_KEY_FILE: /keys/flight.key
+    NDMPC_KEY_FILE: /keys
     NDMPC_RERUN_CONNECT: ${NDMPC_RERUN_CONNECT:-}
   networks: [flight]
 
-# the flight's processes: after the router answers (and so the key is made), which they read
-x-after-router: &after-router
+# the leader and the agents: after the router answers and the supervisor has written their keys
+x-agent: &agent
+  <<: *ndmpc
   depends_on:
     router:
       condition: service_healthy
-  volumes:
-    - flight-key:/keys:ro
-
-x-agent: &agent
-  <<: [*ndmpc, *after-router]
+    supervisor:
+      condition: service_healthy
   restart: on-failure
 
 services:
   router:
     <<: *ndmpc
-    # a fresh flight key per `up` (owner-only: the flight's user), then the router itself
-    entrypoint: ["sh", "-c"]
-    command: ["ndmpc make-key --out /keys/flight.key && exec ndmpc router --listen tcp/0.0.0.0:7447 --exit-with-supervisor"]
-    volumes:
-      - flight-key:/keys
+    command: ["router", "--listen", "tcp/0.0.0.0:7447", "--exit-with-supervisor"]
     environment:
       <<: *env
       NDMPC_ZENOH_MODE: router
@@ -69,28 +65,51 @@ services:
   leader:
     <<: *agent
     command: ["leader"]
+    volumes: [key-leader:/keys/leader:ro]
 
   agent1:
     <<: *agent
     command: ["agent", "--id", "1"]
+    volumes: [key-agent1:/keys/agent1:ro]
   agent2:
     <<: *agent
     command: ["agent", "--id", "2"]
+    volumes: [key-agent2:/keys/agent2:ro]
   agent3:
     <<: *agent
     command: ["agent", "--id", "3"]
+    volumes: [key-agent3:/keys/agent3:ro]
   agent4:
     <<: *agent
     command: ["agent", "--id", "4"]
+    volumes: [key-agent4:/keys/agent4:ro]
   agent5:
     <<: *agent
     command: ["agent", "--id", "5"]
+    volumes: [key-agent5:/keys/agent5:ro]
 
   supervisor:
-    <<: [*ndmpc, *after-router]
-    command: ["supervisor", "--out", "/runs/${NDMPC_RUN_ID:-compose}"]
+    <<: *ndmpc
+    depends_on:
+      router:
+        condition: service_healthy
+    # a fresh master key per `up`, every role's key into its volume (owner-only: the flight's
+    # user), healthy from then on; then the supervisor itself
+    entrypoint: ["sh", "-c"]
+    command: ["rm -f /keys/supervisor/written && ndmpc make-key --out /keys --split --agents 5
+               && touch /keys/supervisor/written && exec ndmpc supervisor --out /runs/${NDMPC_RUN_ID:-compose}"]
+    healthcheck:
+      test: ["CMD", "test", "-f", "/keys/supervisor/written"]
+      interval: 1s
+      timeout: 3s
+      retries: 120
     volumes:
-      - flight-key:/keys:ro
+      - key-leader:/keys/leader
+      - key-agent1:/keys/agent1
+      - key-agent2:/keys/agent2
+      - key-agent3:/keys/agent3
+      - key-agent4:/keys/agent4
+      - key-agent5:/keys/agent5
       - ${NDMPC_RUNS_DIR:-./runs}:/runs
 
   # replays the flight's recording once the supervisor has finished it, in the web viewer:
@@ -112,4 +131,9 @@ networks:
   flight: {}
 
 volumes:
-  flight-key: {}
+  key-leader: {}
+  key-agent1: {}
+  key-agent2: {}
+  key-agent3: {}
+  key-agent4: {}
+  key-agent5: {}

@@ -1,12 +1,14 @@
-"""What authenticating every message costs (issue 16): per message, encode and decode.
+"""What authenticating every message costs (issues 16, 23): per message, encode and decode.
 
     python -m benchmarks.auth [--out benchmarks/results/auth.json] [--repeat 20000]
 
 The state message of the paper's scenario (horizon 3) and of a horizon-10 plan, and the
 supervisor's tick, each encoded (msgpack + tag) and decoded (authenticate, unpack, validate) in
-this run under the two schemes of :mod:`ndmpc.bus.auth`: ``hmac`` (HMAC-SHA256 with the shared
-flight key, what ``fly`` and compose use) and ``ed25519`` (a signature per process, what
-``secure-config`` writes). The baseline, in the same run, is the bare msgpack round trip of the
+this run under the three schemes of :mod:`ndmpc.bus.auth`: ``roles`` (the default: two
+HMAC-SHA256 tags, a role key and the members' key; a neighbour checks the members' tag and
+digests the bytes with SHA-256, which its tick names), ``hmac`` (one shared key, the earlier
+default) and ``ed25519`` (a signature per process, what ``secure-config`` writes, and ``fly``
+with a real network). The baseline, in the same run, is the bare msgpack round trip of the
 same body, and the scheme's own seal/open of it: what authentication adds. The tick names the
 five broadcasts an agent of the paper's flight uses (SPEC 8: (sender, sample, digest)), and a
 receiver's decode of another vehicle's state (``decode_broadcast``: its broadcast, not its
@@ -39,20 +41,27 @@ from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.formation.information import Broadcast
 
 
-def keys_of(scheme: str) -> tuple[Keys, Keys]:
-    """The sender's keys and the receiver's for one scheme (agent 1 signs, anyone verifies)."""
+def keys_of(scheme: str) -> tuple[Keys, Keys, Keys]:
+    """Agent 1's keys (it seals its state, opens its tick), the supervisor's (it opens the state,
+    seals the tick) and a neighbour's (agent 2: it opens agent 1's state) under one scheme."""
     if scheme == "hmac":
         k = Keys("hmac", shared=make_shared_key())
-        return k, k
+        return k, k, k
+    if scheme == "roles":
+        master = Keys.new_flight()
+        return master.for_role("agent1"), master, master.for_role("agent2")
     from cryptography.hazmat.primitives import serialization
     from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
     raw = serialization.Encoding.Raw
-    priv = Ed25519PrivateKey.generate()
-    pub = priv.public_key().public_bytes(raw, serialization.PublicFormat.Raw)
-    table_ = {"agent1": pub, "supervisor": pub}
-    private = priv.private_bytes(raw, serialization.PrivateFormat.Raw, serialization.NoEncryption())
-    return Keys("ed25519", private=private, public=table_), Keys("ed25519", public=table_)
+    private = {role: Ed25519PrivateKey.generate() for role in ("agent1", "supervisor", "agent2")}
+    table_ = {role: k.public_key().public_bytes(raw, serialization.PublicFormat.Raw) for role, k in private.items()}
+
+    def holder(role: str) -> Keys:
+        own = private[role].private_bytes(raw, serialization.PrivateFormat.Raw, serialization.NoEncryption())
+        return Keys("ed25519", private=own, public=table_)
+
+    return holder("agent1"), holder("supervisor"), holder("agent2")
 
 
 def median_us(fn, repeat: int) -> float:
@@ -67,13 +76,13 @@ def median_us(fn, repeat: int) -> float:
 
 
 def measure(scheme: str, horizon: int, repeat: int) -> dict:
-    send, recv = keys_of(scheme)
+    send, recv, neighbour = keys_of(scheme)
     sid = "ab" * 16
     rng = np.random.default_rng(0)
     msg = StateMessage(Broadcast(1, 7, rng.normal(size=4), rng.normal(size=(horizon, 4))), Diagnostics())
     state = encode_state("bench", msg, keys=send, sid=sid)
-    entries = [(v, 6, bytes(range(v, v + 8))) for v in (0, 2, 3, 4, 5)]  # the five it hears
-    tick = encode_tick("bench", 1, 7, rng.normal(size=4), rng.normal(size=4), entries, keys=send, sid=sid)
+    entries = [(v, 6, bytes(range(v, v + 16))) for v in (0, 2, 3, 4, 5)]  # the five it hears
+    tick = encode_tick("bench", 1, 7, rng.normal(size=4), rng.normal(size=4), entries, keys=recv, sid=sid)
     body = msgpack.packb(msgpack.unpackb(state[: -send.tag_bytes]))
     return {
         "state_bytes": len(state),
@@ -84,11 +93,12 @@ def measure(scheme: str, horizon: int, repeat: int) -> dict:
         ),
         "tick_bytes": len(tick),
         "tick_encode_us": median_us(
-            lambda: encode_tick("bench", 1, 7, msg.broadcast.q, msg.broadcast.q, entries, keys=send, sid=sid), repeat
+            lambda: encode_tick("bench", 1, 7, msg.broadcast.q, msg.broadcast.q, entries, keys=recv, sid=sid), repeat
         ),
-        "tick_decode_us": median_us(lambda: decode_tick(tick, run="bench", vid=1, keys=recv), repeat),
+        "tick_decode_us": median_us(lambda: decode_tick(tick, run="bench", vid=1, keys=send), repeat),
+        # a neighbour's: it checks what it can (roles: the members' tag) and digests the bytes
         "broadcast_decode_us": median_us(
-            lambda: decode_broadcast(state, run="bench", horizon=horizon, keys=recv, sender=1), repeat
+            lambda: decode_broadcast(state, run="bench", horizon=horizon, keys=neighbour, sender=1), repeat
         ),
         # what the scheme itself costs on the state's body, of the figures above
         "seal_us": median_us(lambda: send.seal(body), repeat),
@@ -104,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     results = {"machine": machine(), "repeat": args.repeat, "cases": {}}
     rows = []
-    for scheme in ("hmac", "ed25519"):
+    for scheme in ("roles", "hmac", "ed25519"):
         for horizon in (3, 10):
             r = measure(scheme, horizon, args.repeat)
             # one paper sample: the supervisor's 5 ticks out and 5 states in, each agent's tick

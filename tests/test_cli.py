@@ -99,6 +99,23 @@ def test_a_process_without_a_flight_key() -> None:
     )
 
 
+def test_make_key_writes_one_owner_only_file_per_role_and_a_process_refuses_anothers(tmp_path: Path) -> None:
+    res = ndmpc("make-key", "--out", str(tmp_path / "keys"), "--agents", "2")
+    assert res.returncode == 0, res.stderr
+    files = sorted(p.name for p in (tmp_path / "keys").iterdir())
+    assert files == ["agent1.key", "agent2.key", "leader.key", "supervisor.key"]
+    assert all((tmp_path / "keys" / f).stat().st_mode & 0o077 == 0 for f in files)
+    assert "master" not in (tmp_path / "keys" / "agent1.key").read_text()
+    assert_user_error(
+        ndmpc("agent", "--config", "pair", "--id", "1", "--key-file", str(tmp_path / "keys" / "agent2.key"), key=False),
+        "agent2's keys, not agent1's",
+    )
+    assert_user_error(
+        ndmpc("agent", "--config", "paper", "--id", "5", "--key-file", str(tmp_path / "keys"), key=False),
+        "no agent5.key",
+    )
+
+
 def test_a_folder_that_holds_a_flight_already(tmp_path: Path) -> None:
     assert ndmpc("simulate", "solo", "--out", str(tmp_path), "--quiet").returncode == 0
     before = (tmp_path / "metrics.json").read_text()

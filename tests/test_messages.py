@@ -3,6 +3,7 @@ process), and every kind of bad input rejected with a reason."""
 
 from __future__ import annotations
 
+import hashlib
 import time
 
 import msgpack
@@ -56,27 +57,31 @@ def test_state_round_trip_is_exact_and_small() -> None:
 def test_tick_round_trip_names_what_the_links_deliver() -> None:
     """SPEC 8: a tick names (sender, sample) pairs, carries no broadcast; a real network's
     tick names nothing (None)."""
-    named = [(0, 4, b"abcdefgh"), (1, 4, bytes(8)), (2, 3, b"\xff" * 8)]
+    named = [(0, 4, b"abcdefghabcdefgh"), (1, 4, bytes(16)), (2, 3, b"\xff" * 16)]
     raw = encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), named, keys=K, sid=SID)
     tick = decode_tick(raw, run=RUN, vid=2, keys=K)
     assert tick.k == 5 and tick.q.tolist() == [1, 1, 1, 1] and tick.u_applied.tolist() == [0, 0, 0, 0]
     assert tick.named == named and tick.sid == SID
-    assert len(raw) < 2 * 8 * 4 + 3 * 12 + 120  # two configurations, the names, the header and the tag
+    # two configurations, the names (a 16-byte digest and two small integers each), the header, the tag
+    assert len(raw) < 2 * 8 * 4 + 3 * 20 + 120
     real = decode_tick(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), None, keys=K, sid=SID), run=RUN, vid=2, keys=K)
     assert real.named is None
-    reason, sid = decode_stop(encode_stop(RUN, "done", keys=K, sid=SID), run=RUN, keys=K)
+    reason, sid = decode_stop(encode_stop(RUN, 2, "done", keys=K, sid=SID), run=RUN, vid=2, keys=K)
     assert (reason, sid) == ("done", SID)
 
 
 def test_tick_refuses_names_from_the_future_and_bad_names() -> None:
     with pytest.raises(BadMessage, match=r"\(1, 5\) cannot be delivered at sample 5"):
         decode_tick(
-            encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 5, bytes(8))], keys=K, sid=SID), run=RUN, vid=2, keys=K
+            encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 5, bytes(16))], keys=K, sid=SID),
+            run=RUN,
+            vid=2,
+            keys=K,
         )
     body = msgpack.unpackb(
-        K.open(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 4, bytes(8))], keys=K, sid=SID), "supervisor")
+        K.open(encode_tick(RUN, 2, 5, np.ones(4), np.zeros(4), [(1, 4, bytes(16))], keys=K, sid=SID), "supervisor")
     )
-    for bad in ([1, 4], [1, True, bytes(8)], [1, 2.5, bytes(8)], [1, 4, bytes(7)], [1, 4, 7], "1,4"):
+    for bad in ([1, 4], [1, True, bytes(16)], [1, 2.5, bytes(16)], [1, 4, bytes(15)], [1, 4, 7], "1,4"):
         with pytest.raises(BadMessage, match="named: expected a flat list"):
             decode_tick(K.seal(msgpack.packb(body | {"named": bad})), run=RUN, vid=2, keys=K)
 
@@ -85,7 +90,7 @@ def test_a_state_says_what_its_agent_received() -> None:
     msg = StateMessage(state().broadcast, Diagnostics(), received=Received(2, 5, 12345))
     raw = encode_state(RUN, msg, keys=K, sid=SID)
     back = decode_state(raw, run=RUN, horizon=3, keys=K, sender=3)
-    assert back.received == Received(2, 5, 12345) and back.digest == raw[-8:]
+    assert back.received == Received(2, 5, 12345) and back.digest == hashlib.sha256(raw).digest()[:16]
     body = msgpack.unpackb(K.open(encode_state(RUN, msg, keys=K, sid=SID), "agent3"))
     for bad in ([1, 2], [1, 2, -3], [1, 2, True], None):
         with pytest.raises(BadMessage, match="rx: expected"):
@@ -109,7 +114,7 @@ def test_only_the_flight_key_speaks() -> None:
         with pytest.raises(BadMessage, match="not authenticated"):
             decode_state(payload, run=RUN, horizon=3, keys=K, sender=3)
     with pytest.raises(BadMessage, match="not authenticated"):
-        decode_stop(bytes(10), run=RUN, keys=K)
+        decode_stop(bytes(10), run=RUN, vid=2, keys=K)
 
 
 def test_per_process_keys_keep_each_process_to_its_own_voice(tmp_path) -> None:

@@ -178,7 +178,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         args.id,
         session_options(args),
         run_id=args.run_id,
-        auth=flight_keys(args),
+        auth=flight_keys(args, f"agent{args.id}"),
         reconnect_s=args.reconnect_timeout,
     )
 
@@ -190,7 +190,7 @@ def cmd_leader(args: argparse.Namespace) -> int:
         load_scenario(args.config),
         session_options(args),
         run_id=args.run_id,
-        auth=flight_keys(args),
+        auth=flight_keys(args, "leader"),
         reconnect_s=args.reconnect_timeout,
     )
 
@@ -198,7 +198,9 @@ def cmd_leader(args: argparse.Namespace) -> int:
 def cmd_supervisor(args: argparse.Namespace) -> int:
     from ndmpc.flight.supervisor_process import run
 
-    return run(load_scenario(args.config), session_options(args), supervisor_options(args), flight_keys(args))
+    return run(
+        load_scenario(args.config), session_options(args), supervisor_options(args), flight_keys(args, "supervisor")
+    )
 
 
 def supervisor_options(args: argparse.Namespace):
@@ -231,14 +233,19 @@ def cmd_recover(args: argparse.Namespace) -> int:
 
 
 def cmd_make_key(args: argparse.Namespace) -> int:
-    from ndmpc.bus.auth import Keys, make_shared_key, write_key_file
+    from ndmpc.bus.auth import Keys, write_flight_keys
 
-    key = make_shared_key()
+    master = Keys.new_flight()
     if args.out is None:
-        print(key.hex())
-    else:
-        write_key_file(args.out, Keys("hmac", shared=key))
-        print(f"{args.out}: a flight key (owner-only); give it to every process of the flight with --key-file")
+        print(master.master.hex())
+        return 0
+    roles = ["leader", *(f"agent{i}" for i in range(1, args.agents + 1))]
+    write_flight_keys(args.out, master, roles, split=args.split)
+    where = "<role>/<role>.key" if args.split else "<role>.key"
+    print(
+        f"{args.out}/: {where} for the supervisor (the master: its only) and {len(roles)} roles "
+        f"(leader, agent1 ... agent{args.agents}); give each process only its own with --key-file"
+    )
     return 0
 
 
@@ -345,6 +352,17 @@ def non_negative(text: str) -> float:
     return value
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give an integer >= 1")
+    return value
+
+
 def run_id_arg(text: str) -> str:
     """argparse type for a run id."""
     try:
@@ -408,8 +426,8 @@ def add_key_args(parser: argparse.ArgumentParser) -> None:
         "--key-file",
         type=Path,
         default=env.text("KEY_FILE"),
-        help="the flight's key file (ndmpc make-key, or secure-config's per-process one; env NDMPC_KEY_FILE; "
-        "or the key itself in hex in NDMPC_FLIGHT_KEY)",
+        help="this process's key file, or the folder holding it as <role>.key (ndmpc make-key --out DIR, or "
+        "secure-config's); env NDMPC_KEY_FILE; or the master key in hex in NDMPC_FLIGHT_KEY (a trusted host)",
     )
     g.add_argument(
         "--reconnect-timeout",
@@ -420,11 +438,12 @@ def add_key_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def flight_keys(args: argparse.Namespace):
-    """The process's keys (:func:`ndmpc.bus.auth.load_keys`): the key file, else NDMPC_FLIGHT_KEY."""
+def flight_keys(args: argparse.Namespace, role: str):
+    """Process ``role``'s keys (:func:`ndmpc.bus.auth.load_keys`): its key file (or its
+    ``<role>.key`` in a folder of them), else NDMPC_FLIGHT_KEY."""
     from ndmpc.bus.auth import load_keys
 
-    return load_keys(args.key_file, shared_hex=env.text("FLIGHT_KEY"))
+    return load_keys(args.key_file, role=role, shared_hex=env.text("FLIGHT_KEY"))
 
 
 def session_options(args: argparse.Namespace) -> SessionOptions:
@@ -590,8 +609,15 @@ def _local_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-rerun", action="store_true", help="do not rebuild flight.rrd")
     p.set_defaults(func=cmd_recover)
 
-    p = _command(sub, "make-key", help="make a flight key for processes started by hand (across hosts)")
-    p.add_argument("--out", type=Path, help="write it to this key file, owner-only (default: print it in hex)")
+    p = _command(sub, "make-key", help="make a flight's keys for processes started by hand (across hosts)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        help="write a folder of key files, owner-only: the supervisor's master and one per role "
+        "(default: print a master key in hex, for NDMPC_FLIGHT_KEY on a trusted host)",
+    )
+    p.add_argument("--agents", type=positive_int, default=5, help="agents 1..N get a key file (default 5)")
+    p.add_argument("--split", action="store_true", help="each role's file in a folder of its own (compose's volumes)")
     p.set_defaults(func=cmd_make_key)
 
     p = _command(sub, "check", help="validate a scenario file")

@@ -20,8 +20,8 @@ variable                                stands for
 ``NDMPC_PACE_MS``                       ``--pace-ms``
 ``NDMPC_STARTUP_TIMEOUT``               ``--startup-timeout`` of the supervisor [s]
 ``NDMPC_ROUTER_EXIT_WITH_SUPERVISOR``    ``--exit-with-supervisor`` of the router
-``NDMPC_KEY_FILE``                      ``--key-file``: the flight's key file
-``NDMPC_FLIGHT_KEY``                    the flight's shared key itself, in hex (containers)
+``NDMPC_KEY_FILE``                      ``--key-file``: this process's key file, or the folder of the flight's
+``NDMPC_FLIGHT_KEY``                    a flight's master key in hex (a trusted host: each process derives its own)
 ``NDMPC_RECONNECT_TIMEOUT``             ``--reconnect-timeout`` [s]
 ``NDMPC_CACHE``                         where compiled solvers are kept (default ``~/.cache/ndmpc``)
 ======================================  ==================================================================

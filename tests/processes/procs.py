@@ -3,7 +3,6 @@ groups, a real in-test Zenoh router, bounded waits, and no orphans."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -17,15 +16,30 @@ from pathlib import Path
 import yaml
 import zenoh
 
-from ndmpc.bus.auth import Keys, write_key_file
+from ndmpc.bus import keys
+from ndmpc.bus.auth import Keys, write_flight_keys
 from ndmpc.bus.session import SessionOptions, free_tcp_port
 
 from ..helpers import CONFIGS
 
-# one flight key for the processes every test starts by hand (fly makes its own)
-TEST_KEYS = Keys("hmac", shared=bytes(range(32)))
-_KEY_DIR = Path(tempfile.mkdtemp(prefix="ndmpc-test-key-"))
-TEST_KEY_FILE = write_key_file(_KEY_DIR / "flight.key", TEST_KEYS)
+# the flight keys of the processes every test starts by hand (fly makes its own): the master
+# (what the supervisor holds, and a test that plays the supervisor or every role) and a folder
+# with every role's file, from which each process takes its own (--key-file DIR)
+TEST_KEYS = Keys("roles", role="supervisor", master=bytes(range(32)))
+TEST_KEY_FILE = write_flight_keys(
+    Path(tempfile.mkdtemp(prefix="ndmpc-test-key-")), TEST_KEYS, ["leader", *(f"agent{i}" for i in range(1, 41))]
+)
+
+
+def token_session(session: zenoh.Session, run: str, role: str, vid: int = 0) -> str:
+    """The session id in the live liveliness token of ``role`` ``vid`` (public: the token's key)."""
+    replies = session.liveliness().get(keys.alive(run, role, vid))
+    return next(keys.parse_alive_key(str(r.ok.key_expr))[2] for r in replies if r.ok)
+
+
+def role_keys(role: str) -> Keys:
+    """What one member process holds (``agent2``, ``leader``): its own key and the members'."""
+    return TEST_KEYS.for_role(role)
 
 
 def session_options(endpoint: str, mode: str = "client") -> SessionOptions:
@@ -52,10 +66,8 @@ def router() -> Iterator[str]:
     """A real zenoh router in this process, on a free loopback port; yields its endpoint."""
     port = free_tcp_port()
     endpoint = f"tcp/127.0.0.1:{port}"
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", '"router"')
-    cfg.insert_json5("listen/endpoints", json.dumps([endpoint]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
+    # configured as `ndmpc router` configures its own (SessionOptions)
+    cfg = SessionOptions(mode="router", listen=(endpoint,), multicast_scouting=False).zenoh_config()
     session = zenoh.open(cfg)
     try:
         yield endpoint

@@ -130,7 +130,7 @@ def test_named_messages_are_heard_fetched_or_really_lost() -> None:
             got = p1.named(5, [(2, 4, d_far)], wait_s=0.2)
             assert [(b.vehicle, b.k) for b in got] == [(2, 4)] and stats1.fetched == 1 and stats1.real_losses == 0
             np.testing.assert_array_equal(got[0].q, far_q)
-            got = p1.named(6, [(2, 5, b"\x00" * 8), (2, 4, b"\x01" * 8)], wait_s=0.2)
+            got = p1.named(6, [(2, 5, b"\x00" * 16), (2, 4, b"\x01" * 16)], wait_s=0.2)
             assert got == [] and stats1.real_losses == 2 and stats1.fetched == 1
             assert p1.received().real_losses == 2 and stats1.bad_messages == 0
             assert stats1.states_dropped == {}

@@ -186,8 +186,9 @@ def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
     d = m["distributed"]
     assert d["samples_flown"] == 350 and d["processes"] == 8
     assert d["bad_messages"] == 0 and d["late_messages"] == 0 and m["solver"]["deadline_misses"] == 0
-    # near its payload: the configuration and plan, plus the header, the session id and the tag
-    assert d["bytes_sent_per_vehicle_sample"] < 2 * d["payload_bytes_per_broadcast"] + 32 + HMAC_TAG
+    # near its payload: the configuration and plan, plus the header, the session id and the two
+    # tags of role keys (its own and the members')
+    assert d["bytes_sent_per_vehicle_sample"] < 2 * d["payload_bytes_per_broadcast"] + 32 + 2 * HMAC_TAG
     check = rrd_verify(out / "flight.rrd")
     assert check.returncode == 0, check.stdout + check.stderr
     for name in ("fig3.png", "fig4.png"):

@@ -15,7 +15,7 @@ import numpy as np
 import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.messages import SCHEMA, BadMessage, decode_broadcast
+from ndmpc.bus.messages import SCHEMA, BadMessage, decode_broadcast, sender_role
 from ndmpc.bus.session import open_session, wait_for
 from ndmpc.config import parse_scenario
 from ndmpc.control.diagnostics import FIELDS, Diagnostics
@@ -27,6 +27,7 @@ from .procs import (
     TEST_KEYS,
     pair_config,
     processes,
+    role_keys,
     router,
     session_options,
     spawn_pair_flight,
@@ -45,7 +46,7 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
     f64 = lambda n, v=1.0: np.full(n, v).astype("<f8").tobytes()  # noqa: E731
     good = {
         "state": {"q": f64(4), "plan": f64(12), "diag": list(DIAG)},
-        "tick": {"q": f64(4), "u": f64(4), "named": [1, 0, bytes(8)]},
+        "tick": {"q": f64(4), "u": f64(4), "named": [1, 0, bytes(16)]},
     }[kind]
     base = {"v": SCHEMA, "t": kind, "run": run, "id": vid, "k": rng.randrange(steps), "sid": "f" * 32, **good}
     choice = rng.randrange(15)
@@ -82,7 +83,7 @@ def malformed(rng: random.Random, run: str, kind: str, vid: int, steps: int) -> 
         mode = FIELDS.index("mode")
         d["diag"] = rng.choice([[*d["diag"][:mode], 9, *d["diag"][mode + 1 :]], [0.1], None, "diag"])
     elif choice == 12:
-        d["named"] = [1, d["k"] + 3, bytes(8)]  # a broadcast stamped in the future
+        d["named"] = [1, d["k"] + 3, bytes(16)]  # a broadcast stamped in the future
     elif choice == 13:
         d["named"] = [1, 0, "digest"]
     else:
@@ -128,9 +129,11 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
                     body = malformed(rng, run, "state", v, steps)
                 else:
                     body = malformed(rng, run, "tick", int(target[-1]), steps)
-                # half from outside the flight (no key), half from an insider (sealed with the
-                # flight's key): both refused, the second by validation (or its session)
-                payload = TEST_KEYS.seal(body) if i % 2 else body
+                # half from outside the flight (no key), half sealed with the very key the
+                # receiver checks (the master's power: the sender's role for a state, the
+                # receiver's for a tick): both refused, the second by validation (or its session)
+                party = f"agent{v}" if target == "state" else sender_role(int(target[-1]))
+                payload = TEST_KEYS.seal(body, party) if i % 2 else body
                 (pubs["state"][v - 1] if target == "state" else pubs[target]).put(payload)
                 if target == "state" and v == 1:
                     v1_forgeries.append(payload)
@@ -162,7 +165,7 @@ def test_fuzzed_flight_is_clean(tmp_path: Path) -> None:
     # records, it does not examine: such a forgery is held under a digest no tick names)
     def refused_by_a_receiver(payload: bytes) -> bool:
         try:
-            decode_broadcast(payload, run=run, horizon=3, keys=TEST_KEYS, sender=1, steps=steps)
+            decode_broadcast(payload, run=run, horizon=3, keys=role_keys("agent2"), sender=1, steps=steps)
         except BadMessage:
             return True
         return False

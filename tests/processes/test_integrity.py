@@ -5,6 +5,7 @@ sample flown."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -16,9 +17,10 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import yaml
+import zenoh
 
 from ndmpc.bus import keys
-from ndmpc.bus.auth import Keys, make_shared_key
+from ndmpc.bus.auth import Keys
 from ndmpc.bus.dataplane import Hearing
 from ndmpc.bus.endpoint import serve
 from ndmpc.bus.messages import SCHEMA, StateMessage, encode_tick
@@ -38,6 +40,7 @@ from .procs import (
     rrd_verify,
     session_options,
     spawn_pair_flight,
+    token_session,
     wait_for_line,
 )
 
@@ -54,7 +57,7 @@ def test_intruders_without_the_key_change_nothing_and_are_counted(tmp_path: Path
     cfg = pair_config(tmp_path, 200, solver={"deadline_ms": 1000})
     run, out = f"t-intr-{os.getpid()}", tmp_path / "out"
     f64 = lambda a: np.asarray(a, dtype="<f8").tobytes()  # noqa: E731
-    stranger = Keys("hmac", shared=make_shared_key())  # a key, just not the flight's
+    stranger = Keys.new_flight()  # keys, just not the flight's
     with router() as ep, processes(tmp_path) as procs:
         procs.spawn("leader", "leader", "--config", cfg, *common_flags(ep, run))
         procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *common_flags(ep, run))
@@ -64,14 +67,17 @@ def test_intruders_without_the_key_change_nothing_and_are_counted(tmp_path: Path
         )
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
         with open_session(session_options(ep)) as s:
+            # every one delivered (each is counted): zenoh's default DROP may lose some under load
+            put = functools.partial(s.put, congestion_control=zenoh.CongestionControl.BLOCK)
             for k in range(60, 110):
-                s.put(keys.stop(run), os.urandom(10))
-                s.put(
-                    keys.stop(run),
-                    msgpack.packb(
-                        {"v": SCHEMA, "t": "stop", "run": run, "id": 0, "k": 0, "sid": "0" * 32, "reason": "forged"}
-                    ),
-                )
+                for vid in (0, 1, 2):
+                    put(keys.stop(run, vid), os.urandom(10))
+                    put(
+                        keys.stop(run, vid),
+                        msgpack.packb(
+                            {"v": SCHEMA, "t": "stop", "run": run, "id": vid, "k": 0, "sid": "0" * 32, "reason": "x"}
+                        ),
+                    )
                 forged = {
                     "v": SCHEMA,
                     "t": "state",
@@ -83,10 +89,8 @@ def test_intruders_without_the_key_change_nothing_and_are_counted(tmp_path: Path
                     "plan": f64(np.full((3, 4), 9.0)),
                     "diag": [],
                 }
-                s.put(keys.state(run, 1, (0, 0)), msgpack.packb(forged))
-                s.put(
-                    keys.tick(run, 1), encode_tick(run, 1, 199, np.zeros(4), np.zeros(4), keys=stranger, sid="0" * 32)
-                )
+                put(keys.state(run, 1, (0, 0)), msgpack.packb(forged))
+                put(keys.tick(run, 1), encode_tick(run, 1, 199, np.zeros(4), np.zeros(4), keys=stranger, sid="0" * 32))
                 time.sleep(0.02)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
         logs = {n: json.loads(procs.log(n).strip().splitlines()[-1]) for n in ("agent1", "agent2", "leader")}
@@ -100,21 +104,22 @@ def test_intruders_without_the_key_change_nothing_and_are_counted(tmp_path: Path
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
 
 
-def test_an_insiders_far_future_tick_is_refused(tmp_path: Path) -> None:
-    """With the shared flight key (an insider: HMAC cannot tell members apart) and the
-    supervisor's session id (public, in its token's key), a tick for sample 199 at sample ~50:
-    authentic, but not on the supervisor's clock, so refused and counted; agent 1 flies every
-    real tick and the flight equals ``simulate``."""
+def test_a_far_future_tick_of_the_supervisors_is_refused(tmp_path: Path) -> None:
+    """A tick for sample 119 at sample ~50, sealed for agent 1 with the supervisor's session id
+    (public, in its token's key): what only the supervisor (or agent 1's own stolen key) can
+    make, and still refused as not on the supervisor's clock, and counted; agent 1 flies every
+    real tick and the flight equals ``simulate``. (A member with another role's key cannot make
+    it at all: tests/processes/test_trust.py.)"""
     cfg = pair_config(tmp_path, 120, solver={"deadline_ms": 1000})
     run, out = f"t-jump-{os.getpid()}", tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
         spawn_pair_flight(procs, ep, run, cfg, out, "--pace-ms", "20")
         wait_for_line(tmp_path / "supervisor.log", "sample 50/")
         with open_session(session_options(ep)) as s:
-            tokens = [str(r.ok.key_expr) for r in s.liveliness().get(keys.alive(run, "supervisor", 0)) if r.ok]
-            sid = keys.parse_alive_key(tokens[0])[2]
+            sid, to = token_session(s, run, "supervisor"), token_session(s, run, "agent", 1)
             for _ in range(3):
-                s.put(keys.tick(run, 1), encode_tick(run, 1, 119, np.zeros(4), np.zeros(4), keys=TEST_KEYS, sid=sid))
+                tick = encode_tick(run, 1, 119, np.zeros(4), np.zeros(4), keys=TEST_KEYS, sid=sid, to=to)
+                s.put(keys.tick(run, 1), tick)
                 time.sleep(0.05)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
         agent1 = json.loads(procs.log("agent1").strip().splitlines()[-1])

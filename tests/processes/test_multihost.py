@@ -318,4 +318,8 @@ def test_real_network_over_lossy_delaying_links_stays_safe_and_converges(tmp_pat
     assert np.hypot.reduce(err[..., :3], axis=-1).max() < 1.0, m["final_error"]
     assert np.abs(err[..., 3]).max() < 0.1, m["final_error"]
     assert m["distributed"]["stop_reason"] == "done"
-    print(f"impaired by {how}; leader ages seen {ages}")
+    d = m["distributed"]  # what the slow links cost a sample (paced at 150 ms: the wait is what is left)
+    print(
+        f"impaired by {how}; leader ages seen {ages}; sample p50 {d['sample_ms_p50']:.0f} ms, "
+        f"max {d['sample_ms_max']:.0f} ms, deadline misses {m['solver']['deadline_misses']}"
+    )

@@ -15,7 +15,7 @@ import zenoh
 
 from ndmpc.bus import keys
 from ndmpc.bus.auth import load_keys
-from ndmpc.bus.messages import SCHEMA, StateMessage, encode_state, encode_stop
+from ndmpc.bus.messages import SCHEMA, StateMessage, encode_hello, encode_state, encode_stop
 from ndmpc.bus.router import READY
 from ndmpc.bus.session import free_tcp_port
 from ndmpc.config import load_scenario
@@ -90,10 +90,16 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
                 {"v": SCHEMA, "t": "state", "run": run, "id": 2, "k": 60, "q": np.zeros(4).tobytes(), "plan": nan}
             )
             second = insider.liveliness().declare_token(keys.alive(run, "agent", 1, "e" * 32))
+
+            def prove(query: zenoh.Query) -> None:  # it holds agent 1's key: its session is proven
+                nonce = bytes.fromhex(query.parameters.get("n") or "")
+                query.reply(keys.hello(run, 1), encode_hello(run, 1, nonce, keys=agent1_keys, sid="e" * 32))
+
+            hello = insider.declare_queryable(keys.hello(run, 1), prove)
             wild = StateMessage(Broadcast(1, 0, np.zeros(4), np.full((3, 4), 2.0)))
             for k in range(60, 90):
                 insider.put(keys.state(run, 2, (0, 0)), forged_state)
-                insider.put(keys.stop(run), encode_stop(run, "forged", keys=agent1_keys, sid="e" * 32))
+                insider.put(keys.stop(run, 2), encode_stop(run, 2, "forged", keys=agent1_keys, sid="e" * 32))
                 insider.put(keys.tick(run, 2), b"not msgpack")
                 # signed with agent 1's own key, at every sample it may meet: not its token's session
                 signed = encode_state(
@@ -105,6 +111,7 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
                 insider.put(keys.state(run, 1, (0, 0)), signed)
                 time.sleep(0.01)
             second.undeclare()
+            hello.undeclare()
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
         for name in ("agent1", "agent2", "leader"):
             assert procs.wait(name, 30) == 0

@@ -14,12 +14,13 @@ the others' directly, never through the supervisor.
   broadcasts; then it is authenticated, decoded and held by (sender, sample), all on the
   process's main thread.
 - **Taking what a tick names**: the named broadcasts are taken from what arrived, each the
-  copy whose tag ends in the named digest (the message the supervisor accepted: a second,
+  copy whose bytes hash to the named digest (the message the supervisor accepted: a second,
   different state of that sender and sample, an insider's forgery, is never taken); one
   missing is waited for up to ``wait_s``, then asked of its sender's history; one that still
   is not there is a real loss, counted (:attr:`~ndmpc.bus.messages.Received.real_losses`). With a real network
   the tick names nothing and the freshest broadcast of each sender that has arrived is taken
-  (there, an insider with the shared key could be believed: per-process keys prevent it).
+  (there no tick vouches for a state: a member could race another vehicle's state to its
+  neighbours, which per-process signatures prevent: ``fly`` uses them for such a flight).
 
 Zenoh's own means do the matching: key expressions per cell route each state to the processes
 that listen there, the router's subscriptions table is the neighbourhood; nothing keeps a

@@ -3,9 +3,13 @@ out per sample, until the supervisor says stop or is gone for good. The broadcas
 other vehicles come over the process's own data plane (:mod:`ndmpc.bus.dataplane`): the tick
 only names which of them its links deliver.
 
-Every tick and stop message is authenticated (:mod:`ndmpc.bus.auth`) and must come from the
-session that holds the supervisor's liveliness token; anything else is counted by its reason
-and dropped. When the supervisor's token goes (its process ended, or the router is gone and
+Every tick and stop message is authenticated (:mod:`ndmpc.bus.auth`: with role keys, sealed
+with this process's own key, which only the supervisor shares) and must come from the
+supervisor's session, pinned by its first authentic message (a liveliness token proves nothing:
+anyone on the router can declare one; tokens of other sessions are counted, never believed);
+anything else is counted by its reason and dropped. The process answers the supervisor's
+challenge (:func:`~ndmpc.bus.messages.encode_hello`) so that its own token is believed. When
+the pinned supervisor's token goes (its process ended, or the router is gone and
 with it every token), the loop waits up to ``reconnect_s`` for it to come back (a router
 restarted: zenoh reconnects by itself) before it gives up.
 """
@@ -28,11 +32,13 @@ from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.dataplane import DataPlane, Hearing
 from ndmpc.bus.messages import (
+    NONCE_BYTES,
     BadMessage,
     StateMessage,
     Tick,
     decode_stop,
     decode_tick,
+    encode_hello,
     encode_state,
 )
 from ndmpc.defaults import RECONNECT_TIMEOUT_S
@@ -61,6 +67,8 @@ class EndpointStats:
     subscription_changes: int = 0  # cells listened to and left
     cells_max: int = 0  # the most cells listened to at once
     cpu_s_flying: float = 0.0  # the process's CPU from its first tick to its end [s] (start-up excluded)
+    unproven_tokens: int = 0  # supervisor tokens of sessions that never sent an authentic message
+    challenges: int = 0  # the supervisor's challenges answered (its token's session proven)
     states_dropped: dict[str, int] = field(default_factory=dict)  # authentic states not kept, by why
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -100,7 +108,7 @@ class EventKind(Enum):
 
     TICK = "tick"  # a tick of the supervisor's, authentic
     STOP = "stop"  # the supervisor's stop message, or a signal
-    UP = "up"  # a supervisor's liveliness token appeared
+    UP = "up"  # a supervisor's liveliness token appeared (believed only for the pinned session)
     DOWN = "down"  # a supervisor's liveliness token went
 
 
@@ -126,15 +134,24 @@ class EndpointEvent:
 class _Events:
     """What reaches one vehicle's process, in one queue: its ticks, the supervisor's stop
     message, its token coming and going, and SIGTERM/SIGINT; the supervisor's session pinned
-    (the one whose token is up) and its messages checked against it."""
+    by its first authentic message, and every later message checked against it."""
 
     def __init__(
-        self, session: zenoh.Session, *, run: str, vid: int, steps: int | None, auth: Keys, stats: EndpointStats
+        self,
+        session: zenoh.Session,
+        *,
+        run: str,
+        vid: int,
+        sid: str,
+        steps: int | None,
+        auth: Keys,
+        stats: EndpointStats,
     ) -> None:
         self.stats = stats
         # SimpleQueue: in C, and reentrant (the signal handler puts into it on the main thread)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.supervisor: str | None = None  # the pinned supervisor session
+        self.token_sids: set[str] = set()  # every session whose supervisor token was seen
         self.absent_since: float | None = None
         self.newest: int | None = None  # the newest tick believed since the supervisor's token came
 
@@ -142,18 +159,18 @@ class _Events:
             raw = sample.payload.to_bytes()
             stats.received(len(raw))
             try:
-                tick = decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps)
+                tick = decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps, session=sid)
                 self.queue.put(EndpointEvent(EventKind.TICK, tick=tick, sid=tick.sid))
             except BadMessage as err:
                 stats.bad(f"tick: {err}")
 
         def on_stop(sample: zenoh.Sample) -> None:
             try:
-                reason, sid = decode_stop(sample.payload.to_bytes(), run=run, keys=auth)
+                reason, sender = decode_stop(sample.payload.to_bytes(), run=run, vid=vid, keys=auth, session=sid)
             except BadMessage as err:
                 stats.bad(f"stop: {err}")
                 return
-            self.queue.put(EndpointEvent(EventKind.STOP, reason=f"supervisor stop ({reason})", sid=sid))
+            self.queue.put(EndpointEvent(EventKind.STOP, reason=f"supervisor stop ({reason})", sid=sender))
 
         def on_supervisor(sample: zenoh.Sample) -> None:
             parsed = keys.parse_alive_key(str(sample.key_expr))
@@ -163,7 +180,7 @@ class _Events:
 
         self._subs = [
             session.declare_subscriber(keys.tick(run, vid), on_tick),
-            session.declare_subscriber(keys.stop(run), on_stop),
+            session.declare_subscriber(keys.stop(run, vid), on_stop),
             session.liveliness().declare_subscriber(keys.alive(run, "supervisor", 0), on_supervisor, history=True),
         ]
         self._old_handlers = {}
@@ -174,8 +191,9 @@ class _Events:
         self.queue.put(EndpointEvent(EventKind.STOP, reason=signal.Signals(signum).name))
 
     def _from_supervisor(self, sid: str, what: str) -> bool:
-        """Whether a message of session ``sid`` is the pinned supervisor's (pinned by its token,
-        or by the first authentic message when the token has not been seen yet)."""
+        """Whether an authentic message of session ``sid`` is the pinned supervisor's (the
+        first one pins it: only the supervisor can seal a message for this process, and
+        address it to this process's session)."""
         if self.supervisor is None:
             self.supervisor = sid
         if sid != self.supervisor:
@@ -222,8 +240,9 @@ class _Events:
                 kind = ev.kind
                 if kind is EventKind.STOP and (ev.sid is None or self._from_supervisor(ev.sid, "stop")):
                     raise _Stop(ev.reason)
-                if kind is EventKind.UP and (self.supervisor is None or ev.sid == self.supervisor):
-                    self.supervisor = ev.sid
+                if kind is EventKind.UP:
+                    self.token_sids.add(ev.sid)
+                if kind is EventKind.UP and ev.sid == self.supervisor:
                     self.newest = None  # a clock that was away may have moved on
                     if self.absent_since is not None:
                         self.stats.supervisor_absences += 1
@@ -245,6 +264,7 @@ class _Events:
         return True
 
     def close(self) -> None:
+        self.stats.unproven_tokens = len(self.token_sids - {self.supervisor})
         for s in self._subs:
             s.undeclare()
         for s, h in self._old_handlers.items():
@@ -280,7 +300,18 @@ def serve(
     stats = EndpointStats()
     sid = new_session_id()
     plane = DataPlane(session, run=run, vid=vid, hearing=hearing, auth=auth, stats=stats)
-    events = _Events(session, run=run, vid=vid, steps=hearing.steps, auth=auth, stats=stats)
+    events = _Events(session, run=run, vid=vid, sid=sid, steps=hearing.steps, auth=auth, stats=stats)
+
+    def on_challenge(query: zenoh.Query) -> None:
+        try:
+            nonce = bytes.fromhex(query.parameters.get("n") or "")
+        except ValueError:
+            return
+        if len(nonce) == NONCE_BYTES:
+            query.reply(keys.hello(run, vid), encode_hello(run, vid, nonce, keys=auth, sid=sid))
+            stats.challenges += 1
+
+    hello = session.declare_queryable(keys.hello(run, vid), on_challenge)
     token = session.liveliness().declare_token(keys.alive(run, role, vid, sid))  # last: we are ready
     done = -1  # the last sample flown
     cpu_first_tick: float | None = None
@@ -324,6 +355,7 @@ def serve(
         if cpu_first_tick is not None:
             stats.cpu_s_flying = time.process_time() - cpu_first_tick
         token.undeclare()
+        hello.undeclare()
         plane.close()
         events.close()
     return stats

@@ -16,7 +16,12 @@ key                                               content (msgpack, see :mod:`.m
 ``ndmpc/<run>/supervisor/tick/<id>``              sample k begins: vehicle id's measured
                                                   configuration, the input applied at k-1 and
                                                   which (sender, sample) its links deliver at k
-``ndmpc/<run>/supervisor/stop``                   the flight is over (or aborted)
+``ndmpc/<run>/supervisor/stop/<id>``              the flight is over (or aborted), for
+                                                  vehicle id's process
+``ndmpc/<run>/hello/<id>``                        a queryable of vehicle id's process:
+                                                  ``?n=<nonce>`` answers the supervisor's
+                                                  challenge, sealed with the role's key (a
+                                                  token's session proven)
 ``ndmpc/<run>/alive/<role>/<id>/<session>``       liveliness tokens (role: agent, leader,
                                                   supervisor; session: the process's random
                                                   session id, :mod:`.auth`)
@@ -56,8 +61,12 @@ def tick(run: str, vid: int | str) -> str:
     return f"{PREFIX}/{run}/supervisor/tick/{vid}"
 
 
-def stop(run: str) -> str:
-    return f"{PREFIX}/{run}/supervisor/stop"
+def stop(run: str, vid: int | str) -> str:
+    return f"{PREFIX}/{run}/supervisor/stop/{vid}"
+
+
+def hello(run: str, vid: int | str) -> str:
+    return f"{PREFIX}/{run}/hello/{vid}"
 
 
 def alive(run: str, role: str, vid: int | str = 0, session: str = "*") -> str:

@@ -8,6 +8,7 @@ and raises :class:`BadMessage` naming the problem; a receiver counts and drops s
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -22,12 +23,15 @@ from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.policy import MODES
 from ndmpc.formation.information import Broadcast
 
-# 6: the obstacle diagnostics, moving obstacles' states (SPEC 9); 5: ticks name what the links
+# 7: role keys (two tags), ticks name a state by the SHA-256 of its bytes, per-vehicle stops,
+# the hello; 6: the obstacle diagnostics, moving obstacles' states (SPEC 9); 5: ticks name what the links
 # deliver, states carry what their agent received; 4: authenticated, with the sender's session;
 # 3: the robust diagnostics; 2: one tick per vehicle
-SCHEMA = 6
+SCHEMA = 7
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
-DIGEST_BYTES = 8  # of a state's tag, named by the ticks that deliver it
+#: bytes of a state's SHA-256 that the ticks delivering it name
+DIGEST_BYTES = 16
+NONCE_BYTES = 16  # of the supervisor's challenge to a session that claims a role
 
 
 class BadMessage(ValueError):
@@ -59,14 +63,15 @@ def _sample(k: int, steps: int | None) -> int:
     return k
 
 
-def _sealed(keys: Keys, body: dict) -> bytes:
-    return keys.seal(msgpack.packb(body))
+def _sealed(keys: Keys, body: dict, party: str | None = None) -> bytes:
+    return keys.seal(msgpack.packb(body), party)
 
 
-def _opened(keys: Keys, payload: bytes, sender: str) -> Any:
-    """The decoded body of an authentic payload (``sender``: the role name it must be from)."""
+def _opened(keys: Keys, payload: bytes, sender: str, party: str | None = None) -> Any:
+    """The decoded body of an authentic payload (``sender``: the role name it must be from;
+    ``party``: whose role key tags it, :meth:`~ndmpc.bus.auth.Keys.open`)."""
     try:
-        body = keys.open(payload, sender)
+        body = keys.open(payload, sender, party)
     except NotAuthentic as err:
         raise BadMessage(f"not authenticated: {err}") from None
     return _unpack(body)
@@ -122,17 +127,18 @@ class StateMessage:
     """A vehicle's broadcast of sample k with its solver's diagnostics (for the supervisor's
     record; the other vehicles use only ``broadcast``), ``step_ms``, the process's time from
     its tick to this message [ms], ``sid``, the session that sent it (set on decoding), and
-    what the process received (:class:`Received`), and its ``digest``: the tail of its tag,
-    which the supervisor names in the ticks that deliver it, so that a receiver takes exactly
-    the message the supervisor accepted (an insider's forgery of the same sample has another
-    tag; without the key a matching one takes 2^64 tries)."""
+    what the process received (:class:`Received`), and its ``digest``
+    (:func:`state_digest`), which the supervisor names in the ticks that deliver it, so that a
+    receiver takes exactly the message the supervisor accepted, which a receiver that cannot
+    check the sender's role tag computes itself (an insider's forgery of the same sample has
+    another digest: a second preimage of SHA-256 truncated to 128 bits)."""
 
     broadcast: Broadcast
     diagnostics: Diagnostics = field(default_factory=Diagnostics)
     step_ms: float = float("nan")
     sid: str = ""
     received: Received = field(default_factory=Received)
-    digest: bytes = b""  # set on decoding: the last DIGEST_BYTES of its tag (what a tick names)
+    digest: bytes = b""  # set on decoding: state_digest of its bytes (what a tick names)
 
 
 def _typed(kind: type, value: Any) -> bool:
@@ -144,8 +150,10 @@ def _typed(kind: type, value: Any) -> bool:
 
 
 def encode_state(run: str, msg: StateMessage, *, keys: Keys, sid: str) -> bytes:
-    """The ``diag`` array holds the :class:`~ndmpc.control.diagnostics.Diagnostics` fields in order, then ``step_ms``
-    (compact: no key names)."""
+    """Sealed as its vehicle's (role keys: with that vehicle's key, so only its own process,
+    or the supervisor for a moving obstacle, can make it). The ``diag`` array holds the
+    :class:`~ndmpc.control.diagnostics.Diagnostics` fields in order, then ``step_ms`` (compact:
+    no key names)."""
     b, d = msg.broadcast, msg.diagnostics
     diag = [diagnostics.TYPES[name](getattr(d, name)) for name in diagnostics.FIELDS] + [float(msg.step_ms)]
     r = msg.received
@@ -164,12 +172,14 @@ def encode_state(run: str, msg: StateMessage, *, keys: Keys, sid: str) -> bytes:
             "diag": diag,
             "rx": [int(r.real_losses), int(r.fetched), int(r.bytes_in)],
         },
+        sender_role(int(b.vehicle)),
     )
 
 
 def state_digest(payload: bytes) -> bytes:
-    """What a tick names of a state: the last ``DIGEST_BYTES`` of its tag."""
-    return bytes(payload[-DIGEST_BYTES:])
+    """What a tick names of a state: the first :data:`DIGEST_BYTES` of the SHA-256 of its
+    bytes (tags included), which any receiver computes without the sender's key."""
+    return hashlib.sha256(payload).digest()[:DIGEST_BYTES]
 
 
 def _state_body(
@@ -257,8 +267,12 @@ def encode_tick(
     *,
     keys: Keys,
     sid: str,
+    to: str = "",
 ) -> bytes:
-    """``named``: :attr:`Tick.named` (a flat list on the wire)."""
+    """``named``: :attr:`Tick.named` (a flat list on the wire); sealed for vehicle ``vid``'s
+    process (with role keys, its key: no other member can make or alter it) and addressed to
+    its session ``to`` (a tick recorded in an earlier flight with the same keys is another
+    session's)."""
     flat = None if named is None else [x for s, stamp, digest in named for x in (int(s), int(stamp), bytes(digest))]
     return _sealed(
         keys,
@@ -272,19 +286,30 @@ def encode_tick(
             "q": _f64(q),
             "u": _f64(u_applied),
             "named": flat,
+            "to": to,
         },
+        sender_role(vid),
     )
 
 
-def decode_tick(payload: bytes, *, run: str, vid: int, keys: Keys, steps: int | None = None) -> Tick:
-    """Authenticate as the supervisor's, decode and validate (it must be for vehicle ``vid``)."""
-    d = _header(_opened(keys, payload, "supervisor"), run, "tick")
+def _addressed(d: dict, session: str | None) -> None:
+    if session is not None and d.get("to") != session:
+        raise BadMessage("addressed to another session (one of an earlier flight: a replay)")
+
+
+def decode_tick(
+    payload: bytes, *, run: str, vid: int, keys: Keys, steps: int | None = None, session: str | None = None
+) -> Tick:
+    """Authenticate as the supervisor's, decode and validate (it must be for vehicle ``vid``,
+    and, unless ``session`` is None, addressed to that session: the receiver's own)."""
+    d = _header(_opened(keys, payload, "supervisor", sender_role(vid)), run, "tick")
     if d["id"] != vid:
         raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
     k = _sample(d["k"], steps)
     q, u = _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
     flat = d.get("named", ())
     if flat is None:
+        _addressed(d, session)
         return Tick(k, q, u, None, sid=d["sid"])
     if not (
         isinstance(flat, list)
@@ -299,16 +324,42 @@ def decode_tick(payload: bytes, *, run: str, vid: int, keys: Keys, steps: int | 
             0 <= stamp < k
         ):
             raise BadMessage(f"named: broadcast ({sender}, {stamp}) cannot be delivered at sample {k}")
+    _addressed(d, session)  # last: a well-formed tick of another session is a replay, named so
     return Tick(k, q, u, named, sid=d["sid"])
 
 
-def encode_stop(run: str, reason: str, *, keys: Keys, sid: str) -> bytes:
-    return _sealed(keys, {"v": SCHEMA, "t": "stop", "run": run, "id": 0, "k": 0, "sid": sid, "reason": reason})
+def encode_stop(run: str, vid: int, reason: str, *, keys: Keys, sid: str, to: str = "") -> bytes:
+    """The supervisor's stop for vehicle ``vid``'s process (sealed for it and addressed to its
+    session ``to``, like its ticks)."""
+    body = {"v": SCHEMA, "t": "stop", "run": run, "id": int(vid), "k": 0, "sid": sid, "reason": reason, "to": to}
+    return _sealed(keys, body, sender_role(vid))
 
 
-def decode_stop(payload: bytes, *, run: str, keys: Keys) -> tuple[str, str]:
-    """``(reason, supervisor session)`` of an authentic stop message of this run."""
-    d = _header(_opened(keys, payload, "supervisor"), run, "stop")
+def decode_stop(payload: bytes, *, run: str, vid: int, keys: Keys, session: str | None = None) -> tuple[str, str]:
+    """``(reason, supervisor session)`` of an authentic stop message of this run for ``vid``
+    (addressed to ``session``, unless it is None)."""
+    d = _header(_opened(keys, payload, "supervisor", sender_role(vid)), run, "stop")
+    if d["id"] != vid:
+        raise BadMessage(f"stop for vehicle {d['id']}, expected {vid}")
+    _addressed(d, session)
     if not isinstance(d.get("reason"), str):
         raise BadMessage("reason: expected a text")
     return d["reason"], d["sid"]
+
+
+def encode_hello(run: str, vid: int, nonce: bytes, *, keys: Keys, sid: str) -> bytes:
+    """Vehicle ``vid``'s process answers the supervisor's challenge ``nonce``: its session
+    ``sid`` holds the role's key (what a liveliness token cannot show)."""
+    body = {"v": SCHEMA, "t": "hello", "run": run, "id": int(vid), "k": 0, "sid": sid, "nonce": bytes(nonce)}
+    return _sealed(keys, body, sender_role(vid))
+
+
+def decode_hello(payload: bytes, *, run: str, vid: int, nonce: bytes, keys: Keys) -> str:
+    """The session a hello proves for vehicle ``vid``: authentic as its role's, for this
+    challenge (a recorded answer to another one proves nothing)."""
+    d = _header(_opened(keys, payload, sender_role(vid)), run, "hello")
+    if d["id"] != vid:
+        raise BadMessage(f"hello from vehicle {d['id']}, expected {vid}")
+    if d.get("nonce") != nonce:
+        raise BadMessage("hello: not an answer to this challenge")
+    return d["sid"]

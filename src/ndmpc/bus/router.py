@@ -46,10 +46,16 @@ def run(options: SessionOptions, *, run_id: str, exit_with_supervisor: bool = Fa
     with open_session(options) as session:
         watch = None
         if exit_with_supervisor:
+            up: set[str] = set()  # the router holds no key: it cannot tell whose token is whose
 
             def on_supervisor(sample: zenoh.Sample) -> None:
-                if sample.kind == zenoh.SampleKind.DELETE:
-                    done.set()
+                key = str(sample.key_expr)
+                if sample.kind != zenoh.SampleKind.DELETE:
+                    up.add(key)
+                elif key in up:
+                    up.discard(key)
+                    if not up:  # the last supervisor token went: a squatter's alone cannot end it
+                        done.set()
 
             watch = session.liveliness().declare_subscriber(
                 keys.alive(run_id, "supervisor", 0), on_supervisor, history=True

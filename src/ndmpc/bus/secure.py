@@ -125,6 +125,7 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
     supervisor_alive = keys.alive(run, "supervisor", 0)
     every_state, every_history = keys.state(run, "*", "*"), keys.history(run, "*")
     own_state, own_history = keys.state(run, vid, "*"), keys.history(run, vid)
+    own_hello, every_hello = keys.hello(run, vid), keys.hello(run, "*")  # the supervisor's challenge
     return [
         {
             "id": f"{user}-in",
@@ -138,14 +139,14 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
             "flows": ["ingress"],
             "permission": "allow",
             "messages": ["declare_subscriber"],
-            "key_exprs": [keys.tick(run, vid), keys.stop(run), every_state],
+            "key_exprs": [keys.tick(run, vid), keys.stop(run, vid), every_state],
         },
         {
             "id": f"{user}-history",
             "flows": ["ingress"],
             "permission": "allow",
             "messages": ["declare_queryable", "reply"],
-            "key_exprs": [own_history],
+            "key_exprs": [own_history, own_hello],
         },
         {
             "id": f"{user}-ask",
@@ -173,7 +174,7 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
             "flows": ["egress"],
             "permission": "allow",
             "messages": ["put"],
-            "key_exprs": [keys.tick(run, vid), keys.stop(run), every_state],
+            "key_exprs": [keys.tick(run, vid), keys.stop(run, vid), every_state],
         },
         # the others' subscriptions to its states must reach the process, or its publisher
         # never sends (zenoh filters at the writer); a rule matches only key expressions it
@@ -190,14 +191,14 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
             "flows": ["egress"],
             "permission": "allow",
             "messages": ["query"],
-            "key_exprs": [own_history],
+            "key_exprs": [own_history, own_hello],
         },
         {
             "id": f"{user}-out-answers",
             "flows": ["egress"],
             "permission": "allow",
             "messages": ["reply", "declare_queryable"],
-            "key_exprs": [every_history],
+            "key_exprs": [every_history, every_hello],
         },
         {
             "id": f"{user}-out-alive",
@@ -209,7 +210,7 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
     ]
 
 
-def _signing_keys(out: Path, users: list[str]) -> list[Path]:
+def signing_keys(out: Path, users: list[str]) -> list[Path]:
     """An Ed25519 key pair per process; each one's key file holds its private key and every
     process's public key (:func:`ndmpc.bus.auth.write_key_file`)."""
     try:
@@ -331,5 +332,5 @@ def write_secure_configs(
         path.write_text(json.dumps(client, indent=2) + "\n")
         path.chmod(0o600)
         written.append(path)
-    written += _signing_keys(out, [user for user, _, _ in roles])
+    written += signing_keys(out, [user for user, _, _ in roles])
     return written

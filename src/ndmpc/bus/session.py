@@ -20,6 +20,16 @@ import zenoh
 from ndmpc.bus import keys
 from ndmpc.errors import UserError
 
+# how long a router waits for room in a link's queue before it closes that link, for messages
+# sent with CongestionControl.BLOCK (the lock-step traffic): a subscriber that stops reading (a
+# hung or stopped process) holds up the router's forwarding of such messages for this long, then
+# its link is closed. Zenoh's default, 5 s, is above the default deadline (1 s): a hung stranger
+# would cost the flight deadline misses (measured in DESIGN, "Trust"). 0.2 s still lets a live
+# link drain its queue (2 batches) at 640 KiB/s, and its TCP buffers absorb slower links' bursts.
+ROUTER_BLOCK_CLOSE_US = 200_000
+_ZENOH_BLOCK_CLOSE_US = 5_000_000  # zenoh's own default: a config file that sets another value wins
+_BLOCK_CLOSE = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+
 _ENDPOINT = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream|serial)/.+")
 
 
@@ -68,6 +78,8 @@ class SessionOptions:
             config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         if not self.multicast_scouting:
             config.insert_json5("scouting/multicast/enabled", "false")
+        if self.mode == "router" and json.loads(config.get_json(_BLOCK_CLOSE)) == _ZENOH_BLOCK_CLOSE_US:
+            config.insert_json5(_BLOCK_CLOSE, str(ROUTER_BLOCK_CLOSE_US))
         return config
 
 

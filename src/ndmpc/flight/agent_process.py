@@ -93,6 +93,8 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
         "subscription_changes": stats.subscription_changes,
         "cells_max": stats.cells_max,
         "states_dropped": stats.states_dropped,
+        "unproven_tokens": stats.unproven_tokens,
+        "challenges": stats.challenges,
         "solve_ms_total": float(sum(c.solve_ms)),
         "cpu_s_flight": cpu_s,
         "cpu_s_flying": stats.cpu_s_flying,

@@ -24,10 +24,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from ndmpc.bus.auth import Keys, make_shared_key, write_key_file
+from ndmpc.bus.auth import Keys, write_flight_keys
 from ndmpc.bus.router import READY
 from ndmpc.config import Scenario
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S, STARTUP_TIMEOUT_S
+from ndmpc.errors import UserError
 from ndmpc.flight.supervisor import PROGRESS
 from ndmpc.flight.supervisor_process import SupervisorOptions
 from ndmpc.output.metrics import write_metrics
@@ -188,6 +189,25 @@ def _add_launch_figures(out: Path, t_launch: float, processes: int) -> None:
         write_metrics(m, metrics_path)
 
 
+def write_keys(scenario: Scenario, key_dir: Path) -> str:
+    """One key file per process of the flight in ``key_dir`` (``<role>.key``); returns the
+    scheme. Role keys (the master in the supervisor's file only) where the ticks name every
+    state the agents believe; per-process Ed25519 signatures with a real network, where nothing
+    names them (:mod:`ndmpc.bus.auth`), when the ``cryptography`` package is there (said
+    otherwise: then a member could speak for another vehicle to its neighbours)."""
+    roles = ["leader", *(f"agent{vid}" for vid in scenario.ids if vid not in scenario.faults.dead_agents)]
+    if scenario.network.mode == "real":
+        try:
+            from ndmpc.bus.secure import signing_keys
+
+            signing_keys(key_dir, ["supervisor", *roles])
+            return "ed25519"
+        except UserError as err:
+            print(f"ndmpc fly: role keys, not per-process signatures, with a real network ({err})", file=sys.stderr)
+    write_flight_keys(key_dir, Keys.new_flight(), roles)
+    return "roles"
+
+
 def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOptions()) -> int:
     """Fly ``config`` with every role its own process; returns the supervisor's exit code
     (130 when ``fly`` itself was stopped by SIGINT/SIGTERM)."""
@@ -195,9 +215,9 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     run = options.run_id or f"{scenario.name}-{secrets.token_hex(4)}"
-    # the flight's own key, readable by this user only, gone with the flight
+    # the flight's own keys, one file per process, readable by this user only, gone with the flight
     key_dir = Path(tempfile.mkdtemp(prefix="ndmpc-key-"))
-    key_file = write_key_file(key_dir / "flight.key", Keys("hmac", shared=make_shared_key()))
+    scheme = write_keys(scenario, key_dir)
     t_launch = time.time()
     procs: list[subprocess.Popen] = []
     stopping = {"sig": None}
@@ -215,7 +235,11 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
         procs.append(router)
         dead = len(scenario.faults.dead_agents)
         agents = f"{len(scenario.vehicles) - dead} agents" + (f" ({dead} dead: not started)" if dead else "")
-        print(f"ndmpc fly: run {run}, router {endpoint}, {agents}, V0 and the supervisor; logs in {logs}/", flush=True)
+        keyed = "role keys" if scheme == "roles" else "Ed25519 keys per process (network: real)"
+        print(
+            f"ndmpc fly: run {run}, router {endpoint}, {agents}, V0 and the supervisor, {keyed}; logs in {logs}/",
+            flush=True,
+        )
         common = [
             "--mode",
             "client",
@@ -224,16 +248,19 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
             "--no-multicast-scouting",
             "--run-id",
             run,
-            "--key-file",
-            str(key_file),
             "--reconnect-timeout",
             str(options.reconnect_s),
         ]
         cfg = str(config)
-        procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log"))
+
+        def own_key(role: str) -> list[str]:
+            return ["--key-file", str(key_dir / f"{role}.key")]
+
+        procs.append(_spawn(["leader", "--config", cfg, *common, *own_key("leader")], logs / "leader.log"))
         for vid in scenario.ids:
             if vid not in scenario.faults.dead_agents:
-                procs.append(_spawn(["agent", "--config", cfg, "--id", str(vid), *common], logs / f"agent_{vid}.log"))
+                argv = ["agent", "--config", cfg, "--id", str(vid), *common, *own_key(f"agent{vid}")]
+                procs.append(_spawn(argv, logs / f"agent_{vid}.log"))
         # a progress line every sample: fly draws its own bar or lines from them
         sup = SupervisorOptions(
             out=out,
@@ -246,7 +273,8 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
             progress_every=1,
             reconnect_s=options.reconnect_s,
         )
-        supervisor = _spawn(["supervisor", "--config", cfg, *common, *sup.argv()], logs / "supervisor.log", pipe=True)
+        argv = ["supervisor", "--config", cfg, *common, *own_key("supervisor"), *sup.argv()]
+        supervisor = _spawn(argv, logs / "supervisor.log", pipe=True)
         procs.append(supervisor)
         bar = sys.stderr.isatty() if options.bar is None else options.bar
         progress = _Progress(

@@ -54,6 +54,9 @@ def run(
                 "samples": stats.samples,
                 "bad_messages": stats.bad_messages,
                 "bad_reasons": stats.bad_reasons,
+                "stale_ticks": stats.stale_ticks,
+                "unproven_tokens": stats.unproven_tokens,
+                "challenges": stats.challenges,
                 "cpu_s_flight": time.process_time() - cpu0,
             }
         ),

@@ -8,10 +8,13 @@ element of its last plan applied (clipped to the limits, a hover beyond the plan
 a deadline miss, and its late broadcast is never delivered. All inputs of k are applied
 together.
 
-Integrity (:mod:`ndmpc.bus.auth`): every state is authenticated, and believed only from the
-session that holds its vehicle's liveliness token (a second session claiming a vehicle is a
-conflict, reported; its states are dropped), and two different states of one vehicle and
-sample are a conflict too (the first stands). The sample is closed by the plant
+Integrity (:mod:`ndmpc.bus.auth`): every state is authenticated (with role keys, as its own
+vehicle's), and believed only from the session pinned for its vehicle. A liveliness token only
+claims a vehicle: the supervisor challenges the claiming session (a fresh nonce, answered
+sealed with the role's key, :func:`~ndmpc.bus.messages.encode_hello`) and pins it once it has
+answered; an unproven token is ignored and counted (``unproven_tokens``). A second proven
+session claiming a vehicle is a conflict, reported; its states are dropped; two different
+states of one vehicle and sample are a conflict too (the first stands). The sample is closed by the plant
 (:class:`ndmpc.plant.sample.Plant`), which obeys physics: an input beyond the vehicle's box or
 rate limits is clipped to them, and counted against its agent. The supervisor itself is the
 bus and the clock; its counters are :class:`SupervisorStats`.
@@ -30,6 +33,7 @@ after the reconnect timeout with its reason (exit code 5).
 from __future__ import annotations
 
 import queue
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -43,9 +47,11 @@ from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.dataplane import DataPlane, Hearing
 from ndmpc.bus.endpoint import EndpointStats
 from ndmpc.bus.messages import (
+    NONCE_BYTES,
     BadMessage,
     Received,
     StateMessage,
+    decode_hello,
     decode_state,
     encode_state,
     encode_stop,
@@ -57,6 +63,12 @@ from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S
 from ndmpc.plant.sample import Plant
 
+# a claimed session is challenged this often while its vehicle has no proven session, and this
+# often while it has one (a second proven session is a conflict to report); an answer is
+# waited for this long
+CHALLENGE_RETRY_S = 0.1
+CHALLENGE_RECHECK_S = 1.0
+CHALLENGE_TIMEOUT_S = 0.5
 PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndmpc fly parses it)
 
 
@@ -66,7 +78,8 @@ class SupervisorStats:
 
     Attributes
     ----------
-    bad_messages : messages dropped (unauthentic, malformed, from a session not pinned, conflicts).
+    bad_messages : messages dropped (unauthentic, malformed, from a session not pinned, conflicts,
+        wrong answers to a challenge).
     bad_reasons : the same by ``<key kind>: <reason>``.
     late_messages : states of a sample already closed.
     conflicting_states : second, different states of one vehicle and sample.
@@ -111,36 +124,67 @@ class PeerEvent(Enum):
 
 
 class Peers:
-    """Which session holds each vehicle's liveliness token (the one whose messages are believed).
+    """Which session holds each vehicle (the one whose messages are believed).
 
-    A vehicle's first token pins its session; while it is up, a second session claiming the
-    same vehicle is a conflict (reported once per session, its messages refused); when the
-    pinned token goes, the vehicle is lost, and its next token pins the new session (a restarted
-    agent rejoins).
+    A liveliness token only claims a vehicle for a session; the claim is believed once that
+    session has proven it holds the vehicle's key (:meth:`proven`: it answered the supervisor's
+    challenge). The first proven session with its token up is pinned; while it is up, a second
+    proven one is a conflict (reported once per session, its messages refused); when the pinned
+    token goes, the vehicle is lost, and the next proven session pins (a restarted agent
+    rejoins). Tokens never proven are counted (:meth:`unproven`), never pinned.
     """
 
     def __init__(self) -> None:
         self.pinned: dict[int, str] = {}
         self.conflicts: dict[int, set[str]] = {}
-        self._lock = threading.Lock()  # zenoh's callback thread and the clock's
+        self._claims: dict[int, set[str]] = {}  # sessions whose token is up, by vehicle
+        self._proofs: set[tuple[int, str]] = set()
+        self._seen: set[tuple[int, str]] = set()
+        self._lock = threading.Lock()  # zenoh's callback thread, the challenger's and the clock's
 
     def token(self, vid: int, sid: str, present: bool) -> PeerEvent | None:
         """Take in a token's change; returns what it means, or None (nothing that the flight
         must act on)."""
         with self._lock:
-            held = self.pinned.get(vid)
             if present:
-                if held is None:
-                    self.pinned[vid] = sid
-                    return PeerEvent.JOINED
-                if held != sid and sid not in self.conflicts.setdefault(vid, set()):
-                    self.conflicts[vid].add(sid)
-                    return PeerEvent.CONFLICT
-                return None
-            if held == sid:
+                self._claims.setdefault(vid, set()).add(sid)
+                self._seen.add((vid, sid))
+                return self._pin(vid, sid) if (vid, sid) in self._proofs else None
+            self._claims.get(vid, set()).discard(sid)
+            if self.pinned.get(vid) == sid:
                 del self.pinned[vid]
                 return PeerEvent.LOST
             return None
+
+    def proven(self, vid: int, sid: str) -> PeerEvent | None:
+        """Session ``sid`` answered a challenge as vehicle ``vid``'s; pins it if its token is up."""
+        with self._lock:
+            self._proofs.add((vid, sid))
+            return self._pin(vid, sid) if sid in self._claims.get(vid, ()) else None
+
+    def _pin(self, vid: int, sid: str) -> PeerEvent | None:
+        held = self.pinned.get(vid)
+        if held is None:
+            self.pinned[vid] = sid
+            return PeerEvent.JOINED
+        if held != sid and sid not in self.conflicts.setdefault(vid, set()):
+            self.conflicts[vid].add(sid)
+            return PeerEvent.CONFLICT
+        return None
+
+    def to_challenge(self) -> dict[int, bool]:
+        """The vehicles with a claimed session not proven yet, and whether each has a pinned one."""
+        with self._lock:
+            return {
+                vid: vid in self.pinned
+                for vid, sids in self._claims.items()
+                if any((vid, sid) not in self._proofs for sid in sids)
+            }
+
+    def unproven(self) -> int:
+        """How many (vehicle, session) tokens were seen that never proved their key."""
+        with self._lock:
+            return len(self._seen - self._proofs)
 
     def believes(self, vid: int, sid: str) -> bool:
         with self._lock:
@@ -226,7 +270,10 @@ class Supervisor:
             for oid in self.plant.obstacles.ids
         ]
         self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids if vid not in self.dead}
-        self._stop = publisher(s, keys.stop(self.run))
+        self._stops = {vid: publisher(s, keys.stop(self.run, vid)) for vid in self._ticks}
+        self._closing = threading.Event()
+        self._challenger = threading.Thread(target=self._challenge, name="challenger", daemon=True)
+        self._challenger.start()
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0, self.sid))
         # every token from now on: joins, losses, rejoins and second sessions (history: the
         # tokens already up are reported too)
@@ -266,10 +313,44 @@ class Supervisor:
         if role in ("agent", "leader") and vid in self.world.row:
             self._token_changed(role, vid, sid, sample.kind != zenoh.SampleKind.DELETE)
 
+    def _challenge(self) -> None:
+        """Challenge every claimed session not proven yet (a thread): a fresh nonce to its
+        vehicle's hello queryable, every answer checked (a squatter's queryable may answer
+        too, or never: the queries run side by side, each bounded)."""
+        last: dict[int, float] = {}
+        while not self._closing.is_set():
+            now, asked = time.monotonic(), []
+            for vid, has_pin in self.peers.to_challenge().items():
+                every = CHALLENGE_RECHECK_S if has_pin else CHALLENGE_RETRY_S
+                if vid not in self.dead and now - last.get(vid, -1e9) >= every:
+                    last[vid] = now
+                    nonce = secrets.token_bytes(NONCE_BYTES)
+                    key = f"{keys.hello(self.run, vid)}?n={nonce.hex()}"
+                    try:
+                        asked.append((vid, nonce, self.session.get(key, timeout=CHALLENGE_TIMEOUT_S)))
+                    except zenoh.ZError:
+                        continue
+            for vid, nonce, replies in asked:
+                for reply in replies:
+                    if reply.ok is not None:
+                        self._answered(vid, nonce, reply.ok.payload.to_bytes())
+            self._closing.wait(0.02)
+
+    def _answered(self, vid: int, nonce: bytes, payload: bytes) -> None:
+        """An answer to the challenge ``nonce`` sent to vehicle ``vid``'s hello queryable."""
+        try:
+            sid = decode_hello(payload, run=self.run, vid=vid, nonce=nonce, keys=self.auth)
+        except BadMessage as err:
+            self.stats.bad("hello", str(err))
+            return
+        self._peer_changed("leader" if vid == VIRTUAL_LEADER_ID else "agent", vid, self.peers.proven(vid, sid))
+
     def _token_changed(self, role: str, vid: int, sid: str, present: bool) -> None:
         if vid in self.dead:
             return  # its agent is not part of this flight, whoever runs it
-        what = self.peers.token(vid, sid, present)
+        self._peer_changed(role, vid, self.peers.token(vid, sid, present))
+
+    def _peer_changed(self, role: str, vid: int, what: PeerEvent | None) -> None:
         who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
         if what is PeerEvent.CONFLICT:
             self._event(
@@ -299,10 +380,15 @@ class Supervisor:
 
     def close(self, reason: str) -> None:
         try:
-            self._stop.put(encode_stop(self.run, reason, keys=self.auth, sid=self.sid))
+            pinned = dict(self.peers.pinned)
+            for vid, pub in self._stops.items():
+                pub.put(encode_stop(self.run, vid, reason, keys=self.auth, sid=self.sid, to=pinned.get(vid, "")))
         finally:
+            if hasattr(self, "_challenger"):
+                self._closing.set()
+                self._challenger.join(timeout=2 * CHALLENGE_TIMEOUT_S + 1)
             peers = [self._peers] if hasattr(self, "_peers") else []
-            for h in (*peers, self._token, self._sub, self._stop, *self._ticks.values()):
+            for h in (*peers, self._token, self._sub, *self._stops.values(), *self._ticks.values()):
                 h.undeclare()
             for plane in getattr(self, "_obstacle_planes", ()):
                 plane.close()
@@ -415,9 +501,9 @@ class Supervisor:
                         (s, self._newest[s], self._digests[(s, self._newest[s])]) for s in heard if s in self._newest
                     ] + named
                 self._rejoining.discard(vid)
-            payload = encode_tick(
-                self.run, vid, k, self.plant.measured[n], self.plant.u_applied[n], named, keys=self.auth, sid=self.sid
-            )
+            q, u = self.plant.measured[n], self.plant.u_applied[n]
+            to = self.peers.pinned.get(vid, "")  # the session proven for it (a replayed tick names another)
+            payload = encode_tick(self.run, vid, k, q, u, named, keys=self.auth, sid=self.sid, to=to)
             self._ticks[vid].put(payload)
             self.stats.bytes_ticks += len(payload)
             expected.add(vid)

@@ -275,6 +275,7 @@ def distributed_metrics(
         # CPU time of the supervisor process over the flight (all its threads: Rerun included)
         "supervisor_cpu_s": sup.stats.cpu_s,
         "sample_ms_p50": float(np.median(wait) * 1e3) if flown else float("nan"),
+        "sample_ms_max": float(wait.max() * 1e3) if flown else float("nan"),
         # the wait for the last state of a sample, less the longest time any process spent
         # from its tick to its state (decoding, prediction, solve, encoding): what the
         # messages and the synchronisation cost
@@ -283,6 +284,7 @@ def distributed_metrics(
         "bad_messages": sup.stats.bad_messages,
         "bad_reasons": sup.stats.bad_reasons,
         "conflicting_states": sup.stats.conflicting_states,
+        "unproven_tokens": sup.peers.unproven(),
         "late_messages": sup.stats.late_messages,
         "peer_events": sup.events,
         "leader_lost_samples": sup.plant.leader_lost_samples,

@@ -1,0 +1,273 @@
+"""Trust (role keys, proven tokens): no stranger can stall or deny a flight, and no member can
+speak for another, with real processes on a real router. Each attacked flight must equal the
+clean single-process one to 1e-9 and exit 0, and what the attack sent must be counted."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import yaml
+import zenoh
+
+from ndmpc.bus import keys
+from ndmpc.bus.auth import Keys, new_session_id
+from ndmpc.bus.messages import SCHEMA, encode_hello, encode_stop, encode_tick
+from ndmpc.bus.session import open_session
+from ndmpc.config import parse_scenario
+from ndmpc.flight.local import simulate
+from ndmpc.output.record import FlightRecord
+
+from ..helpers import assert_same_flight
+from .procs import (
+    pair_config,
+    processes,
+    role_keys,
+    router,
+    session_options,
+    spawn_pair_flight,
+    token_session,
+    wait_for_line,
+)
+
+ROLES = (("supervisor", 0), ("leader", 0), ("agent", 1), ("agent", 2))
+FLOOD_RATE = 2_000.0  # messages a second: 10,000 in 5 s
+
+
+def scenario_of(cfg: str):
+    return parse_scenario(yaml.safe_load(Path(cfg).read_text()))
+
+
+def last_json(procs, name: str) -> dict:
+    return json.loads(procs.log(name).strip().splitlines()[-1])
+
+
+def squat(session: zenoh.Session, run: str, answer: bytes | None) -> list:
+    """A stranger's claim of every role: a token each, and a hello queryable for each vehicle
+    answering ``answer`` (None: never answering at all, a challenge left hanging)."""
+    handles = [session.liveliness().declare_token(keys.alive(run, role, vid, new_session_id())) for role, vid in ROLES]
+
+    def reply(query: zenoh.Query) -> None:
+        if answer is not None:
+            query.reply(query.key_expr, answer)
+
+    handles += [session.declare_queryable(keys.hello(run, vid), reply) for vid in (0, 1, 2)]
+    return handles
+
+
+def test_squatted_tokens_for_every_role_before_the_start_change_nothing(tmp_path: Path) -> None:
+    """Before any process of the flight starts, strangers hold a token for every role (the
+    supervisor's too), and hello queryables that answer garbage, a hello replayed from another
+    flight (the right form, other keys), or nothing. The flight starts, flies every sample, equals
+    ``simulate``, exits 0; the squatters' tokens are counted as unproven, never pinned."""
+    cfg = pair_config(tmp_path, 60)
+    run, out = f"t-squat-{os.getpid()}", tmp_path / "out"
+    other_flight = Keys.new_flight()
+    nonce = bytes(16)
+    replayed = encode_hello(run, 1, nonce, keys=other_flight.for_role("agent1"), sid=new_session_id())
+    with router() as ep, processes(tmp_path) as procs:
+        opts = session_options(ep)
+        with open_session(opts) as a, open_session(opts) as b, open_session(opts) as c:
+            held = squat(a, run, os.urandom(64)) + squat(b, run, replayed) + squat(c, run, None)
+            time.sleep(0.5)  # the tokens are up before any process of the flight
+            spawn_pair_flight(procs, ep, run, cfg, out)
+            assert procs.wait("supervisor", 180) == 0, procs.log("supervisor")[-3000:]
+            for name in ("leader", "agent1", "agent2"):
+                assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+            for h in held:
+                h.undeclare()
+        reports = {name: last_json(procs, name) for name in ("leader", "agent1", "agent2")}
+    m = json.loads((out / "metrics.json").read_text())
+    d = m["distributed"]
+    assert d["stop_reason"] == "done" and d["samples_flown"] == 60
+    assert d["unproven_tokens"] == 9, d  # three squatters, three vehicles' tokens each
+    assert not [e for e in d["peer_events"] if e["event"] == "conflict"], d["peer_events"]
+    assert set(d["bad_reasons"]) == {"hello: not authenticated"}, d["bad_reasons"]
+    assert d["bad_reasons"].get("hello: not authenticated", 0) >= 2, d["bad_reasons"]
+    for name, r in reports.items():
+        assert r["samples"] == 60 and r["unproven_tokens"] == 3 and r["stale_ticks"] == 0, (name, r)
+    assert m["solver"]["deadline_misses"] == 0
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
+
+
+HUNG = """
+import os, signal, sys, time, zenoh
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"client"')
+cfg.insert_json5("connect/endpoints", '["{ep}"]')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(cfg)
+seen = []
+subs = [s.declare_subscriber("ndmpc/{run}/**", lambda sample: seen.append(1)),
+        s.liveliness().declare_subscriber("ndmpc/{run}/alive/**", lambda sample: None, history=True)]
+print("subscribed", flush=True)
+time.sleep(0.3)
+os.kill(os.getpid(), signal.SIGSTOP)
+"""
+
+
+def flood(ep: str, run: str, until: threading.Event, counts: dict, rate: float = FLOOD_RATE) -> None:
+    """A bounded flood on the agents' keys (their states, ticks, stops) and V0's: garbage of
+    1 KiB and well-formed messages sealed with another flight's keys, ``rate`` messages a second
+    (at least 10,000 in 10 s), until ``until`` and at least 10,000 sent."""
+    stranger = Keys.new_flight()
+    f64 = lambda a: np.asarray(a, dtype="<f8").tobytes()  # noqa: E731
+    with open_session(session_options(ep)) as s:
+        t0, n = time.monotonic(), 0
+        while not until.is_set() or n < 10_000:
+            k = n % 60
+            vid = n % 3
+            s.put(keys.state(run, vid, (0, 0)), os.urandom(1024))
+            s.put(keys.tick(run, vid), encode_tick(run, vid, k, np.zeros(4), np.ones(4), keys=stranger, sid="0" * 32))
+            s.put(keys.stop(run, vid), encode_stop(run, vid, "flood", keys=stranger, sid="0" * 32))
+            body = {"v": SCHEMA, "t": "state", "run": run, "id": vid, "k": k, "sid": "0" * 32, "q": f64(np.zeros(4))}
+            s.put(keys.state(run, vid, (0, 0)), msgpack.packb(body) + os.urandom(64))
+            n += 4
+            time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
+        counts["messages"], counts["seconds"] = n, time.monotonic() - t0
+
+
+def fly_pair(tmp_path: Path, name: str, cfg: str, attack=None) -> tuple[dict, float]:
+    """The pair flight (leader, agents 1 and 2, the supervisor) on a fresh router, ``attack(ep,
+    run)`` started once every process is up (returns a callable that ends it); metrics and the
+    flight's wall time [s]."""
+    run, out = f"t-{name}-{os.getpid()}", tmp_path / name / "out"
+    out.parent.mkdir(parents=True)
+    with router() as ep, processes(out.parent) as procs:
+        spawn_pair_flight(procs, ep, run, cfg, out)
+        wait_for_line(out.parent / "supervisor.log", "flying")
+        end = attack(ep, run) if attack else (lambda: None)
+        assert procs.wait("supervisor", 300) == 0, procs.log("supervisor")[-3000:]
+        end()
+        for who in ("leader", "agent1", "agent2"):
+            assert procs.wait(who, 30) == 0, procs.log(who)[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["distributed"]["stop_reason"] == "done"
+    return m, m["distributed"]["fly_s"]
+
+
+def test_a_hung_subscriber_and_a_flood_leave_the_flight_and_its_pace_unchanged(tmp_path: Path) -> None:
+    """A stranger's subscriber to everything of the run, SIGSTOPped for the whole flight (it never
+    reads again), and a flood of more than 10,000 messages in under 10 s on the agents' and V0's
+    keys: the flight equals ``simulate``, exits 0, and takes at most 3x (+ 2 s) the clean flight's
+    time in the same test (the clean one first, on the same machine)."""
+    cfg = pair_config(tmp_path, 300)  # the default deadline, 1 s
+    _, clean_s = fly_pair(tmp_path, "clean", cfg)
+    counts: dict = {}
+
+    def attack(ep: str, run: str):
+        hung = subprocess.Popen(
+            [sys.executable, "-c", HUNG.format(ep=ep, run=run)], stdout=subprocess.PIPE, start_new_session=True
+        )
+        assert hung.stdout.readline().strip() == b"subscribed"
+        for _ in range(100):  # stopped, not merely slow
+            if Path(f"/proc/{hung.pid}/stat").read_text().split()[2] == "T":
+                break
+            time.sleep(0.02)
+        else:
+            raise AssertionError("the subscriber never stopped")
+        until = threading.Event()
+        flooder = threading.Thread(target=flood, args=(ep, run, until, counts))
+        flooder.start()
+
+        def end() -> None:
+            until.set()
+            flooder.join(timeout=60)
+            assert Path(f"/proc/{hung.pid}/stat").read_text().split()[2] == "T"  # hung to the end
+            os.killpg(hung.pid, signal.SIGKILL)
+            hung.wait(timeout=10)
+
+        return end
+
+    m, attacked_s = fly_pair(tmp_path, "attacked", cfg, attack)
+    assert counts["messages"] >= 10_000 and counts["messages"] / counts["seconds"] >= 1_000, counts
+    print(f"clean flight {clean_s:.2f} s, attacked {attacked_s:.2f} s; flood {counts}")
+    assert attacked_s <= 3 * clean_s + 2.0, (clean_s, attacked_s)
+    assert m["solver"]["deadline_misses"] == 0
+    assert m["distributed"]["bad_messages"] > 0  # the flood reached the supervisor, and was refused
+    assert_same_flight(
+        FlightRecord.load(tmp_path / "attacked" / "out" / "trajectories.npz"), simulate(scenario_of(cfg))
+    )
+
+
+def test_an_insider_cannot_speak_for_another_vehicle_nor_for_the_supervisor(tmp_path: Path) -> None:
+    """A member process with agent 2's keys (a second copy of its key file, beside the genuine
+    agent 2) and the supervisor's session id (public): at every tick of agent 1 it races
+    vehicle 1's state (well-formed, for the sample just begun, sealed with its own key), sends a
+    stop to every process, ratchets agent 1's ticks 20 samples ahead, and claims agent 1's role
+    with a token and an answer to its challenge. Nothing of it is believed: the flight equals
+    ``simulate`` and exits 0, each attempt counted by its reason."""
+    cfg = pair_config(tmp_path, 120, solver={"deadline_ms": 2000})
+    run, out = f"t-insider-{os.getpid()}", tmp_path / "out"
+    insider_keys = role_keys("agent2")
+    f64 = lambda a: np.asarray(a, dtype="<f8").tobytes()  # noqa: E731
+    sent = {"states": 0, "stops": 0, "ticks": 0}
+    with router() as ep, processes(tmp_path) as procs:
+        spawn_pair_flight(procs, ep, run, cfg, out, "--pace-ms", "20")
+        wait_for_line(tmp_path / "supervisor.log", "flying")
+        with open_session(session_options(ep)) as s:
+            sup_sid, agent1_sid = token_session(s, run, "supervisor"), token_session(s, run, "agent", 1)
+            fake = new_session_id()
+            claim = s.liveliness().declare_token(keys.alive(run, "agent", 1, fake))
+
+            def prove(query: zenoh.Query) -> None:  # with agent 2's key: not agent 1's
+                nonce = bytes.fromhex(query.parameters.get("n") or "")
+                query.reply(keys.hello(run, 1), encode_hello(run, 2, nonce, keys=insider_keys, sid=fake))
+
+            hello = s.declare_queryable(keys.hello(run, 1), prove)
+
+            def on_tick(sample: zenoh.Sample) -> None:
+                k = msgpack.unpackb(sample.payload.to_bytes()[: -insider_keys.tag_bytes])["k"]
+                body = {
+                    "v": SCHEMA,
+                    "t": "state",
+                    "run": run,
+                    "id": 1,
+                    "k": k,
+                    "sid": agent1_sid,
+                    "q": f64([0, 0, 10, 0]),
+                    "plan": f64(np.full((3, 4), 1.0)),
+                    "diag": [0] * 40,
+                    "rx": [0, 0, 0],
+                }
+                s.put(keys.state(run, 1, (0, 0)), insider_keys.seal(msgpack.packb(body)))
+                sent["states"] += 1
+                for vid in (0, 1):  # (agent 2's own key makes a stop agent 2 believes: a stolen key's harm)
+                    stop = {"v": SCHEMA, "t": "stop", "run": run, "id": vid, "k": 0, "sid": sup_sid, "reason": "forged"}
+                    s.put(keys.stop(run, vid), insider_keys.seal(msgpack.packb(stop)))
+                    sent["stops"] += 1
+                if k + 20 < 120:
+                    tick = {"v": SCHEMA, "t": "tick", "run": run, "id": 1, "k": k + 20, "sid": sup_sid}
+                    tick |= {"q": f64(np.zeros(4)), "u": f64(np.zeros(4)), "named": []}
+                    s.put(keys.tick(run, 1), insider_keys.seal(msgpack.packb(tick)))
+                    sent["ticks"] += 1
+
+            sub = s.declare_subscriber(keys.tick(run, 1), on_tick)
+            assert procs.wait("supervisor", 180) == 0, procs.log("supervisor")[-3000:]
+            for h in (sub, hello, claim):
+                h.undeclare()
+        for name in ("leader", "agent1", "agent2"):
+            assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+        reports = {name: last_json(procs, name) for name in ("leader", "agent1", "agent2")}
+    m = json.loads((out / "metrics.json").read_text())
+    d = m["distributed"]
+    assert d["stop_reason"] == "done" and d["samples_flown"] == 120
+    assert sent["states"] >= 100 and sent["ticks"] >= 80, sent
+    assert d["bad_reasons"].get("state: not authenticated", 0) >= 100, d["bad_reasons"]
+    assert d["bad_reasons"].get("hello: not authenticated", 0) >= 1, d["bad_reasons"]
+    assert not [e for e in d["peer_events"] if e["event"] == "conflict"], d["peer_events"]
+    assert reports["agent1"]["bad_reasons"].get("tick: not authenticated", 0) >= 80, reports["agent1"]
+    for name in ("leader", "agent1"):
+        r = reports[name]
+        assert r["bad_reasons"].get("stop: not authenticated", 0) >= 100, (name, r)
+    assert all(r["samples"] == 120 for r in reports.values()), reports
+    assert m["solver"]["deadline_misses"] == 0 and m["plant"]["clipped_inputs"] == 0
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
