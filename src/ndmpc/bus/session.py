@@ -24,7 +24,7 @@ from ndmpc.errors import UserError
 # sent with CongestionControl.BLOCK (the lock-step traffic): a subscriber that stops reading (a
 # hung or stopped process) holds up the router's forwarding of such messages for this long, then
 # its link is closed. Zenoh's default, 5 s, is above the default deadline (1 s): a hung stranger
-# would cost the flight deadline misses (measured in DESIGN, "Trust"). 0.2 s still lets a live
+# would cost the flight deadline misses (measured: DESIGN, "Integrity"). 0.2 s still lets a live
 # link drain its queue (2 batches) at 640 KiB/s, and its TCP buffers absorb slower links' bursts.
 ROUTER_BLOCK_CLOSE_US = 200_000
 _ZENOH_BLOCK_CLOSE_US = 5_000_000  # zenoh's own default: a config file that sets another value wins
