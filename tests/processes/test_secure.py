@@ -110,6 +110,9 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
                 )
                 insider.put(keys.state(run, 1, (0, 0)), signed)
                 time.sleep(0.01)
+            # held until the supervisor's challenger (every second, while agent 1 is pinned) has
+            # proven the second session and reported the conflict
+            wait_for_line(tmp_path / "supervisor.log", "a second session claims agent 1", timeout=30)
             second.undeclare()
             hello.undeclare()
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
