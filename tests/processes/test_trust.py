@@ -21,7 +21,7 @@ import zenoh
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.messages import SCHEMA, encode_hello, encode_stop, encode_tick
-from ndmpc.bus.session import open_session
+from ndmpc.bus.session import ask_everyone, open_session
 from ndmpc.config import parse_scenario
 from ndmpc.flight.local import simulate
 from ndmpc.output.record import FlightRecord
@@ -61,6 +61,28 @@ def squat(session: zenoh.Session, run: str, answer: bytes | None) -> list:
 
     handles += [session.declare_queryable(keys.hello(run, vid), reply) for vid in (0, 1, 2)]
     return handles
+
+
+def test_a_query_reads_every_answer_not_one_per_key(tmp_path: Path) -> None:
+    """A squatter's queryable on a vehicle's hello key answers beside the genuine one, on the same
+    key: every challenge (and every history fetch, the same helper) must read both answers, so a
+    stranger answering first cannot mask the proof (zenoh's default consolidation kept one reply
+    per key, chosen by arrival: the genuine answer was lost about half the time)."""
+    with router() as ep:
+        opts = session_options(ep)
+        with open_session(opts) as a, open_session(opts) as b, open_session(opts) as asker:
+            handles = [
+                s.declare_queryable(keys.hello("t", 1), lambda q, tag=tag: q.reply(q.key_expr, tag))
+                for s, tag in ((a, b"genuine"), (b, b"squatter"))
+            ]
+            time.sleep(0.5)
+            answers = [
+                sorted(r.ok.payload.to_bytes() for r in ask_everyone(asker, f"{keys.hello('t', 1)}?n=00", 1.0) if r.ok)
+                for _ in range(20)
+            ]
+            for h in handles:
+                h.undeclare()
+    assert answers == [[b"genuine", b"squatter"]] * 20, answers
 
 
 def test_squatted_tokens_for_every_role_before_the_start_change_nothing(tmp_path: Path) -> None:

@@ -41,7 +41,7 @@ import zenoh
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys
 from ndmpc.bus.messages import BadMessage, Named, Received, decode_broadcast
-from ndmpc.bus.session import publisher
+from ndmpc.bus.session import ask_everyone, publisher
 from ndmpc.config import Scenario
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.neighbourhood import cell_of, cell_size_m, cells_meeting_disc
@@ -268,7 +268,7 @@ class DataPlane:
         """Ask the sender's history for the named broadcast."""
         sender, stamp, digest = name
         try:
-            for reply in self.session.get(f"{keys.history(self.run, sender)}?k={stamp}", timeout=FETCH_TIMEOUT_S):
+            for reply in ask_everyone(self.session, f"{keys.history(self.run, sender)}?k={stamp}", FETCH_TIMEOUT_S):
                 if reply.ok is None:
                     continue
                 raw = reply.ok.payload.to_bytes()

@@ -107,6 +107,17 @@ def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
+def ask_everyone(session: zenoh.Session, selector: str, timeout: float) -> zenoh.handlers.Handler[zenoh.Reply]:
+    """Every answer to a query, from every queryable that matches it.
+
+    zenoh's defaults (target ``BEST_MATCHING``, consolidation ``AUTO``) keep one reply per key:
+    a stranger's queryable answering on the same key would mask the genuine answer at random, so
+    a challenge or a history fetch asks all and reads every reply (each is authenticated)."""
+    return session.get(
+        selector, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
+    )
+
+
 def free_tcp_port(host: str = "127.0.0.1") -> int:
     """A currently free TCP port on ``host`` (zenoh 1.10 does not report a port-0 listener)."""
     with socket.socket() as s:

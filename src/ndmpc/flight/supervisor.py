@@ -58,7 +58,7 @@ from ndmpc.bus.messages import (
     encode_tick,
     state_digest,
 )
-from ndmpc.bus.session import alive_tokens, publisher, wait_for
+from ndmpc.bus.session import alive_tokens, ask_everyone, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S
 from ndmpc.plant.sample import Plant
@@ -327,7 +327,7 @@ class Supervisor:
                     nonce = secrets.token_bytes(NONCE_BYTES)
                     key = f"{keys.hello(self.run, vid)}?n={nonce.hex()}"
                     try:
-                        asked.append((vid, nonce, self.session.get(key, timeout=CHALLENGE_TIMEOUT_S)))
+                        asked.append((vid, nonce, ask_everyone(self.session, key, CHALLENGE_TIMEOUT_S)))
                     except zenoh.ZError:
                         continue
             for vid, nonce, replies in asked:
