@@ -16,6 +16,10 @@ Then the robust formulation (SPEC 7, every scenario's default but the paper's) o
 scenario: the nominal problems its agents met (recorded from a robust flight of
 ``configs/paper.yaml``), solved by its fast path and by Ipopt in this run, beside the paper
 formulation's fast path: the robust default's cost per solve against the paper's.
+
+Then what stands behind the robust nominal solve (``--behind``, suite scenarios): the recovery
+solve and the Ipopt rescue, timed as the agents of a ``simulate`` flight met them, beside the
+nominal solves of the same flights, with how often each comes per nominal solve.
 """
 
 from __future__ import annotations
@@ -37,8 +41,11 @@ from benchmarks.common import (
     time_solves,
     write_json,
 )
+from ndmpc.config import load_scenario
+from ndmpc.control.agent import make_agents
 from ndmpc.control.compiled_sqp import CompiledSqp
 from ndmpc.control.solver import NlpSolver
+from ndmpc.flight.local import simulate
 
 
 class Slsqp:
@@ -90,6 +97,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "solver.json")
     ap.add_argument("--slsqp-every", type=int, default=5, help="SLSQP solves every n-th problem (it is slow)")
+    ap.add_argument(
+        "--behind",
+        nargs="+",
+        default=["headon8", "headon12", "crossing_obstacle", "grid25"],
+        help="suite scenarios whose recovery solves and Ipopt rescues are timed in flight",
+    )
     args = ap.parse_args()
     sc = paper()
     problems, ctrls = record_problems(sc)
@@ -204,8 +217,48 @@ def main() -> int:
         f"the same cost as the reference (1e-6 relative) on {same} of the {len(both)} problems both solved"
     )
     robust = robust_formulation(sc, results["fast path (sqp+daqp as C, ctypes)"], problem)
-    write_json(args.out, {"machine": machine(), "problems": len(problems), "results": results, "robust": robust})
+    in_flight = behind_the_nominal(args.behind)
+    write_json(
+        args.out,
+        {"machine": machine(), "problems": len(problems), "results": results, "robust": robust, "behind": in_flight},
+    )
     return 0
+
+
+def behind_the_nominal(names: list[str]) -> dict:
+    """The solves behind the robust nominal one, timed as the agents met them: each named suite
+    scenario flown by ``simulate`` with every agent's nominal solver, recovery solver and Ipopt
+    rescue wrapped in a timer. Prints, per kind, how many and how long (p50, p99, max), and how
+    often per nominal solve."""
+    times: dict[str, list[float]] = {"nominal": [], "recovery": [], "rescue (ipopt)": []}
+    for name in names:
+        sc = load_scenario(ROOT / "configs" / "suite" / f"{name}.yaml")
+        agents = make_agents(sc)
+        for agent in agents.values():
+            c = agent.controller
+            for kind, solver in (("nominal", c.solver), ("recovery", c.recovery), ("rescue (ipopt)", c.rescue)):
+                if solver is None:
+                    continue
+
+                def timed(*args, _solve=solver.solve, _kind=kind, **kwargs):
+                    t0 = time.perf_counter()
+                    try:
+                        return _solve(*args, **kwargs)
+                    finally:
+                        times[_kind].append((time.perf_counter() - t0) * 1e3)
+
+                solver.solve = timed
+        simulate(sc, agents=agents)
+    nominal = max(1, len(times["nominal"]))
+    rows, out = [], {}
+    for kind, ms in times.items():
+        a = np.asarray(ms) if ms else np.full(1, np.nan)
+        out[kind] = {"solves": len(ms), "p50_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99))}
+        out[kind]["max_ms"] = float(a.max())
+        rows.append([kind, len(ms), len(ms) / nominal, out[kind]["p50_ms"], out[kind]["p99_ms"], out[kind]["max_ms"]])
+    print(f"\nbehind the robust nominal solve, as the agents met them in simulate of {', '.join(names)}")
+    print(table(rows, ["solve", "count", "per nominal solve", "p50 ms", "p99 ms", "max ms"]))
+    return out
 
 
 def robust_formulation(sc, paper_fast: dict, paper_problem) -> dict:

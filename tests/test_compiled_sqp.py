@@ -206,3 +206,22 @@ def test_fast_path_against_the_reference_optimum(recorded) -> None:
     assert compared >= 0.8 * len(problems) and ref_stuck <= 0.02 * len(problems)
     assert same == compared, (same, compared)
     assert binding_contraction >= 10 and binding_collision >= 10
+
+
+def test_solvers_of_one_library_share_their_scratch_and_solve_as_alone(recorded) -> None:
+    """The agents of one process share the generated solver's work arrays (one pair per
+    library): solves interleaved between two solvers, each with its own problems, equal to the
+    bit what each computes alone, in order (the scratch carries nothing from call to call)."""
+    sc, problem, problems = recorded
+    a, b = CompiledSqp(problem, sc.solver.max_iter), CompiledSqp(problem, sc.solver.max_iter)
+    assert a._w is b._w and a._iw is b._iw
+    alone = [a.solve(*pr) for pr in problems]
+    mine, theirs = problems[::2], problems[1::2][::-1]  # b works in another order in between
+    interleaved = []
+    for n, pr in enumerate(mine):
+        interleaved.append(a.solve(*pr))
+        if n < len(theirs):
+            b.solve(*theirs[n])
+    for got, want in zip(interleaved, alone[::2], strict=True):
+        assert got.success == want.success and got.status == want.status
+        assert np.array_equal(got.x, want.x, equal_nan=True) and np.array_equal(got.lam_g, want.lam_g, equal_nan=True)

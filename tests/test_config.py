@@ -167,3 +167,23 @@ def test_pace_must_be_a_finite_number_at_least_zero(capsys) -> None:
     with pytest.raises(SystemExit) as err:
         main(["fly", "pair", "--out", "/tmp/never", "--pace-ms", "-5"])
     assert err.value.code == 2 and "finite number >= 0" in capsys.readouterr().err
+
+
+def test_derived_figures_are_computed_once_and_never_carried_to_a_changed_copy() -> None:
+    """A scenario's derived figures (listen radius, collision reach, top speed, worst delay) are
+    cached on the frozen instance; a copy that changes what they derive from (``model_copy``
+    with ``update``, as the suite's perturbations and the CLI's overrides make) computes its own,
+    equal to a freshly parsed scenario's."""
+    data = base()
+    sc = parse_scenario(data)
+    figures = ("speed_xy", "worst_delay", "collision_radius_m", "collision_reach_m", "listen_radius_m", "v_bar")
+    before = {name: getattr(sc, name) for name in figures}
+    assert all(name in sc.__dict__ for name in figures)  # cached
+    faster = sc.model_copy(update={"limits": sc.limits.model_copy(update={"v_max": [4.0, 4.0, 1.0, 1.0]})})
+    later = sc.model_copy(update={"network": sc.network.model_copy(update={"tau": 3})})
+    for copy_, changed in ((faster, {"limits": {"v_max": [4.0, 4.0, 1.0, 1.0]}}), (later, {"network": {"tau": 3}})):
+        fresh = parse_scenario({**data, **{key: {**data.get(key, {}), **v} for key, v in changed.items()}})
+        for name in figures:
+            assert getattr(copy_, name) == getattr(fresh, name), name
+    assert faster.speed_xy > sc.speed_xy and later.worst_delay == 3 > sc.worst_delay
+    assert {name: getattr(sc, name) for name in figures} == before

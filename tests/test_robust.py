@@ -355,3 +355,50 @@ def test_the_papers_flight_keeps_the_papers_formulation() -> None:
     other = make_scenario("tree7")
     assert other.robust and other.effort_reference == "leader"
     assert rotate_body_to_earth(0.0, np.ones(4)).tolist() == [1.0, 1.0, 1.0, 1.0]
+
+
+def test_who_is_heard_is_tracked_by_what_arrives_and_equals_a_full_scan() -> None:
+    """An agent looks again only at the senders whose broadcast arrived (a sender judged out of
+    hearing is left alone until it is heard again): on two groups that start out of each
+    other's hearing and cross, every decision equals the one made by scanning every sender
+    each sample, and senders do leave the watched set and come back to it."""
+    from ndmpc.config import load_scenario
+    from ndmpc.control.agent import make_agents
+    from ndmpc.flight.local import simulate
+
+    from .helpers import ROOT
+
+    sc = load_scenario(ROOT / "configs" / "suite" / "cross90x4.yaml")
+    sc = sc.model_copy(update={"steps": 90})
+    watched: dict[int, list[set[int]]] = {}
+    tracked = make_agents(sc)
+    for vid, agent in tracked.items():
+
+        def step(k, q, u, delivered, _agent=agent, _vid=vid, _step=agent.step):
+            dec = _step(k, q, u, delivered)
+            watched.setdefault(_vid, []).append(set(_agent.controller._watched))
+            return dec
+
+        agent.step = step
+    scanned = make_agents(sc)
+    for agent in scanned.values():
+
+        def full(k, q, u, delivered, _agent=agent):  # Agent.step, with arrived=None: every sender looked at
+            for b in delivered:
+                if b.vehicle in _agent._listening:
+                    _agent.inbox.receive(b)
+            return _agent.controller.decide(k, q, u, _agent.inbox.news, None)
+
+        agent.step = full
+    a, b = simulate(sc, agents=tracked), simulate(sc, agents=scanned)
+    assert np.array_equal(a.q, b.q) and np.array_equal(a.u, b.u)
+    unheard = {vid: agent.controller.stats.unheard for vid, agent in tracked.items()}
+    assert unheard == {vid: agent.controller.stats.unheard for vid, agent in scanned.items()}
+    assert sum(unheard.values()) > 0
+    returned = [
+        (vid, other)
+        for vid, sets in watched.items()
+        for other in set().union(*sets)
+        if any(other not in s and other in later for n, s in enumerate(sets) for later in sets[n + 1 :])
+    ]
+    assert returned, "no sender left an agent's hearing and came back: the test does not test that"

@@ -12,10 +12,12 @@ in seconds. The solver works in normalised units (SPEC section 1); the propertie
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal, Self
 
 import numpy as np
 import yaml
@@ -58,6 +60,21 @@ class _Strict(BaseModel):
     # strict: an integer field takes no boolean or float, a float no boolean (an int is fine);
     # allow_inf_nan: False refuses NaN and infinities everywhere
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True, strict=True, allow_inf_nan=False)
+
+    def model_copy(self, *, update: Mapping[str, Any] | None = None, deep: bool = False) -> Self:
+        """pydantic's copy, without the derived figures cached on this instance
+        (``functools.cached_property``: a frozen model computes each once, and pydantic's copy
+        would carry them over to a copy whose ``update`` changes what they derive from)."""
+        copied = super().model_copy(update=update, deep=deep)
+        for name in _cached_names(type(copied)):
+            copied.__dict__.pop(name, None)
+        return copied
+
+
+@functools.cache
+def _cached_names(cls: type) -> tuple[str, ...]:
+    """The ``functools.cached_property`` attributes of a class and its bases."""
+    return tuple(n for klass in cls.__mro__ for n, v in vars(klass).items() if isinstance(v, functools.cached_property))
 
 
 class Limits(_Strict):
@@ -601,12 +618,12 @@ class Scenario(_Strict):
         """(4,) rate limit on normalised inputs per sample, ``Ts^2 * a_max``."""
         return self.sample_time_s**2 * np.asarray(self.limits.a_max)
 
-    @property
+    @functools.cached_property
     def v_bar(self) -> float:
         """(22) in normalised units [m per sample]."""
         return float(self.sample_time_s * (self.limits.v_max[0] + self.limits.v_max[1]))
 
-    @property
+    @functools.cached_property
     def collision_radius_m(self) -> float:
         """The collision radius of the formulation [m]: the paper's (21), ``d_safe + sqrt(2) *
         v_bar``; the robust one's, ``d_safe + horizon_margin_m`` (its margins for what is not
@@ -615,14 +632,14 @@ class Scenario(_Strict):
             return self.safety.d_safe_m + self.options.horizon_margin_m
         return self.safety.d_safe_m + math.sqrt(2.0) * self.v_bar
 
-    @property
+    @functools.cached_property
     def collision_reach_m(self) -> float:
         """Who is near (SPEC 8): vehicle l is in an agent's collision set while their last known
         horizontal distance is under this [m]: the collision radius plus what both can travel
         within the horizon and the worst delay at their top speed."""
         return self.collision_radius_m + 2.0 * self.speed_xy * (self.horizon + self.worst_delay)
 
-    @property
+    @functools.cached_property
     def listen_radius_m(self) -> float:
         """Who hears whom (SPEC 8) [m]: the emulated network carries a vehicle's broadcast to
         the vehicles within this horizontal distance of it (and to those it is an ancestor of,
@@ -654,7 +671,7 @@ class Scenario(_Strict):
         travel = (self.speed_xy + obstacle_speed(ob)) * (samples + self.worst_delay + 1)
         return radius + margin + self.options.uncertainty_cap_m + travel
 
-    @property
+    @functools.cached_property
     def speed_xy(self) -> float:
         """Top horizontal speed [m per sample]: ``|u_max_xy|``."""
         return float(np.hypot(*self.u_max[:2]))
@@ -678,11 +695,11 @@ class Scenario(_Strict):
         ``options.obstacle_slots`` or fewer if the scenario has fewer obstacles."""
         return min(len(self.obstacles), self.options.obstacle_slots)
 
-    @property
-    def moving_obstacles(self) -> list[int]:
+    @functools.cached_property
+    def moving_obstacles(self) -> tuple[int, ...]:
         """Indices (in ``obstacles``) of the moving obstacles, in order: the j-th of them sends
         as :data:`OBSTACLE_ID_BASE` + j."""
-        return [n for n, ob in enumerate(self.obstacles) if ob.moving]
+        return tuple(n for n, ob in enumerate(self.obstacles) if ob.moving)
 
     @property
     def detour_trail_m(self) -> float:
@@ -697,7 +714,7 @@ class Scenario(_Strict):
         n = len(self.vehicles) - 1
         return min(n, self.options.collision_slots) if self.robust else n
 
-    @property
+    @functools.cached_property
     def worst_delay(self) -> int:
         """The largest nominal delay of any link, ``tau + jitter`` [samples]."""
         net = self.network

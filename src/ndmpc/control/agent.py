@@ -43,10 +43,8 @@ class Agent:
         """Take in what the links deliver at k (a sender it does not listen to is ignored), then
         decide from its own configuration ``q`` (4,) [earth frame] and the input applied at k-1
         ``u_applied`` (4,) [normalised; body frame]."""
-        for b in delivered:
-            if b.vehicle in self._listening:
-                self.inbox.receive(b)
-        return self.controller.decide(k, q, u_applied, self.inbox.news)
+        arrived = {b.vehicle for b in delivered if b.vehicle in self._listening and self.inbox.receive(b)}
+        return self.controller.decide(k, q, u_applied, self.inbox.news, arrived)
 
 
 def make_agents(scenario: Scenario) -> dict[int, Agent]:

@@ -84,8 +84,11 @@ def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Pa
     """The NLP's functions (cost, constraints and their derivatives) as a compiled library,
     which ``nlpsol`` loads instead of evaluating the expressions."""
     nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
-    solver = ca.nlpsol("local", plugin, nlp, opts)
-    return compile_cached(f"nlp_{problem.hash()}_{options_digest(plugin, opts)}", solver.generate_dependencies, [])
+
+    def generate(c_file: str) -> None:  # only where the library is not cached yet
+        ca.nlpsol("local", plugin, nlp, opts).generate_dependencies(c_file)
+
+    return compile_cached(f"nlp_{problem.hash()}_{options_digest(plugin, opts)}", generate, [])
 
 
 # CasADi 3.8's symmetric QR (casadi_cvx_symm_schur, behind the eigen-* convexification) picks

@@ -43,6 +43,7 @@ class CompiledSqp:
         self.resolves = 0  # solves that needed a second call (see solve)
         library, self.patched = _build(problem, name, opts, patch_schur)
         self._lib, self._mem = load_generated(library)
+        self._library = library
         self._bind_solver(problem)
         self._bind_kkt()
 
@@ -51,8 +52,7 @@ class CompiledSqp:
         sizes = [ctypes.c_longlong() for _ in range(4)]
         self._lib.local_work(*[ctypes.byref(v) for v in sizes])
         n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
-        self._iw = (ctypes.c_longlong * n_iw)()
-        self._w = (ctypes.c_double * n_w)()
+        self._iw, self._w = _scratch(self._library, "local", n_iw, n_w)
         nx, ng, npar = problem.x.shape[0], problem.g.shape[0], problem.p.shape[0]
         # inputs x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0; outputs x, f, g, lam_x, lam_g, lam_p
         self._in = [
@@ -77,8 +77,7 @@ class CompiledSqp:
             getattr(self._lib, fn).restype = ctypes.c_int
         ksz = [ctypes.c_longlong() for _ in range(4)]
         self._lib.kkt_work(*[ctypes.byref(v) for v in ksz])
-        self._kkt_iw = (ctypes.c_longlong * max(1, ksz[2].value))()
-        self._kkt_w = (ctypes.c_double * max(1, ksz[3].value))()
+        self._kkt_iw, self._kkt_w = _scratch(self._library, "kkt", max(1, ksz[2].value), max(1, ksz[3].value))
         kin = [self._out[0], self._in[1], self._out[3], self._out[4]]
         self._kkt_arg = (_PTR * max(4, ksz[0].value))(*[b.ctypes.data_as(_PTR) for b in kin])
         self._kkt_res = (_PTR * max(1, ksz[1].value))(self._kkt_out.ctypes.data_as(_PTR))
@@ -132,6 +131,20 @@ class CompiledSqp:
 
 
 _PTR = ctypes.POINTER(ctypes.c_double)
+_SCRATCH: dict[tuple[Path, str], tuple[ctypes.Array, ctypes.Array]] = {}
+
+
+def _scratch(library: Path, function: str, n_iw: int, n_w: int) -> tuple[ctypes.Array, ctypes.Array]:
+    """The integer and real work arrays of a generated function, one pair per process and
+    library (as its memory slot, :func:`~ndmpc.control.codegen.load_generated`): a call's
+    scratch, never read before it is written, so the agents of one process share it, one call
+    at a time (one pair per solver would cost megabytes an agent: docs/DESIGN.md, Solvers)."""
+    key = (library, function)
+    if key not in _SCRATCH:
+        _SCRATCH[key] = ((ctypes.c_longlong * n_iw)(), (ctypes.c_double * n_w)())
+    return _SCRATCH[key]
+
+
 KKT_VERSION = "k2"  # in the artefact's name: the version of kkt_function's outputs
 
 
@@ -175,7 +188,6 @@ def _build(problem: LocalProblem, name: str, opts: dict, patch_schur: bool) -> t
     """The compiled library of the solver and :func:`kkt_function` (from the cache when there),
     and whether its eigen-decomposition is the corrected one."""
     nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
-    kkt = kkt_function(problem)
     casadi_dir = Path(ca.__file__).parent
     stem = f"sqp_{problem.hash()}_{options_digest(name, opts)}_{KKT_VERSION}"
 
@@ -183,7 +195,7 @@ def _build(problem: LocalProblem, name: str, opts: dict, patch_schur: bool) -> t
         def generate(c_file: str) -> None:
             cg = ca.CodeGenerator(c_file, {"with_header": True})
             cg.add(ca.nlpsol("local", name, nlp, opts))
-            cg.add(kkt)
+            cg.add(kkt_function(problem))  # (built only here: most agents find the library cached)
             cg.generate()
             if patch:
                 source = Path(c_file)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -231,7 +232,7 @@ class AgentController:
         # back (robust: the recovery solve, which is always feasible, is the one retried); both
         # counted.
         retried = self.problems.recovery if self.robust else self.problem
-        self.rescue = NlpSolver(retried, "ipopt", 200, jit=cfg.jit) if cfg.method == "sqp" else None
+        self.rescue = NlpSolver(retried, "ipopt", 200, jit=cfg.jit, lazy=True) if cfg.method == "sqp" else None
         self.u_max = scenario.u_max
         self.du_max = scenario.du_max
         self.plan = np.zeros((self.horizon, 4))  # u[k-1..k+p-2|k-1]; at rest before k = 0
@@ -254,6 +255,41 @@ class AgentController:
         self._column_m = column_place(scenario, vehicle_id) * scenario.detour_trail_m
         # own configuration by sample (the prior's stamp, -1: the start), to judge who left its hearing
         self._own_q: dict[int, np.ndarray] = {-1: np.asarray(scenario.vehicle(vehicle_id).start, dtype=float)}
+        # _out_of_hearing's figures: silent for longer than this [samples], a vehicle at least
+        # this far at its last stamp [m] is beyond the listen radius
+        self._silent_after = scenario.worst_delay + 1
+        self._hearing_bounded = math.isfinite(scenario.listen_radius_m)
+        self._beyond_m = scenario.listen_radius_m - 2.0 * scenario.speed_xy
+        self._rank = {vid: n for n, vid in enumerate(self.others)}  # the others in the scenario's order
+        self._held: set[int] = set()  # the others news has held (it never drops one)
+        self._watched: set[int] = set()  # those of them not judged out of hearing (_heard)
+        self._order: list[int] | None = []  # _watched in the scenario's order (None: to sort)
+        self._scanned = False  # whether _heard has looked at every sender once
+
+    def _heard(self, k: int, news: dict[int, Broadcast], arrived: Iterable[int] | None) -> list[Broadcast]:
+        """The others' broadcasts in ``news`` not out of hearing at k (:meth:`_out_of_hearing`),
+        in the scenario's order.
+
+        Work bounded by the hearing, not the formation: a sender judged out of hearing leaves
+        the watched set until a new broadcast of it arrives (``arrived``: the senders whose
+        broadcast in ``news`` changed since the last call; the verdict on a broadcast never
+        changes once given). ``arrived`` None, and at the first call (the priors): every sender
+        in ``news`` is looked at."""
+        fresh = k - self._silent_after  # stamped at least this: heard, no verdict needed
+        scan = arrived is None or not self._scanned
+        self._scanned = True
+        for vid in news if scan else arrived:
+            if vid in self._rank and vid not in self._watched:
+                self._watched.add(vid)
+                self._held.add(vid)
+                self._order = None
+        gone = [vid for vid in self._watched if news[vid].k < fresh and self._out_of_hearing(k, news[vid])]
+        if gone:
+            self._watched.difference_update(gone)
+            self._order = None
+        if self._order is None:
+            self._order = sorted(self._watched, key=self._rank.__getitem__)
+        return [news[vid] for vid in self._order]
 
     def _out_of_hearing(self, k: int, b: Broadcast) -> bool:
         """Whether vehicle ``b.vehicle``, silent since ``b``, fell silent because it is beyond
@@ -267,15 +303,19 @@ class AgentController:
         (from this vehicle's own configuration then); otherwise its silence is a loss, and
         what is known of it stands. Without this, the last known place of a vehicle no longer
         heard (or its start, never heard) stays an obstacle the formation runs into."""
-        sc = self.scenario
-        radius = sc.listen_radius_m
-        own = self._own_q.get(b.k)
-        if not math.isfinite(radius) or own is None or k - b.k <= sc.worst_delay + 1:
+        if k - b.k <= self._silent_after or not self._hearing_bounded:
             return False
-        return float(np.hypot(*(own[:2] - b.q[:2]))) >= radius - 2.0 * sc.speed_xy
+        own = self._own_q.get(b.k)
+        return own is not None and float(np.hypot(*(own[:2] - b.q[:2]))) >= self._beyond_m
 
     def parameters(
-        self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast], choice: LeaderChoice
+        self,
+        k: int,
+        q_own: np.ndarray,
+        u_applied: np.ndarray,
+        news: dict[int, Broadcast],
+        choice: LeaderChoice,
+        arrived: Iterable[int] | None = None,
     ) -> tuple[np.ndarray, OthersAhead | None]:
         """The NLP parameters of sample k from this agent's information, and (robust) the view
         of the others they were built from.
@@ -287,6 +327,8 @@ class AgentController:
         news : the freshest broadcast of each vehicle this agent listens to (its leader and
             ancestors must be there; a missing other vehicle drops its collision constraint).
         choice : the vehicle to follow and at which displacement (:class:`~ndmpc.control.policy.FaultPolicy`).
+        arrived : the senders whose broadcast in ``news`` changed since the last sample (None:
+            any may have: every sender is looked at).
         """
         p = self.horizon
         q_lead, u_lead = predict_aged(news[choice.leader], k, p, self.hold_age)
@@ -299,8 +341,8 @@ class AgentController:
         )
         if self.robust:
             self._own_q[k] = q_own.copy()
-            known = [news[vid] for vid in self.others if vid in news and not self._out_of_hearing(k, news[vid])]
-            self.stats.unheard += sum(vid in news for vid in self.others) - len(known)
+            known = self._heard(k, news, arrived)
+            self.stats.unheard += len(self._held) - len(known)
             ahead = others_ahead(
                 self.scenario, self.vehicle_slots, k, q_own, known, self.hold_age, own_velocity=u_applied[:2]
             )
@@ -381,9 +423,17 @@ class AgentController:
         common["d_des"] = np.array([behind, 0.0, root_des[2], root_des[3]])
         return root_d0, root_des, u_root, 0.0
 
-    def decide(self, k: int, q_own: np.ndarray, u_applied: np.ndarray, news: dict[int, Broadcast]) -> Decision:
+    def decide(
+        self,
+        k: int,
+        q_own: np.ndarray,
+        u_applied: np.ndarray,
+        news: dict[int, Broadcast],
+        arrived: Iterable[int] | None = None,
+    ) -> Decision:
         """Solve the local problem(s) of sample k and return the input to apply (never raises on
-        a failed solve: it falls back, and counts it)."""
+        a failed solve: it falls back, and counts it). ``news`` and ``arrived`` as
+        :meth:`parameters` takes them."""
         u_applied = np.asarray(u_applied, dtype=float)
         q_own = np.asarray(q_own, dtype=float)
         drift = np.zeros(4)
@@ -394,7 +444,7 @@ class AgentController:
         if self.filter is not None:  # (no addition without it: not even a zero's sign may change)
             u_applied = u_applied + drift
         choice = self._choose(k, news)
-        params, ahead = self.parameters(k, q_own, u_applied, news, choice)
+        params, ahead = self.parameters(k, q_own, u_applied, news, choice, arrived)
         x0 = self._warm_start(params, choice)
         t0 = time.perf_counter()
         outcome = self._solve_robust(params, x0, ahead) if self.robust else self._solve(params, x0)

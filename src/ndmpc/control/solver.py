@@ -13,6 +13,7 @@ further: the whole SQP solver as C, called through ctypes (the agents' fast path
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -90,6 +91,7 @@ class NlpSolver:
     options : extra CasADi options merged over the defaults (benchmarks use it).
     plugin : another CasADi nlpsol plugin with ``options`` (benchmarks).
     ipopt_defaults : with ``ipopt``, Ipopt's own default tolerances (the benchmark baseline).
+    lazy : build CasADi's solver at the first solve, not now (its library is compiled now).
     """
 
     def __init__(
@@ -102,6 +104,7 @@ class NlpSolver:
         options: dict[str, Any] | None = None,
         plugin: str | None = None,
         ipopt_defaults: bool = False,
+        lazy: bool = False,
     ) -> None:
         self.problem = problem
         name, opts = solver_options(method, max_iter, ipopt_defaults=ipopt_defaults)
@@ -110,12 +113,19 @@ class NlpSolver:
         if options:
             opts = merge_options(opts, options)
         nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
-        if jit:
-            library = compiled_nlp(problem, name, opts)
-            self._solver = ca.nlpsol("local", name, str(library), opts)
-        else:
-            self._solver = ca.nlpsol("local", name, nlp, opts)
+        # with jit the library is compiled (or found in the cache) now, never mid-flight
+        source = str(compiled_nlp(problem, name, opts)) if jit else nlp
+        self._make: Callable[[], ca.Function] = lambda: ca.nlpsol("local", name, source, opts)
+        self._built: ca.Function | None = None if lazy else self._make()
         self._args = {"lbx": problem.lbx, "ubx": problem.ubx, "lbg": problem.lbg, "ubg": problem.ubg}
+
+    @property
+    def _solver(self) -> ca.Function:
+        """The CasADi solver; with ``lazy``, built at the first solve (a rescue solver most
+        flights never call costs no memory then)."""
+        if self._built is None:
+            self._built = self._make()
+        return self._built
 
     def solve(
         self,

@@ -59,6 +59,20 @@ def _link_params(scenario: Scenario, sender: int, receiver: int) -> LinkFaults:
     return LinkFaults(**values)
 
 
+def _links_params(scenario: Scenario, links: list[tuple[int, int]]) -> list[LinkFaults]:
+    """:func:`_link_params` of every ``(sender, receiver)`` link, built once per set of matching
+    overrides (a formation of N vehicles has N^2 links and, mostly, no override)."""
+    overrides = scenario.network.links
+    built: dict[tuple[int, ...], LinkFaults] = {}
+    out = []
+    for s, r in links:
+        key = tuple(n for n, o in enumerate(overrides) if o.sender in ("*", s) and o.receiver in ("*", r))
+        if key not in built:
+            built[key] = _link_params(scenario, s, r)
+        out.append(built[key])
+    return out
+
+
 class Network:
     """Delivers each broadcast to each receiver that listens to its sender, per link.
 
@@ -80,7 +94,7 @@ class Network:
         self.receiver_row = np.array([row[r] for _, r in self.links], dtype=int)
         lineage = {r: set(ancestors(scenario, r)) for r in scenario.ids}
         self.always = np.array([s in lineage[r] for s, r in self.links], dtype=bool)  # leaders: at any distance
-        params = [_link_params(scenario, s, r) for s, r in self.links]
+        params = _links_params(scenario, self.links)
         self.tau = np.array([p.tau for p in params])
         self.jitter = np.array([p.jitter for p in params])
         self.loss = np.array([p.loss for p in params])

@@ -1,0 +1,184 @@
+"""Where an agent's sample goes in ``simulate``, phase by phase, at a small and a large size.
+
+    python -m benchmarks.profile [--sizes 5 100] [--steps 40] [--baseline REF]
+
+Each size is the generated grid formation (``ndmpc make-scenario N``, the robust default);
+N = 5 is the paper's own scenario. The agents are built outside the timing; the flight's loop
+is timed phase by phase by wrapping the functions that make each phase (exclusive time: a
+phase's figure leaves out the phases it calls), then divided by the agent-samples flown:
+
+- ``receive``: the inbox taking in what the links delivered (:meth:`Inbox.receive`);
+- ``others``: the collision set and the others' predicted paths (``others_ahead``);
+- ``parameters``: the rest of the parameters (the leader's and V0's predictions, who is out of
+  hearing, packing);
+- ``warm start``: the shifted plan and the auxiliary variables;
+- ``solve``: the nominal solve, and the recovery, the rescue and the last resort where it fails;
+- ``decide, rest``: the rest of a decision (the plan accepted, clipped, diagnostics);
+- ``plant``: the sample closed (ground truth, the emulated network's send and due);
+- ``loop, rest``: the remaining loop (broadcasts built, the calls themselves).
+
+A wrapper costs about 1 us a call (measured against the loop's total without wrappers, printed
+as ``unwrapped``, which includes the plant's set-up; ``median sample / N`` is the loop's median
+sample without wrappers, divided by N: no set-up in it). ``--baseline REF`` runs the same in a
+git worktree of REF (its ``src`` first on ``PYTHONPATH``) and prints both, this checkout first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import ROOT, machine, table
+
+PHASES = ("receive", "others", "parameters", "warm start", "solve", "decide, rest", "plant", "loop, rest")
+
+
+class PhaseClock:
+    """Exclusive wall time by phase: a wrapped call's time less its wrapped callees'."""
+
+    def __init__(self) -> None:
+        self.total: dict[str, float] = defaultdict(float)
+        self.calls: dict[str, int] = defaultdict(int)
+        self._stack: list[float] = []  # per open call: the time its wrapped callees took
+
+    def wrap(self, owner: object, name: str, phase: str) -> None:
+        fn = getattr(owner, name)
+
+        @functools.wraps(fn)
+        def timed(*args, **kwargs):
+            self._stack.append(0.0)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                took = time.perf_counter() - t0
+                inner = self._stack.pop()
+                self.total[phase] += took - inner
+                self.calls[phase] += 1
+                if self._stack:
+                    self._stack[-1] += took
+
+        setattr(owner, name, timed)
+
+
+def scenario_for(n: int, steps: int):
+    from ndmpc.config import load_scenario, parse_scenario
+    from ndmpc.scenarios import grid_scenario
+
+    if n == 5:
+        sc = load_scenario(ROOT / "configs" / "paper.yaml")
+        return sc.model_copy(update={"steps": min(steps, sc.steps)})
+    return parse_scenario(grid_scenario(n, steps=steps))
+
+
+def profile(n: int, steps: int) -> dict:
+    """The phases of ``simulate``'s loop for size n [us per agent-sample], and the loop's total
+    with and without the wrappers."""
+    import ndmpc.control.controller as controller
+    from ndmpc.control.agent import make_agents
+    from ndmpc.flight import local
+    from ndmpc.formation.information import Inbox
+    from ndmpc.plant.network import Network
+    from ndmpc.plant.sample import Plant
+
+    sc = scenario_for(n, steps)
+    local.simulate(sc.model_copy(update={"steps": 1}))  # compiled once, outside the timing
+    t0 = time.perf_counter()
+    agents = make_agents(sc)
+    build_s = time.perf_counter() - t0
+    stamps: list[float] = []
+    t0 = time.perf_counter()
+    local.simulate(sc, agents=agents, progress=lambda k: stamps.append(time.perf_counter()))
+    unwrapped = time.perf_counter() - t0
+    sample_ms = float(np.median(np.diff(stamps))) * 1e3  # the loop's median sample: no set-up in it
+
+    clock = PhaseClock()
+    for owner, name, phase in (
+        (Inbox, "receive", "receive"),
+        (controller, "others_ahead", "others"),
+        (controller.AgentController, "parameters", "parameters"),
+        (controller.AgentController, "_warm_start", "warm start"),
+        (controller.AgentController, "_solve_robust", "solve"),
+        (controller.AgentController, "_solve", "solve"),
+        (controller.AgentController, "_last_resort", "solve"),
+        (controller.AgentController, "decide", "decide, rest"),
+        (Plant, "close", "plant"),
+        (Network, "due", "plant"),
+        (local, "simulate", "loop, rest"),
+    ):
+        clock.wrap(owner, name, phase)
+    agents = make_agents(sc)
+    local.simulate(sc, agents=agents)
+    agent_samples = sum(len(a.controller.stats.solve_ms) for a in agents.values())
+    us = {phase: clock.total[phase] / agent_samples * 1e6 for phase in PHASES}
+    solves = sorted(ms for a in agents.values() for ms in a.controller.stats.solve_ms)
+    return {
+        "n": n,
+        "agent_samples": agent_samples,
+        "phases_us": us,
+        "wrapped_us": sum(us.values()),
+        "unwrapped_us": unwrapped / agent_samples * 1e6,
+        "median_sample_us": sample_ms / n * 1e3,
+        "solve_p50_us": solves[len(solves) // 2] * 1e3,
+        "agents_built_s": build_s,
+    }
+
+
+def run_baseline(ref: str, sizes: list[int], steps: int) -> list[dict]:
+    """This benchmark's figures for the commit ``ref``, run in a worktree of it."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), ref], check=True)
+        try:
+            env = dict(os.environ, PYTHONPATH=f"{tree / 'src'}{os.pathsep}{ROOT}")
+            cmd = [sys.executable, "-m", "benchmarks.profile", "--json", "--steps", str(steps), "--sizes"]
+            res = subprocess.run(
+                [*cmd, *map(str, sizes)], env=env, cwd=ROOT, capture_output=True, text=True, check=False
+            )
+            if res.returncode != 0:
+                raise RuntimeError(f"the baseline {ref} failed:\n{res.stderr[-3000:]}")
+            return json.loads(res.stdout.strip().splitlines()[-1])
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5, 100])
+    ap.add_argument("--steps", type=int, default=40)
+    ap.add_argument("--baseline", metavar="REF", help="also run a git commit's code, in the same run")
+    ap.add_argument("--json", action="store_true", help="print the figures as one JSON line (for --baseline)")
+    args = ap.parse_args()
+    results = [profile(n, args.steps) for n in args.sizes]
+    if args.json:
+        print(json.dumps(results))
+        return 0
+    runs = [("this checkout", results)]
+    if args.baseline:
+        runs.append((args.baseline, run_baseline(args.baseline, args.sizes, args.steps)))
+    m = machine()
+    print(f"simulate's loop by phase [us per agent-sample], {args.steps} samples; {m['processor']}, {m['cpus']} CPUs")
+    header = ["phase"] + [f"N={r['n']} {label}" for label, rs in runs for r in rs]
+    rows = [[phase] + [r["phases_us"][phase] for _, rs in runs for r in rs] for phase in PHASES]
+    rows.append(["all, wrapped"] + [r["wrapped_us"] for _, rs in runs for r in rs])
+    rows.append(["all, unwrapped"] + [r["unwrapped_us"] for _, rs in runs for r in rs])
+    rows.append(["all but the solve"] + [r["wrapped_us"] - r["phases_us"]["solve"] for _, rs in runs for r in rs])
+    rows.append(["median sample / N"] + [r["median_sample_us"] for _, rs in runs for r in rs])
+    rows.append(["solve p50"] + [r["solve_p50_us"] for _, rs in runs for r in rs])
+    rows.append(["agents built [s]"] + [r["agents_built_s"] for _, rs in runs for r in rs])
+    print(table(rows, header))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
