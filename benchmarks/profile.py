@@ -50,6 +50,7 @@ class PhaseClock:
         self.total: dict[str, float] = defaultdict(float)
         self.calls: dict[str, int] = defaultdict(int)
         self._stack: list[float] = []  # per open call: the time its wrapped callees took
+        self._wrapped: list[tuple[object, str, object]] = []  # (owner, name, the original)
 
     def wrap(self, owner: object, name: str, phase: str) -> None:
         fn = getattr(owner, name)
@@ -68,7 +69,14 @@ class PhaseClock:
                 if self._stack:
                     self._stack[-1] += took
 
+        self._wrapped.append((owner, name, fn))
         setattr(owner, name, timed)
+
+    def restore(self) -> None:
+        """Put every wrapped function back (the next size is timed without these wrappers)."""
+        for owner, name, fn in reversed(self._wrapped):
+            setattr(owner, name, fn)
+        self._wrapped.clear()
 
 
 def scenario_for(n: int, steps: int):
@@ -118,7 +126,10 @@ def profile(n: int, steps: int) -> dict:
     ):
         clock.wrap(owner, name, phase)
     agents = make_agents(sc)
-    local.simulate(sc, agents=agents)
+    try:
+        local.simulate(sc, agents=agents)
+    finally:
+        clock.restore()
     agent_samples = sum(len(a.controller.stats.solve_ms) for a in agents.values())
     us = {phase: clock.total[phase] / agent_samples * 1e6 for phase in PHASES}
     solves = sorted(ms for a in agents.values() for ms in a.controller.stats.solve_ms)
