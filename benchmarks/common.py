@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import json
+import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,9 +94,27 @@ def flight_cpu_s(out: Path, metrics: dict) -> float:
     return float(total)
 
 
-def machine() -> dict:
-    import os
+def at_commit(ref: str, module: str, argv: list[str]) -> str:
+    """Run this checkout's benchmark ``python -m module *argv`` on the code of the git commit
+    ``ref`` (a worktree of it, its ``src`` first on ``PYTHONPATH``, so the processes a flight
+    spawns import it too); returns its stdout. A baseline measured in the same run as this
+    checkout's figures, on the same machine."""
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = Path(tmp) / "baseline"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), ref], check=True)
+        try:
+            env = dict(os.environ, PYTHONPATH=f"{tree / 'src'}{os.pathsep}{ROOT}")
+            res = subprocess.run(
+                [sys.executable, "-m", module, *argv], env=env, cwd=ROOT, capture_output=True, text=True, check=False
+            )
+            if res.returncode != 0:
+                raise RuntimeError(f"{module} on the baseline {ref} failed:\n{res.stderr[-3000:]}")
+            return res.stdout
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
 
+
+def machine() -> dict:
     return {
         "python": platform.python_version(),
         "machine": platform.machine(),

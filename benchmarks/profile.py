@@ -28,17 +28,12 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
-import subprocess
-import sys
-import tempfile
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import ROOT, machine, table
+from benchmarks.common import ROOT, at_commit, machine, table
 
 PHASES = ("receive", "others", "parameters", "warm start", "solve", "decide, rest", "plant", "loop, rest")
 
@@ -147,20 +142,8 @@ def profile(n: int, steps: int) -> dict:
 
 def run_baseline(ref: str, sizes: list[int], steps: int) -> list[dict]:
     """This benchmark's figures for the commit ``ref``, run in a worktree of it."""
-    with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "baseline"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(tree), ref], check=True)
-        try:
-            env = dict(os.environ, PYTHONPATH=f"{tree / 'src'}{os.pathsep}{ROOT}")
-            cmd = [sys.executable, "-m", "benchmarks.profile", "--json", "--steps", str(steps), "--sizes"]
-            res = subprocess.run(
-                [*cmd, *map(str, sizes)], env=env, cwd=ROOT, capture_output=True, text=True, check=False
-            )
-            if res.returncode != 0:
-                raise RuntimeError(f"the baseline {ref} failed:\n{res.stderr[-3000:]}")
-            return json.loads(res.stdout.strip().splitlines()[-1])
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
+    out = at_commit(ref, "benchmarks.profile", ["--json", "--steps", str(steps), "--sizes", *map(str, sizes)])
+    return json.loads(out.strip().splitlines()[-1])
 
 
 def main() -> int:

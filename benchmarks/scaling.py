@@ -1,6 +1,6 @@
 """How the distributed flight grows with the number of agents.
 
-    python -m benchmarks.scaling [--sizes 5 10 25 50 100] [--steps 150] [--obstacles M]
+    python -m benchmarks.scaling [--sizes 5 10 25 50 100] [--steps 150] [--obstacles M] [--baseline REF]
 
 For each N, a generated grid formation (``ndmpc make-scenario N``, the robust default; with
 ``--obstacles M``, M pillars scattered over its path, ``ndmpc make-scenario N --obstacles M``) is
@@ -10,6 +10,12 @@ the part of fly's sample that is messaging and synchronisation, launch to first 
 memory and CPU per agent process and sample, the collision sets (largest, median), the bytes
 an agent receives per sample (its tick and the states it hears, SPEC 8) and the size of a
 tick; then the ratios the data-plane issue sets targets on. Writes JSON and a plot.
+
+``--baseline REF`` flies the same sizes, in the same run, on the code of the git commit REF (a
+worktree of it, ``benchmarks.common.at_commit``) and prints its table after this checkout's,
+with this checkout's figures over the baseline's for the per-sample times, the CPU and the
+memory. The sizes run one after another, this checkout's first: on a shared machine, compare
+only figures of one run.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from benchmarks.common import ROOT, flight_cpu_s, machine, table, write_json
+from benchmarks.common import ROOT, at_commit, flight_cpu_s, machine, table, write_json
 from ndmpc.config import parse_scenario
 from ndmpc.flight.local import simulate
 from ndmpc.scenarios import grid_scenario, with_forest
@@ -52,92 +58,80 @@ def fly_once(cfg: Path, out: Path, n: int) -> dict:
     }
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 25, 50, 100])
-    ap.add_argument("--steps", type=int, default=150)
-    ap.add_argument("--obstacles", type=int, default=0, help="a forest of this many pillars over each grid's path")
-    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
-    args = ap.parse_args()
-    rows, results = [], []
-    with tempfile.TemporaryDirectory() as tmp:
-        for n in args.sizes:
-            data = grid_scenario(n, steps=args.steps)
-            if args.obstacles:
-                data = with_forest(data, args.obstacles)
-            cfg = Path(tmp) / f"grid{n}.yaml"
-            cfg.write_text(yaml.safe_dump(data))
-            sc = parse_scenario(data)
-            simulate(sc.model_copy(update={"steps": 1}))  # compile this shape once, outside the timing
-            t0 = time.perf_counter()
-            simulate(sc)
-            sim_ms = (time.perf_counter() - t0) / sc.steps * 1e3
-            r = fly_once(cfg, Path(tmp) / f"fly{n}", n)
-            d, m = r["metrics"]["distributed"], r["metrics"]
-            row = {
-                "n": n,
-                "simulate_ms_per_sample": sim_ms,
-                "fly_ms_per_sample": d["fly_s"] / sc.steps * 1e3,
-                "messaging_ms_per_sample": d["messaging_ms_per_sample_p50"],
-                "launch_to_first_sample_s": d["launch_to_first_sample_s"],
-                "peak_rss_mib_per_agent": float(np.median(r["peak_rss_mib"])),
-                "bytes_sent_per_vehicle_sample": d["bytes_sent_per_vehicle_sample"],
-                "bytes_received_per_agent_sample": d["bytes_received_per_agent_sample"],
-                "tick_bytes_per_vehicle_sample": d["tick_bytes_per_vehicle_sample"],
-                # from its first tick to its end (its start-up, waiting for N others, excluded)
-                "agent_cpu_ms_per_sample": float(np.median(r["agent_cpu_s"])) / sc.steps * 1e3,
-                "collision_set_max": m["robust"]["collision_set"]["max"],
-                "collision_set_median": m["robust"]["collision_set"]["median"],
-                "solver_failures": m["solver"]["failures"],
-                "deadline_misses": m["solver"]["deadline_misses"],
-                "min_separation_m": m["min_separation_m"],
-                # CPU the agents, V0 and the supervisor spent per sample (the router's is not
-                # counted), and how many of the machine's cores that keeps busy
-                "cpu_ms_per_sample": r["cpu_s"] / sc.steps * 1e3,
-            }
-            row["cores_busy"] = row["cpu_ms_per_sample"] / row["fly_ms_per_sample"]
-            results.append(row)
-            rows.append(
-                [
-                    n,
-                    row["simulate_ms_per_sample"],
-                    row["fly_ms_per_sample"],
-                    row["messaging_ms_per_sample"],
-                    row["launch_to_first_sample_s"],
-                    row["peak_rss_mib_per_agent"],
-                    row["agent_cpu_ms_per_sample"],
-                    f"{row['collision_set_max']}/{row['collision_set_median']:g}",
-                    row["bytes_sent_per_vehicle_sample"],
-                    row["bytes_received_per_agent_sample"],
-                    row["tick_bytes_per_vehicle_sample"],
-                    row["cpu_ms_per_sample"],
-                    row["cores_busy"],
-                    f"{row['solver_failures']}/{row['deadline_misses']}",
-                ]
-            )
-            print(f"N={n} done", file=sys.stderr)
-    print(f"generated grid formations, {args.steps} samples each; fly without recording")
-    print(
-        table(
-            rows,
-            [
-                "N",
-                "simulate ms/sample",
-                "fly ms/sample",
-                "messaging ms",
-                "launch s",
-                "RSS MiB/agent",
-                "agent CPU ms/sample",
-                "coll. set max/med",
-                "B sent/veh",
-                "B recv/agent",
-                "tick B",
-                "CPU ms/sample",
-                "cores busy",
-                "failures/misses",
-            ],
-        )
-    )
+def measure(n: int, steps: int, obstacles: int, tmp: Path) -> dict:
+    """simulate and fly of the generated grid of ``n`` agents; one row of the table."""
+    data = grid_scenario(n, steps=steps)
+    if obstacles:
+        data = with_forest(data, obstacles)
+    cfg = tmp / f"grid{n}.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    sc = parse_scenario(data)
+    simulate(sc.model_copy(update={"steps": 1}))  # compile this shape once, outside the timing
+    t0 = time.perf_counter()
+    simulate(sc)
+    sim_ms = (time.perf_counter() - t0) / sc.steps * 1e3
+    r = fly_once(cfg, tmp / f"fly{n}", n)
+    d, m = r["metrics"]["distributed"], r["metrics"]
+    row = {
+        "n": n,
+        "simulate_ms_per_sample": sim_ms,
+        "fly_ms_per_sample": d["fly_s"] / sc.steps * 1e3,
+        "messaging_ms_per_sample": d["messaging_ms_per_sample_p50"],
+        "launch_to_first_sample_s": d["launch_to_first_sample_s"],
+        "peak_rss_mib_per_agent": float(np.median(r["peak_rss_mib"])),
+        "bytes_sent_per_vehicle_sample": d["bytes_sent_per_vehicle_sample"],
+        "bytes_received_per_agent_sample": d["bytes_received_per_agent_sample"],
+        "tick_bytes_per_vehicle_sample": d["tick_bytes_per_vehicle_sample"],
+        # from its first tick to its end (its start-up, waiting for N others, excluded)
+        "agent_cpu_ms_per_sample": float(np.median(r["agent_cpu_s"])) / sc.steps * 1e3,
+        "collision_set_max": m["robust"]["collision_set"]["max"],
+        "collision_set_median": m["robust"]["collision_set"]["median"],
+        "solver_failures": m["solver"]["failures"],
+        "deadline_misses": m["solver"]["deadline_misses"],
+        "min_separation_m": m["min_separation_m"],
+        # CPU the agents, V0 and the supervisor spent per sample (the router's is not
+        # counted), and how many of the machine's cores that keeps busy
+        "cpu_ms_per_sample": r["cpu_s"] / sc.steps * 1e3,
+    }
+    row["cores_busy"] = row["cpu_ms_per_sample"] / row["fly_ms_per_sample"]
+    return row
+
+
+COLUMNS = {
+    "N": "n",
+    "simulate ms/sample": "simulate_ms_per_sample",
+    "fly ms/sample": "fly_ms_per_sample",
+    "messaging ms": "messaging_ms_per_sample",
+    "launch s": "launch_to_first_sample_s",
+    "RSS MiB/agent": "peak_rss_mib_per_agent",
+    "agent CPU ms/sample": "agent_cpu_ms_per_sample",
+    "coll. set max/med": None,
+    "B sent/veh": "bytes_sent_per_vehicle_sample",
+    "B recv/agent": "bytes_received_per_agent_sample",
+    "tick B": "tick_bytes_per_vehicle_sample",
+    "CPU ms/sample": "cpu_ms_per_sample",
+    "cores busy": "cores_busy",
+    "failures/misses": None,
+}
+# the figures compared with the baseline's, this checkout's over the baseline's
+COMPARED = ("simulate_ms_per_sample", "fly_ms_per_sample", "agent_cpu_ms_per_sample", "peak_rss_mib_per_agent")
+
+
+def rows_of(results: list[dict]) -> list[list]:
+    rows = []
+    for row in results:
+        cells = {
+            "coll. set max/med": f"{row['collision_set_max']}/{row['collision_set_median']:g}",
+            "failures/misses": f"{row['solver_failures']}/{row['deadline_misses']}",
+        }
+        rows.append([cells[col] if key is None else row[key] for col, key in COLUMNS.items()])
+    return rows
+
+
+def report(results: list[dict], label: str) -> None:
+    """This run's table and the ratios the data-plane and speed issues set targets on."""
+    print(f"{label}:")
+    print(table(rows_of(results), list(COLUMNS)))
     by_n = {r["n"]: r for r in results}
     for key, a, b, what in (
         ("agent_cpu_ms_per_sample", 10, 100, "CPU per agent per sample"),
@@ -155,7 +149,38 @@ def main() -> int:
         ):
             slope = np.polyfit(np.log(ns), np.log([r[key] for r in results]), 1)[0]
             print(f"{what} grows as N^{slope:.2f} over N = {int(ns[0])}..{int(ns[-1])}")
-    write_json(args.out, {"machine": machine(), "steps": args.steps, "results": results})
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5, 10, 25, 50, 100])
+    ap.add_argument("--steps", type=int, default=150)
+    ap.add_argument("--obstacles", type=int, default=0, help="a forest of this many pillars over each grid's path")
+    ap.add_argument("--baseline", metavar="REF", help="also fly the sizes on a git commit's code, in the same run")
+    ap.add_argument("--json", action="store_true", help="print the rows as one JSON line (for --baseline)")
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "scaling.json")
+    args = ap.parse_args()
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.sizes:
+            results.append(measure(n, args.steps, args.obstacles, Path(tmp)))
+            print(f"N={n} done", file=sys.stderr)
+    if args.json:
+        print(json.dumps(results))
+        return 0
+    print(f"generated grid formations, {args.steps} samples each; fly without recording")
+    report(results, "this checkout")
+    out: dict = {"machine": machine(), "steps": args.steps, "results": results}
+    if args.baseline:
+        argv = ["--json", "--steps", str(args.steps), "--obstacles", str(args.obstacles), "--sizes"]
+        printed = at_commit(args.baseline, "benchmarks.scaling", [*argv, *map(str, args.sizes)])
+        base = json.loads(printed.strip().splitlines()[-1])
+        report(base, f"baseline {args.baseline}")
+        ratios = [[r["n"], *(r[key] / b[key] for key in COMPARED)] for r, b in zip(results, base, strict=True)]
+        print(f"this checkout / baseline {args.baseline}:")
+        print(table(ratios, ["N", *COMPARED]))
+        out["baseline"] = {"ref": args.baseline, "results": base}
+    write_json(args.out, out)
     plot(results, args.out.with_suffix(".png"))
     return 0
 

@@ -154,7 +154,9 @@ def wait_for_line(log: Path, text: str, *, timeout: float = 120, proc: subproces
         if proc is not None and proc.poll() is not None:
             tail = log.read_text(errors="replace")[-3000:] if log.exists() else ""
             raise AssertionError(f"exited ({proc.returncode}) before {text!r} appeared:\n{tail}")
-        assert time.monotonic() < deadline, f"{text!r} never appeared in {log}"
+        if time.monotonic() >= deadline:
+            tail = log.read_text(errors="replace")[-3000:] if log.exists() else "(no log)"
+            raise AssertionError(f"{text!r} never appeared in {log} within {timeout:g} s:\n{tail}")
         time.sleep(0.02)
 
 

@@ -58,8 +58,9 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
             "agent2": ["agent", "--id", "2"],
             "supervisor": ["supervisor", "--out", str(out)],
         }
+        spawned = {}
         for name, argv in roles.items():
-            procs.spawn(
+            spawned[name] = procs.spawn(
                 name,
                 *argv,
                 "--config",
@@ -71,7 +72,7 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
                 "--run-id",
                 run,
             )
-        wait_for_line(tmp_path / "supervisor.log", "sample 50/")
+        wait_for_line(tmp_path / "supervisor.log", "sample 50/", proc=spawned["supervisor"])
         # a stranger: no password, or a wrong one, cannot even connect
         for bad in (None, sec / "agent1.json5"):
             if bad is not None:
@@ -112,22 +113,24 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
                 time.sleep(0.01)
             # held until the supervisor's challenger (every second, while agent 1 is pinned) has
             # proven the second session and reported the conflict
-            wait_for_line(tmp_path / "supervisor.log", "a second session claims agent 1", timeout=30)
+            conflict = "a second session claims agent 1"
+            wait_for_line(tmp_path / "supervisor.log", conflict, timeout=30, proc=spawned["supervisor"])
             second.undeclare()
             hello.undeclare()
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
         for name in ("agent1", "agent2", "leader"):
-            assert procs.wait(name, 30) == 0
+            assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
         agent2 = json.loads(procs.log("agent2").strip().splitlines()[-1])
     m = json.loads((out / "metrics.json").read_text())
-    assert m["distributed"]["stop_reason"] == "done"
+    assert m["distributed"]["stop_reason"] == "done", m["distributed"]
     # the second session's states reached the supervisor (agent 1 may publish its own key) and
     # were refused for their session; the conflict of two sessions for agent 1 is reported
     reasons = m["distributed"]["bad_reasons"]
     assert reasons.get("state: not the session holding the vehicle's token", 0) >= 1, reasons
     assert set(reasons) == {"state: not the session holding the vehicle's token"}, reasons
-    assert any(e["event"] == "conflict" and e["who"] == "agent 1" for e in m["distributed"]["peer_events"])
+    events = m["distributed"]["peer_events"]
+    assert any(e["event"] == "conflict" and e["who"] == "agent 1" for e in events), events
     assert m["plant"]["clipped_inputs"] == 0
     # the forged stop never reached agent 2, nor the forged tick: it flew every sample
-    assert agent2["bad_messages"] == 0 and agent2["samples"] == 800
+    assert agent2["bad_messages"] == 0 and agent2["samples"] == 800, agent2
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(load_scenario(cfg)))
