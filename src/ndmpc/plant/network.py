@@ -45,15 +45,21 @@ class NetworkStats:
         return {k: v for k, v in self.__dict__.items() if k != "by_link"} | {"by_link": self.by_link}
 
 
-def _link_params(scenario: Scenario, sender: int, receiver: int) -> LinkFaults:
-    """The network's defaults with every override that matches the link applied in order
-    (an override changes only the keys it sets)."""
+def _matching(scenario: Scenario, sender: int, receiver: int) -> tuple[int, ...]:
+    """The indices of the overrides (``network.links``) that match the link, in order."""
+    links = scenario.network.links
+    return tuple(n for n, o in enumerate(links) if o.sender in ("*", sender) and o.receiver in ("*", receiver))
+
+
+def _link_params(scenario: Scenario, matching: tuple[int, ...]) -> LinkFaults:
+    """The network's defaults with the overrides ``matching`` (:func:`_matching`) applied in
+    order (an override changes only the keys it sets)."""
     net = scenario.network
     values = {name: getattr(net, name) for name in LinkFaults.model_fields}
-    for o in net.links:
-        if o.sender in ("*", sender) and o.receiver in ("*", receiver):
-            for name in o.model_fields_set & set(LinkFaults.model_fields):
-                values[name] = getattr(o, name)
+    for n in matching:
+        o = net.links[n]
+        for name in o.model_fields_set & set(LinkFaults.model_fields):
+            values[name] = getattr(o, name)
     if values["tau"] is None:
         values["tau"] = net.tau
     return LinkFaults(**values)
@@ -62,13 +68,12 @@ def _link_params(scenario: Scenario, sender: int, receiver: int) -> LinkFaults:
 def _links_params(scenario: Scenario, links: list[tuple[int, int]]) -> list[LinkFaults]:
     """:func:`_link_params` of every ``(sender, receiver)`` link, built once per set of matching
     overrides (a formation of N vehicles has N^2 links and, mostly, no override)."""
-    overrides = scenario.network.links
     built: dict[tuple[int, ...], LinkFaults] = {}
     out = []
     for s, r in links:
-        key = tuple(n for n, o in enumerate(overrides) if o.sender in ("*", s) and o.receiver in ("*", r))
+        key = _matching(scenario, s, r)
         if key not in built:
-            built[key] = _link_params(scenario, s, r)
+            built[key] = _link_params(scenario, key)
         out.append(built[key])
     return out
 
