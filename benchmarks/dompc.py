@@ -24,15 +24,15 @@ import casadi as ca
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.control.problem import LocalProblem
+from ndmpc.control.layout import ProblemLayout
 from ndmpc.model import symbolic as sym
 
 
 class DoMpcAgent:
     """One agent's do-mpc controller; ``solve(params)`` takes the packed parameters of
-    :class:`~ndmpc.control.problem.LocalProblem` and returns (success, first input)."""
+    :class:`~ndmpc.control.layout.ProblemLayout` and returns (success, first input)."""
 
-    def __init__(self, scenario: Scenario, problem: LocalProblem) -> None:
+    def __init__(self, scenario: Scenario, problem: ProblemLayout) -> None:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # do-mpc warns about its optional features
             import do_mpc

@@ -30,7 +30,7 @@ from ndmpc.scenarios import grid_scenario, with_forest
 
 def without_obstacles(params: np.ndarray, with_slots: dict, free_slots: dict, n: int, p: int) -> np.ndarray:
     """The parameter vector of the obstacle-free problem: every entry but the obstacle slots'
-    (the slot-major layout of :meth:`ndmpc.control.problem.LocalProblem.pack`)."""
+    (the slot-major layout of :meth:`ndmpc.control.layout.ProblemLayout.pack`)."""
     keep = {"others_pos": 2 * (p + 1) * n, "others_r": p * n, "others_active": n}
     parts = []
     for name in free_slots:

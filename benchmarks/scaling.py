@@ -6,8 +6,10 @@ For each N, a generated grid formation (``ndmpc make-scenario N``, the robust de
 ``--obstacles M``, M pillars scattered over its path, ``ndmpc make-scenario N --obstacles M``) is
 flown by ``ndmpc simulate`` and by ``ndmpc fly`` (N agents + V0 + supervisor + router, all
 separate processes, no Rerun recording) in the same run. Prints per-sample wall time of both,
-the part of fly's sample that is messaging and synchronisation, launch to first sample, peak
-memory and CPU per agent process and sample, the collision sets (largest, median), the bytes
+the part of fly's sample that is messaging and synchronisation, launch to first sample, the
+memory of an agent process (its peak resident set and its proportional set, read from
+``/proc`` while it flies: :class:`AgentMemory`), how many agents loaded CasADi, CPU per agent
+process and sample, the collision sets (largest, median), the bytes
 an agent receives per sample (its tick and the states it hears, SPEC 8) and the size of a
 tick; then the ratios the data-plane issue sets targets on. Writes JSON and a plot.
 
@@ -25,6 +27,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -37,22 +40,72 @@ from ndmpc.flight.local import simulate
 from ndmpc.scenarios import grid_scenario, with_forest
 
 
+class AgentMemory:
+    """The agent processes' memory, read from outside while a flight runs (so that this
+    checkout and a baseline are measured alike, whatever their agents report): per agent
+    process, the last ``VmHWM`` (its own peak resident set; ``getrusage`` would add its
+    launcher's, see ``ndmpc.flight.agent_process.peak_resident_mib``) and the largest ``Pss``
+    (its private pages plus its share of those the agents share) seen, every ``every_s``."""
+
+    def __init__(self, every_s: float = 1.0) -> None:
+        self.peak: dict[int, float] = {}
+        self.pss: dict[int, float] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._poll, args=(every_s,), daemon=True)
+        self._thread.start()
+
+    def _poll(self, every_s: float) -> None:
+        while not self._stop.wait(every_s):
+            for proc in Path("/proc").iterdir():
+                if proc.name.isdigit():
+                    self._read(proc)
+
+    def _read(self, proc: Path) -> None:
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+            if b"ndmpc" not in argv or b"agent" not in argv:
+                return
+            pid = int(proc.name)
+            for line in (proc / "status").read_text().splitlines():
+                if line.startswith("VmHWM:"):
+                    self.peak[pid] = int(line.split()[1]) / 1024
+            for line in (proc / "smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    self.pss[pid] = max(self.pss.get(pid, 0.0), int(line.split()[1]) / 1024)
+        except (OSError, ValueError):  # gone meanwhile
+            pass
+
+    def stop(self) -> tuple[list[float], list[float]]:
+        self._stop.set()
+        self._thread.join()
+        return list(self.peak.values()), list(self.pss.values())
+
+
 def fly_once(cfg: Path, out: Path, n: int) -> dict:
-    res = subprocess.run(
-        [sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
-        capture_output=True,
-        text=True,
-        timeout=3600,
-    )
+    memory = AgentMemory()
+    try:
+        res = subprocess.run(
+            [sys.executable, "-m", "ndmpc", "fly", str(cfg), "--out", str(out), "--no-rerun"],
+            capture_output=True,
+            text=True,
+            timeout=3600,
+        )
+    finally:
+        peak, pss = memory.stop()
     if res.returncode != 0:
         raise RuntimeError(f"fly N={n} failed:\n{res.stdout[-3000:]}{res.stderr[-3000:]}")
+    if len(peak) != n:
+        raise RuntimeError(f"fly N={n}: the memory of {len(peak)} agent processes was read, not {n}")
     m = json.loads((out / "metrics.json").read_text())
     agents = [
         json.loads(log.read_text().strip().splitlines()[-1]) for log in sorted((out / "logs").glob("agent_*.log"))
     ]
     return {
         "metrics": m,
-        "peak_rss_mib": [a["peak_rss_mib"] for a in agents],
+        "peak_rss_mib": peak,
+        "pss_mib": pss,
+        # None for a baseline whose agents do not report it
+        "casadi_loaded": [a.get("casadi_loaded") for a in agents],
         "agent_cpu_s": [a["cpu_s_flying"] for a in agents],
         "cpu_s": flight_cpu_s(out, m),
     }
@@ -79,6 +132,8 @@ def measure(n: int, steps: int, obstacles: int, tmp: Path) -> dict:
         "messaging_ms_per_sample": d["messaging_ms_per_sample_p50"],
         "launch_to_first_sample_s": d["launch_to_first_sample_s"],
         "peak_rss_mib_per_agent": float(np.median(r["peak_rss_mib"])),
+        "pss_mib_per_agent": float(np.median(r["pss_mib"])),
+        "agents_with_casadi": None if None in r["casadi_loaded"] else sum(r["casadi_loaded"]),
         "bytes_sent_per_vehicle_sample": d["bytes_sent_per_vehicle_sample"],
         "bytes_received_per_agent_sample": d["bytes_received_per_agent_sample"],
         "tick_bytes_per_vehicle_sample": d["tick_bytes_per_vehicle_sample"],
@@ -104,6 +159,8 @@ COLUMNS = {
     "messaging ms": "messaging_ms_per_sample",
     "launch s": "launch_to_first_sample_s",
     "RSS MiB/agent": "peak_rss_mib_per_agent",
+    "PSS MiB/agent": "pss_mib_per_agent",
+    "agents w/ CasADi": "agents_with_casadi",
     "agent CPU ms/sample": "agent_cpu_ms_per_sample",
     "coll. set max/med": None,
     "B sent/veh": "bytes_sent_per_vehicle_sample",
@@ -114,7 +171,13 @@ COLUMNS = {
     "failures/misses": None,
 }
 # the figures compared with the baseline's, this checkout's over the baseline's
-COMPARED = ("simulate_ms_per_sample", "fly_ms_per_sample", "agent_cpu_ms_per_sample", "peak_rss_mib_per_agent")
+COMPARED = (
+    "simulate_ms_per_sample",
+    "fly_ms_per_sample",
+    "agent_cpu_ms_per_sample",
+    "peak_rss_mib_per_agent",
+    "pss_mib_per_agent",
+)
 
 
 def rows_of(results: list[dict]) -> list[list]:

@@ -43,6 +43,7 @@ from benchmarks.common import (
 )
 from ndmpc.config import load_scenario
 from ndmpc.control.agent import make_agents
+from ndmpc.control.artefacts import expressions
 from ndmpc.control.compiled_sqp import CompiledSqp
 from ndmpc.control.solver import NlpSolver
 from ndmpc.flight.local import simulate
@@ -106,7 +107,7 @@ def main() -> int:
     args = ap.parse_args()
     sc = paper()
     problems, ctrls = record_problems(sc)
-    problem = next(iter(ctrls.values())).problem
+    problem = expressions(next(iter(ctrls.values())).problem)  # SLSQP evaluates its expressions
     tuned = {
         "ipopt": {
             "warm_start_init_point": "yes",
@@ -286,8 +287,8 @@ def robust_formulation(sc, paper_fast: dict, paper_problem) -> dict:
     recoveries = sum(c.stats.recoveries for c in ctrls.values())
     print(
         f"\nthe robust formulation on the same scenario: {len(problems)} nominal problems "
-        f"({problem.shape.n_x} variables, {problem.g.shape[0]} constraints; paper: {paper_problem.shape.n_x}, "
-        f"{paper_problem.g.shape[0]}), "
+        f"({problem.shape.n_x} variables, {problem.n_g} constraints; paper: {paper_problem.shape.n_x}, "
+        f"{paper_problem.n_g}), "
         f"{recoveries} recovery solves in the flight"
     )
     print(table(rows, ["solver", "p50 ms", "p99 ms", "max ms", "success"]))

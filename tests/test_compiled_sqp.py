@@ -11,6 +11,7 @@ import pytest
 
 import ndmpc.control.codegen as codegen
 from ndmpc.control.agent import make_agents
+from ndmpc.control.artefacts import expressions
 from ndmpc.control.codegen import SchurPatchMismatch, cache_dir, patch_symm_schur
 from ndmpc.control.compiled_sqp import CompiledSqp
 from ndmpc.control.solver import NlpSolver
@@ -52,7 +53,8 @@ def recorded():
 
 
 def active(problem, x: np.ndarray, params: np.ndarray, tol: float = 1e-6) -> set[int]:
-    g = np.asarray(ca.Function("g", [problem.x, problem.p], [problem.g])(x, params)).ravel()
+    sym = expressions(problem)
+    g = np.asarray(ca.Function("g", [sym.x, sym.p], [sym.g])(x, params)).ravel()
     return {i for i in range(g.size) if abs(g[i] - problem.lbg[i]) < tol or abs(g[i] - problem.ubg[i]) < tol}
 
 

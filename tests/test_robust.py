@@ -9,6 +9,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from ndmpc.control.artefacts import expressions
 from ndmpc.control.controller import AgentController, auxiliary_warm_start
 from ndmpc.control.last_resort import (
     braking_plans,
@@ -173,7 +174,8 @@ def test_the_warm_start_measures_the_error_the_robust_problem_measures() -> None
     assert np.linalg.norm(a_follower) >= follower_error - sc.safety.d_contraction_m
     # the start meets the robust problem's contraction rows (t = 0)
     x0 = np.concatenate([plan.ravel(), a, s, np.zeros(p)])
-    g = np.asarray(ca.Function("g", [ctrl.problem.x, ctrl.problem.p], [ctrl.problem.g])(x0, params)).ravel()
+    sym = expressions(ctrl.problem)
+    g = np.asarray(ca.Function("g", [sym.x, sym.p], [sym.g])(x0, params)).ravel()
     assert np.all(g[4 * p : 5 * p] <= 0)
 
 

@@ -193,6 +193,12 @@ def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
     assert check.returncode == 0, check.stdout + check.stderr
     for name in ("fig3.png", "fig4.png"):
         assert (out / name).stat().st_size > 1000
+    # fly wrote the problems' layouts before the agents started: an agent that never needed
+    # the Ipopt rescue never imported CasADi (artefacts.py)
+    reports = [json.loads(p.read_text().strip().splitlines()[-1]) for p in sorted((out / "logs").glob("agent_*.log"))]
+    plain = [r for r in reports if r["rescues"] == 0 and r["failures"] == 0]
+    assert len(reports) == 5 and plain, reports
+    assert not any(r["casadi_loaded"] for r in plain), [(r["agent"], r["casadi_loaded"]) for r in reports]
 
 
 def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:

@@ -18,10 +18,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import casadi as ca
-
 from ndmpc import env
-from ndmpc.control.problem import LocalProblem
+from ndmpc.control.artefacts import expressions
+from ndmpc.control.layout import ProblemLayout
 from ndmpc.provenance import C_FLAGS, c_compiler
 
 FLAGS_TAG = hashlib.sha256(" ".join(C_FLAGS).encode()).hexdigest()[:8]  # in every artefact's name
@@ -80,15 +79,27 @@ def compile_cached(stem: str, generate: Callable[[str], None], link: list[str]) 
     return library
 
 
-def compiled_nlp(problem: LocalProblem, plugin: str, opts: dict[str, Any]) -> Path:
+def compiled_nlp(problem: ProblemLayout, plugin: str, opts: dict[str, Any]) -> Path:
     """The NLP's functions (cost, constraints and their derivatives) as a compiled library,
-    which ``nlpsol`` loads instead of evaluating the expressions."""
-    nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
+    which ``nlpsol`` loads instead of evaluating the expressions (built, with CasADi, only
+    where the library is not cached yet)."""
 
-    def generate(c_file: str) -> None:  # only where the library is not cached yet
+    def generate(c_file: str) -> None:
+        import casadi as ca
+
+        sym = expressions(problem)
+        nlp = {"x": sym.x, "p": sym.p, "f": sym.f, "g": sym.g}
         ca.nlpsol("local", plugin, nlp, opts).generate_dependencies(c_file)
 
-    return compile_cached(f"nlp_{problem.hash()}_{options_digest(plugin, opts)}", generate, [])
+    return compile_cached(f"nlp_{named(problem)}_{options_digest(plugin, opts)}", generate, [])
+
+
+def named(problem: ProblemLayout) -> str:
+    """The digest that names ``problem``'s artefacts; refuses a layout without one (an empty
+    name would give every such problem one library)."""
+    if not problem.digest:
+        raise ValueError("a local problem without its expressions' digest names no compiled artefact")
+    return problem.digest
 
 
 # CasADi 3.8's symmetric QR (casadi_cvx_symm_schur, behind the eigen-* convexification) picks
@@ -143,6 +154,8 @@ def patch_symm_schur(source: str) -> str:
     :data:`SCHUR_PATCH`). Refuses a source it does not recognise rather than guessing."""
     count = source.count(_SCHUR_BLOCK_CASADI)
     if count != 1:
+        import casadi as ca  # the generator has imported it already
+
         raise SchurPatchMismatch(
             f"generated solver: expected one casadi_cvx_symm_schur block selection, found {count} "
             f"(casadi {ca.__version__}); the patch in ndmpc.control.solver needs updating"

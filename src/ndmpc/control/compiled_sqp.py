@@ -3,23 +3,31 @@
 from __future__ import annotations
 
 import ctypes
+import importlib.util
 import warnings
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
 
+from ndmpc.control.artefacts import expressions
 from ndmpc.control.codegen import (
     SCHUR_PATCH,
     SchurPatchMismatch,
     compile_cached,
     load_generated,
+    named,
     options_digest,
     patch_symm_schur,
 )
-from ndmpc.control.problem import LocalProblem
+from ndmpc.control.layout import ProblemLayout
 from ndmpc.control.solver import SolveResult, solver_options
+
+if TYPE_CHECKING:
+    import casadi as ca
+
+    from ndmpc.control.problem import LocalProblem
 
 
 class CompiledSqp:
@@ -37,7 +45,7 @@ class CompiledSqp:
     does not report why it stopped); iteration counts are not reported (``iterations`` is -1).
     """
 
-    def __init__(self, problem: LocalProblem, max_iter: int = 50, *, patch_schur: bool = True) -> None:
+    def __init__(self, problem: ProblemLayout, max_iter: int = 50, *, patch_schur: bool = True) -> None:
         name, opts = solver_options("sqp", max_iter)
         self.tol_pr, self.tol_du, self.tol_comp = opts["tol_pr"], opts["tol_du"], 1e-7
         self.resolves = 0  # solves that needed a second call (see solve)
@@ -47,13 +55,13 @@ class CompiledSqp:
         self._bind_solver(problem)
         self._bind_kkt()
 
-    def _bind_solver(self, problem: LocalProblem) -> None:
+    def _bind_solver(self, problem: ProblemLayout) -> None:
         """Preallocated work and argument buffers of the generated solver ``local``."""
         sizes = [ctypes.c_longlong() for _ in range(4)]
         self._lib.local_work(*[ctypes.byref(v) for v in sizes])
         n_arg, n_res, n_iw, n_w = (v.value for v in sizes)
         self._iw, self._w = _scratch(self._library, "local", n_iw, n_w)
-        nx, ng, npar = problem.x.shape[0], problem.g.shape[0], problem.p.shape[0]
+        nx, ng, npar = problem.n_x, problem.n_g, problem.n_p
         # inputs x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0; outputs x, f, g, lam_x, lam_g, lam_p
         self._in = [
             np.zeros(nx),
@@ -167,6 +175,8 @@ def kkt_function(problem: LocalProblem) -> ca.Function:
 
     All in C, because the same test in numpy cost more than the solve's median.
     """
+    import casadi as ca
+
     nx = problem.x.shape[0]
     lam_x, lam_g = ca.SX.sym("lam_x", nx), ca.SX.sym("lam_g", problem.g.shape[0])
     grad_lag = ca.gradient(problem.f, problem.x) + ca.mtimes(ca.jacobian(problem.g, problem.x).T, lam_g) + lam_x
@@ -184,18 +194,21 @@ def kkt_function(problem: LocalProblem) -> ca.Function:
     return ca.Function("kkt", [problem.x, problem.p, lam_x, lam_g], [measures])
 
 
-def _build(problem: LocalProblem, name: str, opts: dict, patch_schur: bool) -> tuple[Path, bool]:
-    """The compiled library of the solver and :func:`kkt_function` (from the cache when there),
-    and whether its eigen-decomposition is the corrected one."""
-    nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
-    casadi_dir = Path(ca.__file__).parent
-    stem = f"sqp_{problem.hash()}_{options_digest(name, opts)}_{KKT_VERSION}"
+def _build(problem: ProblemLayout, name: str, opts: dict, patch_schur: bool) -> tuple[Path, bool]:
+    """The compiled library of the solver and :func:`kkt_function` (from the cache when there:
+    then neither CasADi nor the problem's expressions are needed), and whether its
+    eigen-decomposition is the corrected one."""
+    stem = f"sqp_{named(problem)}_{options_digest(name, opts)}_{KKT_VERSION}"
 
     def generator(patch: bool) -> Callable[[str], None]:
         def generate(c_file: str) -> None:
+            import casadi as ca
+
+            sym = expressions(problem)
+            nlp = {"x": sym.x, "p": sym.p, "f": sym.f, "g": sym.g}
             cg = ca.CodeGenerator(c_file, {"with_header": True})
             cg.add(ca.nlpsol("local", name, nlp, opts))
-            cg.add(kkt_function(problem))  # (built only here: most agents find the library cached)
+            cg.add(kkt_function(sym))
             cg.generate()
             if patch:
                 source = Path(c_file)
@@ -203,6 +216,11 @@ def _build(problem: LocalProblem, name: str, opts: dict, patch_schur: bool) -> t
 
         return generate
 
+    # CasADi's headers and DAQP, found without importing CasADi (only a miss compiles)
+    spec = importlib.util.find_spec("casadi")
+    if spec is None or spec.origin is None:
+        raise RuntimeError("the compiled solver needs the casadi package (its headers and DAQP); install it")
+    casadi_dir = Path(spec.origin).parent
     link = [f"-I{casadi_dir / 'include'}", str(casadi_dir / "libdaqpstat.a")]
     if patch_schur:
         try:

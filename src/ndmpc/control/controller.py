@@ -14,13 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.control.artefacts import problem_layout
 from ndmpc.control.compiled_sqp import CompiledSqp
 from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.estimator import LocalisationFilter
 from ndmpc.control.last_resort import ObstacleRows, clearance, last_resort_plan
+from ndmpc.control.layout import ProblemLayout, step_change_m
 from ndmpc.control.obstacles import BLOCKED_SAMPLES, CLEAR_SAMPLES, ObstaclesAhead, ObstacleView, column_place
 from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice
-from ndmpc.control.problem import LocalProblem, build_problem, step_change_m
 from ndmpc.control.robust import OthersAhead, others_ahead
 from ndmpc.control.solver import LocalSolver, NlpSolver, SolveResult
 from ndmpc.formation.information import Broadcast, predict_aged, predict_aged_many
@@ -101,22 +102,25 @@ class ControllerStats:
 @dataclass(frozen=True)
 class LocalProblems:
     """The problems one agent solves: the nominal one and, in the robust formulation, the
-    recovery one (agents of one flight share them: one shape)."""
+    recovery one (agents of one flight share them: one shape). Their layouts
+    (:class:`~ndmpc.control.layout.ProblemLayout`) are all a controller needs; the expressions
+    are built only where a solver must be generated."""
 
-    nominal: LocalProblem
-    recovery: LocalProblem | None = None
+    nominal: ProblemLayout
+    recovery: ProblemLayout | None = None
 
 
 def build_problems(scenario: Scenario) -> LocalProblems:
-    """The scenario's local problems (:func:`~ndmpc.control.problem.build_problem`), with room for
+    """The scenario's local problems (:func:`~ndmpc.control.problem.build_problem`, or their
+    layouts from the cache: :func:`~ndmpc.control.artefacts.problem_layout`), with room for
     :attr:`~ndmpc.config.Scenario.problem_others` other vehicles and, after them,
     :attr:`~ndmpc.config.Scenario.problem_obstacles` obstacles."""
     n, m = scenario.problem_others, scenario.problem_obstacles
-    recovery = build_problem(scenario, n, stage="recovery", n_obstacles=m) if scenario.robust else None
-    return LocalProblems(build_problem(scenario, n, n_obstacles=m), recovery)
+    recovery = problem_layout(scenario, n, stage="recovery", n_obstacles=m) if scenario.robust else None
+    return LocalProblems(problem_layout(scenario, n, n_obstacles=m), recovery)
 
 
-def make_solver(problem: LocalProblem) -> LocalSolver:
+def make_solver(problem: ProblemLayout) -> LocalSolver:
     """The configured solver for ``problem``: the compiled fast path (``sqp`` with ``jit``), or
     CasADi's own."""
     cfg = problem.scenario.solver

@@ -35,7 +35,7 @@ class ObstacleRows:
     ----------
     ext : (n, 2) each slot's segment from its point (0 for a vehicle or a disc) [m; own frame].
     first : the first obstacle slot (the vehicles' before it).
-    step_change : the rows' ``delta`` (:func:`ndmpc.control.problem.step_change_m`) [m].
+    step_change : the rows' ``delta`` (:func:`ndmpc.control.layout.step_change_m`) [m].
     """
 
     ext: np.ndarray

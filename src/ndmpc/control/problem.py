@@ -2,7 +2,7 @@
 
 **paper** (SPEC 3). Decision vector ``x = [U (p x 4, row-major), a (4), s (4)]``: ``U[h] =
 u[k+h|k]`` the plan in normalised units [body frame], ``a`` the auxiliary vector, ``s`` the
-diagonal of ``S``. Parameters, packed by :meth:`LocalProblem.pack` (the follower's frame at k):
+diagonal of ``S``. Parameters, packed by :meth:`~ndmpc.control.layout.ProblemLayout.pack` (the follower's frame at k):
 
 ===============  =========  =====================================================================
 name             shape      meaning
@@ -65,6 +65,7 @@ import casadi as ca
 import numpy as np
 
 from ndmpc.config import Scenario
+from ndmpc.control.layout import ProblemLayout, ProblemShape, parameter_slices, problem_shape, step_change_m
 from ndmpc.model import symbolic as sym
 
 # |e| is evaluated as sqrt(|e|^2 + eps) so that its derivative exists at e = 0; there the
@@ -78,112 +79,18 @@ W_SEPARATION = 1e4  # exact penalty of sigma: above what any formation term pays
 # failing the primal test); at a slack of 0 the square adds nothing, so exactness is kept
 W_SLACK_CURVATURE = 1.0
 _DIST_EPS = 1e-6  # sqrt(|v|^2 + eps): smooth at v = 0, 1e-3 m off at most
-STAGES = ("nominal", "recovery")
-
-
-@dataclass(frozen=True)
-class ProblemShape:
-    """What the NLP's structure depends on (the compiled artefact is cached by this).
-
-    ``collision`` is ``one_step`` or ``horizon`` (paper) or ``robust``; ``stage`` is
-    ``nominal`` or ``recovery`` (robust only); ``n_obstacles`` obstacle slots follow the
-    ``n_others`` vehicle slots (robust only, SPEC 9).
-    """
-
-    horizon: int
-    n_others: int
-    effort_reference: str
-    collision: str
-    stage: str = "nominal"
-    n_obstacles: int = 0
-
-    @property
-    def robust(self) -> bool:
-        return self.collision == "robust"
-
-    @property
-    def n_sigma(self) -> int:
-        """The recovery stage's slacks: one a step for the vehicles' rows and, with obstacles,
-        one a step for theirs (a slack shared with a vehicle's conflict would let a vehicle cut
-        through a wall for free)."""
-        if self.stage != "recovery":
-            return 0
-        return self.horizon * (2 if self.n_obstacles else 1)
-
-    @property
-    def n_x(self) -> int:
-        extra = (self.horizon if self.robust else 0) + self.n_sigma
-        return 4 * self.horizon + 8 + extra
-
-    @property
-    def x_slices(self) -> dict[str, slice]:
-        """Where ``U``, ``a``, ``s`` (and ``t``, ``sigma``) sit in the decision vector."""
-        p = self.horizon
-        out = {"U": slice(0, 4 * p), "a": slice(4 * p, 4 * p + 4), "s": slice(4 * p + 4, 4 * p + 8)}
-        if self.robust:
-            out["t"] = slice(4 * p + 8, 5 * p + 8)
-        if self.stage == "recovery":
-            out["sigma"] = slice(5 * p + 8, 5 * p + 8 + self.n_sigma)
-        return out
 
 
 @dataclass
-class LocalProblem:
-    """The parametric NLP of (25) with its bounds, and how to pack its parameters."""
+class LocalProblem(ProblemLayout):
+    """The parametric NLP of (25): its layout (:class:`~ndmpc.control.layout.ProblemLayout`:
+    bounds, parameters) and its expressions, decision vector ``x``, parameters ``p``, cost
+    ``f`` and constraints ``g``."""
 
-    scenario: Scenario
-    shape: ProblemShape
-    x: ca.SX
-    p: ca.SX
-    f: ca.SX
-    g: ca.SX
-    lbx: np.ndarray
-    ubx: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    slices: dict[str, slice] = field(default_factory=dict)
-
-    def pack(
-        self,
-        *,
-        d0: np.ndarray,
-        d_des: np.ndarray,
-        u_leader: np.ndarray,
-        u_applied: np.ndarray,
-        u_prev_plan: np.ndarray,
-        others_active: np.ndarray,
-        others_d: np.ndarray | None = None,
-        others_u: np.ndarray | None = None,
-        others_pos: np.ndarray | None = None,
-        others_r: np.ndarray | None = None,
-        root: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
-        obstacles_ext: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """Pack the information of sample k into the parameter vector (shapes as the tables;
-        ``root`` is ``(root_d0, root_des, u_root, root_on)``)."""
-        given = {
-            "others_d": others_d,
-            "others_u": others_u,
-            "others_pos": others_pos,
-            "others_r": others_r,
-            "obstacles_ext": obstacles_ext,
-        }
-        if root is not None:
-            given.update(zip(("root_d0", "root_des", "u_root", "root_on"), root, strict=True))
-        parts = {
-            "d0": d0,
-            "d_des": d_des,
-            "u_leader": u_leader,
-            "u_applied": u_applied,
-            "u_prev_plan": u_prev_plan,
-            "others_active": others_active,
-            **given,
-        }
-        names = list(self.slices)
-        missing = [n for n in names if parts.get(n) is None]
-        if missing:
-            raise ValueError(f"{self.shape.collision} collision needs {', '.join(missing)}")
-        return np.concatenate([np.asarray(parts[n], dtype=float).ravel() for n in names])
+    x: ca.SX = field(kw_only=True)
+    p: ca.SX = field(kw_only=True)
+    f: ca.SX = field(kw_only=True)
+    g: ca.SX = field(kw_only=True)
 
     def hash(self) -> str:
         """A digest of the NLP's expressions: a compiled artefact is valid for equal digests."""
@@ -305,13 +212,8 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
     Weights, limits and distances come from the scenario and are baked into the expressions;
     everything that changes from sample to sample is a parameter.
     """
-    if stage not in STAGES or (stage == "recovery" and not scenario.robust):
-        raise ValueError(f"stage {stage!r}: the {scenario.options.formulation} formulation has no such stage")
-    p_h = scenario.horizon
-    collision = "robust" if scenario.robust else scenario.options.collision
-    shape = ProblemShape(
-        p_h, n_others, scenario.effort_reference, collision, stage, n_obstacles if scenario.robust else 0
-    )
+    shape = problem_shape(scenario, n_others, stage=stage, n_obstacles=n_obstacles)
+    p_h = shape.horizon
 
     U = ca.SX.sym("U", 4, p_h)  # column h is u[k+h|k]
     a = ca.SX.sym("a", 4)
@@ -356,7 +258,9 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
     du_max = scenario.du_max
     lbg = np.concatenate([np.tile(-du_max, p_h), np.full(p_h, -np.inf), np.zeros(len(g_coll))])
     ubg = np.concatenate([np.tile(du_max, p_h), np.zeros(p_h), np.full(len(g_coll), np.inf)])
-    return LocalProblem(scenario, shape, x, P, f, g, lbx, ubx, lbg, ubg, slices)
+    problem = LocalProblem(scenario, shape, lbx, ubx, lbg, ubg, slices, x=x, p=P, f=f, g=g)
+    problem.digest = problem.hash()
+    return problem
 
 
 def _variable_bounds(scenario: Scenario, shape: ProblemShape) -> tuple[np.ndarray, np.ndarray]:
@@ -366,35 +270,6 @@ def _variable_bounds(scenario: Scenario, shape: ProblemShape) -> tuple[np.ndarra
     ubx = [np.tile(u_max, p_h), np.full(4, np.inf), np.full(4, scenario.safety.s_max)]
     slacks = shape.n_x - (4 * p_h + 8)
     return np.concatenate([*lbx, np.zeros(slacks)]), np.concatenate([*ubx, np.full(slacks, np.inf)])
-
-
-def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
-    """Where each parameter of the module docstring's tables sits in the parameter vector."""
-    p_h, n = shape.horizon, shape.n_others
-    names_sizes = [("d0", 4), ("d_des", 4), ("u_leader", 4 * p_h), ("u_applied", 4), ("u_prev_plan", 4 * (p_h - 1))]
-    if shape.robust:
-        slots = n + shape.n_obstacles
-        names_sizes += [
-            ("root_d0", 4),
-            ("root_des", 4),
-            ("u_root", 4 * p_h),
-            ("root_on", 1),
-            ("others_pos", 2 * (p_h + 1) * slots),
-            ("others_r", p_h * slots),
-            ("others_active", slots),
-        ]
-        if shape.n_obstacles:
-            names_sizes.append(("obstacles_ext", 2 * shape.n_obstacles))
-    else:
-        names_sizes += [("others_d", 4 * n), ("others_active", n)]
-        if shape.collision == "horizon":
-            names_sizes.append(("others_u", 4 * p_h * n))
-    slices: dict[str, slice] = {}
-    offset = 0
-    for name, size in names_sizes:
-        slices[name] = slice(offset, offset + size)
-        offset += size
-    return slices
 
 
 def collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par) -> list[ca.SX]:
@@ -451,7 +326,7 @@ def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par
     An obstacle slot (after the ``n_others`` vehicles') holds a segment, ``obstacles_ext`` from
     the point its path gives (0: a disc), and one row a step: the step's end at least
     ``sqrt(r^2 + (L + delta)^2 / 4)`` from the obstacle's segment, ``L`` the step's length and
-    ``delta`` (:func:`step_change_m`) the most a step's length can exceed the one before; and for
+    ``delta`` (:func:`~ndmpc.control.layout.step_change_m`) the most a step's length can exceed the one before; and for
     the first step one more, where the vehicle is now at ``sqrt(r^2 + L^2/4)``. Both ends of
     every step of length ``L`` are then at least ``sqrt(r^2 + L^2/4)`` away (the first end by
     the row before), and so no point between them comes within
@@ -500,13 +375,6 @@ def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par
                 row = row + sigma[p_h - 1 + (p_h if e is not None else 0)]
             rows.append(active[l] * row)
     return rows
-
-
-def step_change_m(scenario: Scenario) -> float:
-    """The most a vehicle's horizontal step can be longer than its step before [m]: the rate
-    limit's ``|Ts^2 a_max_xy|`` plus the turn of a step at top speed by the largest yaw step,
-    ``|u_max_xy| u_max_psi``."""
-    return float(np.hypot(*scenario.du_max[:2]) + scenario.speed_xy * scenario.u_max[3])
 
 
 def _segment_t(w: ca.SX, e: ca.SX) -> ca.SX:

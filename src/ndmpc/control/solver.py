@@ -13,15 +13,17 @@ further: the whole SQP solver as C, called through ctypes (the agents' fast path
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-import casadi as ca
 import numpy as np
 
+from ndmpc.control.artefacts import expressions
 from ndmpc.control.codegen import compiled_nlp
-from ndmpc.control.problem import LocalProblem
+from ndmpc.control.layout import ProblemLayout
+
+if TYPE_CHECKING:
+    import casadi as ca
 
 
 @dataclass
@@ -80,11 +82,12 @@ def solver_options(method: str, max_iter: int, *, ipopt_defaults: bool = False) 
 
 
 class NlpSolver:
-    """A CasADi ``nlpsol`` for one :class:`~ndmpc.control.problem.LocalProblem`, with warm starts.
+    """A CasADi ``nlpsol`` for one local problem, with warm starts.
 
     Parameters
     ----------
-    problem : the parametric NLP.
+    problem : the parametric NLP (a :class:`~ndmpc.control.layout.ProblemLayout` will do with
+        ``jit`` and its library cached: CasADi is then imported at the first solve, not before).
     method : ``sqp`` or ``ipopt``.
     max_iter : iteration budget per solve.
     jit : compile the NLP functions to C (cached by problem hash).
@@ -96,7 +99,7 @@ class NlpSolver:
 
     def __init__(
         self,
-        problem: LocalProblem,
+        problem: ProblemLayout,
         method: str = "sqp",
         max_iter: int = 50,
         *,
@@ -112,12 +115,24 @@ class NlpSolver:
             name = plugin
         if options:
             opts = merge_options(opts, options)
-        nlp = {"x": problem.x, "p": problem.p, "f": problem.f, "g": problem.g}
+        self._name, self._opts = name, opts
         # with jit the library is compiled (or found in the cache) now, never mid-flight
-        source = str(compiled_nlp(problem, name, opts)) if jit else nlp
-        self._make: Callable[[], ca.Function] = lambda: ca.nlpsol("local", name, source, opts)
+        self._library = str(compiled_nlp(problem, name, opts)) if jit else None
         self._built: ca.Function | None = None if lazy else self._make()
         self._args = {"lbx": problem.lbx, "ubx": problem.ubx, "lbg": problem.lbg, "ubg": problem.ubg}
+
+    def _make(self) -> ca.Function:
+        import casadi as ca  # here, not at import: an agent process that never needs it never loads it
+
+        if self._library is not None:
+            return ca.nlpsol("local", self._name, self._library, self._opts)
+        sym = expressions(self.problem)
+        return ca.nlpsol("local", self._name, {"x": sym.x, "p": sym.p, "f": sym.f, "g": sym.g}, self._opts)
+
+    @property
+    def built(self) -> bool:
+        """Whether CasADi's solver exists yet (with ``lazy``: whether it was ever asked)."""
+        return self._built is not None
 
     @property
     def _solver(self) -> ca.Function:

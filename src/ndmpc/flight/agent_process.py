@@ -98,5 +98,38 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
         "solve_ms_total": float(sum(c.solve_ms)),
         "cpu_s_flight": cpu_s,
         "cpu_s_flying": stats.cpu_s_flying,
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_rss_mib": peak_resident_mib(),
+        "pss_mib": proportional_set_mib(),
+        # the Ipopt rescue (CasADi's) at its first use; with its solvers cached an agent needs none else
+        "casadi_loaded": "casadi" in sys.modules,
     }
+
+
+def peak_resident_mib() -> float:
+    """This process's peak resident set [MiB], its own: the kernel's high-water mark of its
+    address space (``VmHWM``). ``getrusage``'s ``ru_maxrss`` is not that on Linux: it keeps the
+    high-water mark of the address space an ``exec`` replaced, so a process started by
+    ``subprocess`` reports at least its parent's size at the fork (every agent of ``fly``
+    reported the launcher's). ``ru_maxrss`` only where ``/proc`` does not say."""
+    peak = _proc_mib("/proc/self/status", "VmHWM:")
+    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def proportional_set_mib() -> float | None:
+    """This process's proportional set size [MiB]: its private pages plus its share of the
+    pages it shares with other processes (the libraries every agent maps), which the resident
+    set counts whole in each; what N agents need is N times this. None where the kernel does
+    not say (not Linux)."""
+    return _proc_mib("/proc/self/smaps_rollup", "Pss:")
+
+
+def _proc_mib(path: str, field: str) -> float | None:
+    """The ``field`` line of a ``/proc`` file (in kB there) [MiB]; None where it is not."""
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith(field):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
