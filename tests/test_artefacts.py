@@ -112,3 +112,13 @@ def test_a_damaged_layout_is_reported_and_replaced(damage: str) -> None:
         again = problem_layout(sc, sc.problem_others)
     assert again.digest == good.digest and np.array_equal(again.lbg, good.lbg)
     assert json.loads(path.read_text())["digest"] == good.digest
+
+
+def test_a_cache_that_cannot_be_written_is_reported_and_the_problem_still_built(tmp_path: Path, monkeypatch) -> None:
+    sc = make_scenario("pair")
+    built = build_problem(sc, sc.problem_others)
+    (tmp_path / "layouts").write_text("a file where the folder should be")  # unwritable, even for root
+    monkeypatch.setenv("NDMPC_CACHE", str(tmp_path))
+    with pytest.warns(UserWarning, match="could not be written"):
+        problem = problem_layout(sc, sc.problem_others)
+    assert problem.digest == built.digest and np.array_equal(problem.ubg, built.ubg)

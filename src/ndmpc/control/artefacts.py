@@ -9,7 +9,8 @@ digest) to ``<cache>/layouts/<key>.json``; the key is a digest of everything the
 built from: the whole scenario, the slots, the stage, CasADi's version and the source of the
 ``ndmpc`` package itself (a change to any module is another key, never a stale layout). The
 next process with that key reads the layout, and its solvers find their libraries by its
-digest. A layout file that cannot be read is reported (a warning naming it) and replaced.
+digest. A layout file that cannot be read is reported (a warning naming it) and replaced; a
+cache that cannot be written is reported too, and each process then builds the expressions.
 
 Importing this module imports neither CasADi nor anything that does.
 """
@@ -38,10 +39,8 @@ LAYOUT_VERSION = "l1"  #: in every key: the version of the file's format
 
 
 def layouts_dir() -> Path:
-    """Where the layouts are kept (``<cache>/layouts``), created."""
-    path = cache_root() / "layouts"
-    path.mkdir(parents=True, exist_ok=True)
-    return path
+    """Where the layouts are kept (``<cache>/layouts``; created when one is written)."""
+    return cache_root() / "layouts"
 
 
 @functools.cache
@@ -85,7 +84,10 @@ def problem_layout(scenario: Scenario, n_others: int, *, stage: str = "nominal",
     from ndmpc.control.problem import build_problem  # CasADi: only on a miss
 
     problem = build_problem(scenario, n_others, stage=stage, n_obstacles=n_obstacles)
-    _write(path, problem)
+    try:
+        _write(path, problem)
+    except OSError as err:  # a read-only cache: its solvers still load, by the digest just built
+        warnings.warn(f"{path}: the problem's layout could not be written ({err})", stacklevel=2)
     return problem
 
 
@@ -138,6 +140,7 @@ def _write(path: Path, problem: ProblemLayout) -> None:
         # json writes a float's shortest repr, which reads back to the same bits (inf included)
         **{name: getattr(problem, name).tolist() for name in ("lbx", "ubx", "lbg", "ubg")},
     }
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}_{os.getpid()}.tmp")
     tmp.write_text(json.dumps(data))
     os.replace(tmp, path)
