@@ -56,12 +56,12 @@ def cmd_warm(args: argparse.Namespace) -> int:
     import time
 
     from ndmpc.control.codegen import cache_dir
-    from ndmpc.control.controller import AgentController
+    from ndmpc.control.controller import prepare_solvers
 
     for path in args.config:
         scenario = load_scenario(path)
         t0 = time.perf_counter()
-        AgentController(scenario, scenario.ids[0])  # every agent of a config has this shape
+        prepare_solvers(scenario)
         print(f"{path}: solvers ready in {time.perf_counter() - t0:.1f} s (cache {cache_dir()})")
     return 0
 

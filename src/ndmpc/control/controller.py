@@ -120,6 +120,14 @@ def build_problems(scenario: Scenario) -> LocalProblems:
     return LocalProblems(problem_layout(scenario, n, n_obstacles=m), recovery)
 
 
+def prepare_solvers(scenario: Scenario) -> None:
+    """Compile (or find in the cache) the solvers every agent of ``scenario`` loads, and write
+    their problems' layouts (:mod:`ndmpc.control.artefacts`): after it, an agent process of
+    the scenario builds no expressions and imports no CasADi (until an Ipopt rescue). Every
+    agent of a scenario has one shape, so one controller's solvers are all of them."""
+    AgentController(scenario, scenario.ids[0])
+
+
 def make_solver(problem: ProblemLayout) -> LocalSolver:
     """The configured solver for ``problem``: the compiled fast path (``sqp`` with ``jit``), or
     CasADi's own."""

@@ -27,7 +27,7 @@ from typing import IO
 from ndmpc.bus.auth import Keys, write_flight_keys
 from ndmpc.bus.router import READY
 from ndmpc.config import Scenario
-from ndmpc.control.controller import build_problems
+from ndmpc.control.controller import prepare_solvers
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S, STARTUP_TIMEOUT_S
 from ndmpc.errors import UserError
 from ndmpc.flight.supervisor import PROGRESS
@@ -234,9 +234,9 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
     try:
         router, endpoint = _start_router(logs)
         procs.append(router)
-        # the problems' layouts into the cache (built here on a miss), so that every agent finds
-        # its solvers without building the problem's expressions: no agent imports CasADi
-        build_problems(scenario)
+        # the solvers and their layouts into the cache (compiled here on a miss, once, where
+        # the agents would each wait for one of them to compile): no agent imports CasADi
+        prepare_solvers(scenario)
         dead = len(scenario.faults.dead_agents)
         agents = f"{len(scenario.vehicles) - dead} agents" + (f" ({dead} dead: not started)" if dead else "")
         keyed = "role keys" if scheme == "roles" else "Ed25519 keys per process (network: real)"
