@@ -93,7 +93,11 @@ def fly_once(cfg: Path, out: Path, n: int) -> dict:
     finally:
         peak, pss = memory.stop()
     if res.returncode != 0:
-        raise RuntimeError(f"fly N={n} failed:\n{res.stdout[-3000:]}{res.stderr[-3000:]}")
+        metrics = out / "metrics.json"
+        if not metrics.exists():
+            raise RuntimeError(f"fly N={n} failed:\n{res.stdout[-3000:]}{res.stderr[-3000:]}")
+        d = json.loads(metrics.read_text())["distributed"]  # a flight that ended early: a row that says so
+        return {"failed": f"exit {res.returncode}, {d['stop_reason']} after sample {d['samples_flown']}"}
     if len(peak) != n:
         raise RuntimeError(f"fly N={n}: the memory of {len(peak)} agent processes was read, not {n}")
     m = json.loads((out / "metrics.json").read_text())
@@ -124,6 +128,8 @@ def measure(n: int, steps: int, obstacles: int, tmp: Path) -> dict:
     simulate(sc)
     sim_ms = (time.perf_counter() - t0) / sc.steps * 1e3
     r = fly_once(cfg, tmp / f"fly{n}", n)
+    if "failed" in r:
+        return {"n": n, "simulate_ms_per_sample": sim_ms, "failed": r["failed"]}
     d, m = r["metrics"]["distributed"], r["metrics"]
     row = {
         "n": n,
@@ -183,6 +189,10 @@ COMPARED = (
 def rows_of(results: list[dict]) -> list[list]:
     rows = []
     for row in results:
+        if "failed" in row:  # N and simulate's figure, then why fly has none
+            why = f"fly failed: {row['failed']}"
+            rows.append([row["n"], row["simulate_ms_per_sample"], why, *"-" * (len(COLUMNS) - 3)])
+            continue
         cells = {
             "coll. set max/med": f"{row['collision_set_max']}/{row['collision_set_median']:g}",
             "failures/misses": f"{row['solver_failures']}/{row['deadline_misses']}",
@@ -195,6 +205,7 @@ def report(results: list[dict], label: str) -> None:
     """This run's table and the ratios the data-plane and speed issues set targets on."""
     print(f"{label}:")
     print(table(rows_of(results), list(COLUMNS)))
+    results = [r for r in results if "failed" not in r]
     by_n = {r["n"]: r for r in results}
     for key, a, b, what in (
         ("agent_cpu_ms_per_sample", 10, 100, "CPU per agent per sample"),
@@ -239,12 +250,15 @@ def main() -> int:
         printed = at_commit(args.baseline, "benchmarks.scaling", [*argv, *map(str, args.sizes)])
         base = json.loads(printed.strip().splitlines()[-1])
         report(base, f"baseline {args.baseline}")
-        ratios = [[r["n"], *(r[key] / b[key] for key in COMPARED)] for r, b in zip(results, base, strict=True)]
+        ratios = [
+            [r["n"], *(r[key] / b[key] if key in r and key in b else "-" for key in COMPARED)]
+            for r, b in zip(results, base, strict=True)
+        ]
         print(f"this checkout / baseline {args.baseline}:")
         print(table(ratios, ["N", *COMPARED]))
         out["baseline"] = {"ref": args.baseline, "results": base}
     write_json(args.out, out)
-    plot(results, args.out.with_suffix(".png"))
+    plot([r for r in results if "failed" not in r], args.out.with_suffix(".png"))
     return 0
 
 
