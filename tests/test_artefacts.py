@@ -102,7 +102,7 @@ def test_a_layout_is_never_another_problems() -> None:
         expressions(read)
 
 
-@pytest.mark.parametrize("damage", ["{not json", '{"format": "l0"}', "", '{"format": "l1", "digest": ""}'])
+@pytest.mark.parametrize("damage", ["{not json", '{"format": "l0"}', "", '{"format": "l1", "digest": ""}', "[]"])
 def test_a_damaged_layout_is_reported_and_replaced(damage: str) -> None:
     sc = make_scenario("pair", weights__mu=0.123)  # a key of its own
     path = layouts_dir() / f"{layout_key(sc, sc.problem_others, stage='nominal', n_obstacles=0)}.json"

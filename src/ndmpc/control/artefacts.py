@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.control.layout import ProblemLayout, parameter_slices, problem_shape
+from ndmpc.control.layout import ProblemLayout, ProblemShape, parameter_slices, problem_shape
 from ndmpc.env import cache_root
 
 if TYPE_CHECKING:
@@ -112,9 +112,11 @@ def expressions(problem: ProblemLayout) -> LocalProblem:
     return built
 
 
-def _read(path: Path, scenario: Scenario, shape) -> ProblemLayout:
+def _read(path: Path, scenario: Scenario, shape: ProblemShape) -> ProblemLayout:
     """A layout file, checked against the shape it must have (ValueError where it does not)."""
     data = json.loads(path.read_text())
+    if not isinstance(data, dict):
+        raise ValueError(f"a {type(data).__name__}, not an object")
     if data.get("format") != LAYOUT_VERSION:
         raise ValueError(f"format {data.get('format')!r}, expected {LAYOUT_VERSION!r}")
     bounds = {name: np.asarray(data[name], dtype=float) for name in ("lbx", "ubx", "lbg", "ubg")}
@@ -142,5 +144,8 @@ def _write(path: Path, problem: ProblemLayout) -> None:
     }
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.stem}_{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(data))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)  # a write that failed half-way leaves nothing behind
