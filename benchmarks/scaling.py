@@ -36,6 +36,7 @@ import yaml
 
 from benchmarks.common import ROOT, at_commit, flight_cpu_s, machine, table, write_json
 from ndmpc.config import parse_scenario
+from ndmpc.flight.agent_process import proc_mib
 from ndmpc.flight.local import simulate
 from ndmpc.scenarios import grid_scenario, with_forest
 
@@ -63,17 +64,16 @@ class AgentMemory:
     def _read(self, proc: Path) -> None:
         try:
             argv = (proc / "cmdline").read_bytes().split(b"\0")
-            if b"ndmpc" not in argv or b"agent" not in argv:
-                return
-            pid = int(proc.name)
-            for line in (proc / "status").read_text().splitlines():
-                if line.startswith("VmHWM:"):
-                    self.peak[pid] = int(line.split()[1]) / 1024
-            for line in (proc / "smaps_rollup").read_text().splitlines():
-                if line.startswith("Pss:"):
-                    self.pss[pid] = max(self.pss.get(pid, 0.0), int(line.split()[1]) / 1024)
-        except (OSError, ValueError):  # gone meanwhile
-            pass
+        except OSError:  # gone meanwhile
+            return
+        if b"ndmpc" not in argv or b"agent" not in argv:
+            return
+        pid = int(proc.name)
+        peak, pss = proc_mib(proc / "status", "VmHWM:"), proc_mib(proc / "smaps_rollup", "Pss:")
+        if peak is not None:
+            self.peak[pid] = peak
+        if pss is not None:
+            self.pss[pid] = max(self.pss.get(pid, 0.0), pss)
 
     def stop(self) -> tuple[list[float], list[float]]:
         self._stop.set()

@@ -97,7 +97,7 @@ def test_a_layout_is_never_another_problems() -> None:
     assert layout_key(sc, sc.problem_others, stage="recovery", n_obstacles=0) != key
     # a layout whose digest is not its expressions' (a stale file) is refused by name
     read = problem_layout(sc, sc.problem_others)
-    read = ProblemLayout(read.scenario, read.shape, read.lbx, read.ubx, read.lbg, read.ubg, read.slices, "0" * 16)
+    read = ProblemLayout(read.scenario, read.shape, read.lbx, read.ubx, read.lbg, read.ubg, digest="0" * 16)
     with pytest.raises(RuntimeError, match="stale layout"):
         expressions(read)
 

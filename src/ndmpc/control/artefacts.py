@@ -2,7 +2,7 @@
 solvers without building the problem's expressions or importing CasADi.
 
 A compiled solver is named by a digest of its problem's expressions
-(:func:`ndmpc.control.codegen.named`), which only the expressions give. The first process to
+(:func:`ndmpc.control.problem.expressions_digest`), which only the expressions give. The first process to
 build a scenario's problem (``ndmpc fly`` does before it starts the agents; ``simulate`` and
 any agent on a miss) writes its :class:`~ndmpc.control.layout.ProblemLayout` (bounds, shape,
 digest) to ``<cache>/layouts/<key>.json``; the key is a digest of everything the problem is
@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.control.layout import ProblemLayout, ProblemShape, parameter_slices, problem_shape
+from ndmpc.control.layout import ProblemLayout, ProblemShape, problem_shape
 from ndmpc.env import cache_root
 
 if TYPE_CHECKING:
@@ -120,17 +120,14 @@ def _read(path: Path, scenario: Scenario, shape: ProblemShape) -> ProblemLayout:
     if data.get("format") != LAYOUT_VERSION:
         raise ValueError(f"format {data.get('format')!r}, expected {LAYOUT_VERSION!r}")
     bounds = {name: np.asarray(data[name], dtype=float) for name in ("lbx", "ubx", "lbg", "ubg")}
-    slices = parameter_slices(shape)
-    digest = data["digest"]
-    if not isinstance(digest, str) or not digest:
-        raise ValueError("no digest")
+    layout = ProblemLayout(scenario, shape, digest=data["digest"], **bounds)  # ValueError: no digest
     if bounds["lbx"].shape != (shape.n_x,) or bounds["ubx"].shape != (shape.n_x,):
         raise ValueError(f"{bounds['lbx'].size} variable bounds, the shape has {shape.n_x} variables")
     if bounds["lbg"].shape != bounds["ubg"].shape or bounds["lbg"].ndim != 1:
         raise ValueError("constraint bounds of different lengths")
-    if data["n_p"] != max(sl.stop for sl in slices.values()):
-        raise ValueError(f"{data['n_p']} parameters, the shape has {max(sl.stop for sl in slices.values())}")
-    return ProblemLayout(scenario, shape, slices=slices, digest=digest, **bounds)
+    if data["n_p"] != layout.n_p:
+        raise ValueError(f"{data['n_p']} parameters, the shape has {layout.n_p}")
+    return layout
 
 
 def _write(path: Path, problem: ProblemLayout) -> None:

@@ -91,15 +91,7 @@ def compiled_nlp(problem: ProblemLayout, plugin: str, opts: dict[str, Any]) -> P
         nlp = {"x": sym.x, "p": sym.p, "f": sym.f, "g": sym.g}
         ca.nlpsol("local", plugin, nlp, opts).generate_dependencies(c_file)
 
-    return compile_cached(f"nlp_{named(problem)}_{options_digest(plugin, opts)}", generate, [])
-
-
-def named(problem: ProblemLayout) -> str:
-    """The digest that names ``problem``'s artefacts; refuses a layout without one (an empty
-    name would give every such problem one library)."""
-    if not problem.digest:
-        raise ValueError("a local problem without its expressions' digest names no compiled artefact")
-    return problem.digest
+    return compile_cached(f"nlp_{problem.digest}_{options_digest(plugin, opts)}", generate, [])
 
 
 # CasADi 3.8's symmetric QR (casadi_cvx_symm_schur, behind the eigen-* convexification) picks

@@ -17,7 +17,6 @@ from ndmpc.control.codegen import (
     SchurPatchMismatch,
     compile_cached,
     load_generated,
-    named,
     options_digest,
     patch_symm_schur,
 )
@@ -198,7 +197,7 @@ def _build(problem: ProblemLayout, name: str, opts: dict, patch_schur: bool) -> 
     """The compiled library of the solver and :func:`kkt_function` (from the cache when there:
     then neither CasADi nor the problem's expressions are needed), and whether its
     eigen-decomposition is the corrected one."""
-    stem = f"sqp_{named(problem)}_{options_digest(name, opts)}_{KKT_VERSION}"
+    stem = f"sqp_{problem.digest}_{options_digest(name, opts)}_{KKT_VERSION}"
 
     def generator(patch: bool) -> Callable[[str], None]:
         def generate(c_file: str) -> None:

@@ -12,7 +12,8 @@ This module imports neither CasADi nor anything that does.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import functools
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -130,9 +131,8 @@ class ProblemLayout:
     shape : its :class:`ProblemShape`.
     lbx, ubx : (n_x,) bounds of the decision vector.
     lbg, ubg : (n_g,) bounds of the constraints.
-    slices : each parameter's place (:func:`parameter_slices`).
-    digest : the expressions' digest (:meth:`ndmpc.control.problem.LocalProblem.hash`), which
-        names the compiled artefacts.
+    digest : the expressions' digest (:func:`ndmpc.control.problem.expressions_digest`), which
+        names the compiled artefacts; never empty (one name for every such problem).
     """
 
     scenario: Scenario
@@ -141,8 +141,16 @@ class ProblemLayout:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-    slices: dict[str, slice] = field(default_factory=dict)
-    digest: str = ""
+    digest: str
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.digest, str) or not self.digest:
+            raise ValueError("a local problem without its expressions' digest names no compiled artefact")
+
+    @functools.cached_property
+    def slices(self) -> dict[str, slice]:
+        """Each parameter's place (:func:`parameter_slices` of the shape)."""
+        return parameter_slices(self.shape)
 
     @property
     def n_x(self) -> int:

@@ -92,10 +92,11 @@ class LocalProblem(ProblemLayout):
     f: ca.SX = field(kw_only=True)
     g: ca.SX = field(kw_only=True)
 
-    def hash(self) -> str:
-        """A digest of the NLP's expressions: a compiled artefact is valid for equal digests."""
-        text = f"{self.f}|{self.g}|{ca.__version__}"
-        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+def expressions_digest(f: ca.SX, g: ca.SX) -> str:
+    """A digest of an NLP's cost ``f`` and constraints ``g`` (and CasADi's version): a compiled
+    artefact is valid for equal digests."""
+    return hashlib.sha256(f"{f}|{g}|{ca.__version__}".encode()).hexdigest()[:16]
 
 
 def agent_terms(
@@ -258,9 +259,7 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
     du_max = scenario.du_max
     lbg = np.concatenate([np.tile(-du_max, p_h), np.full(p_h, -np.inf), np.zeros(len(g_coll))])
     ubg = np.concatenate([np.tile(du_max, p_h), np.zeros(p_h), np.full(len(g_coll), np.inf)])
-    problem = LocalProblem(scenario, shape, lbx, ubx, lbg, ubg, slices, x=x, p=P, f=f, g=g)
-    problem.digest = problem.hash()
-    return problem
+    return LocalProblem(scenario, shape, lbx, ubx, lbg, ubg, expressions_digest(f, g), x=x, p=P, f=f, g=g)
 
 
 def _variable_bounds(scenario: Scenario, shape: ProblemShape) -> tuple[np.ndarray, np.ndarray]:

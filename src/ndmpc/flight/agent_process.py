@@ -7,6 +7,7 @@ import json
 import resource
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -111,7 +112,7 @@ def peak_resident_mib() -> float:
     high-water mark of the address space an ``exec`` replaced, so a process started by
     ``subprocess`` reports at least its parent's size at the fork (every agent of ``fly``
     reported the launcher's). ``ru_maxrss`` only where ``/proc`` does not say."""
-    peak = _proc_mib("/proc/self/status", "VmHWM:")
+    peak = proc_mib("/proc/self/status", "VmHWM:")
     return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
@@ -120,11 +121,12 @@ def proportional_set_mib() -> float | None:
     pages it shares with other processes (the libraries every agent maps), which the resident
     set counts whole in each; what N agents need is N times this. None where the kernel does
     not say (not Linux)."""
-    return _proc_mib("/proc/self/smaps_rollup", "Pss:")
+    return proc_mib("/proc/self/smaps_rollup", "Pss:")
 
 
-def _proc_mib(path: str, field: str) -> float | None:
-    """The ``field`` line of a ``/proc`` file (in kB there) [MiB]; None where it is not."""
+def proc_mib(path: str | Path, field: str) -> float | None:
+    """The ``field`` line of a ``/proc`` file (in kB there) [MiB]; None where it is not (no
+    such file or process, not Linux)."""
     try:
         with open(path) as f:
             for line in f:
