@@ -68,8 +68,13 @@ def test_link_cut_flies_through_and_equals_simulate(tmp_path: Path) -> None:
 
 def test_agent_killed_and_restarted_rejoins(tmp_path: Path) -> None:
     """SIGKILL on agent 3 mid-flight: the flight goes on, V3 hovers, V4 re-parents to V2; the
-    same agent started again rejoins and V4 follows it again."""
-    cfg = write_config(tmp_path, "paper")
+    same agent started again rejoins and V4 follows it again, clear of everyone.
+
+    The paper's flight under the robust default (SPEC 7): when V3 rejoins far behind, V4 and V5
+    turn back to it while it hurries forward, a head-on that the paper formulation's one-step
+    radius cannot resolve (0.43 to 9 m of minimum separation, depending on the sample the
+    restart lands on; docs/DESIGN.md "A lost process")."""
+    cfg = write_config(tmp_path, "paper", options={})
     run, out = f"t-kill-{os.getpid()}", tmp_path / "out"
     log = tmp_path / "supervisor.log"
     with router() as ep, processes(tmp_path) as procs:
@@ -90,8 +95,9 @@ def test_agent_killed_and_restarted_rejoins(tmp_path: Path) -> None:
     assert [e["event"] for e in events] == ["lost", "rejoined"]
     assert events[0]["sample"] - k_lost <= 1  # noticed within a sample
     assert lost.sum() >= 40 and m["faults"]["agents"]["3"]["rejoins"] == 1
-    # what its 5 sources sent it while it was gone (its first lost sample had its tick already)
-    assert m["network"]["undeliverable"] >= 5 * (int(lost.sum()) - 1)
+    # what its sources sent it while it was gone (its first lost sample had its tick already):
+    # its ancestors V0, V1, V2 always, the others while near it (5 at most)
+    assert 3 * (int(lost.sum()) - 1) <= m["network"]["undeliverable"] <= 5 * int(lost.sum())
     # while lost, V3 flew out its last plan and then hovered
     speeds = np.linalg.norm(rec.u[k_lost + 15 : k_lost + int(lost.sum()), 3, :3], axis=1)
     assert np.all(speeds < 1e-9)
