@@ -73,7 +73,7 @@ def test_agent_killed_and_restarted_rejoins(tmp_path: Path) -> None:
     The paper's flight under the robust default (SPEC 7): when V3 rejoins far behind, V4 and V5
     turn back to it while it hurries forward, a head-on that the paper formulation's one-step
     radius cannot resolve (0.43 to 9 m of minimum separation, depending on the sample the
-    restart lands on; docs/DESIGN.md "A lost process")."""
+    restart lands on; docs/DESIGN.md "A rejoin is a head-on")."""
     cfg = write_config(tmp_path, "paper", options={})
     run, out = f"t-kill-{os.getpid()}", tmp_path / "out"
     log = tmp_path / "supervisor.log"
