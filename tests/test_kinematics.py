@@ -29,6 +29,30 @@ def test_rotation_is_orthogonal_and_inverse() -> None:
     np.testing.assert_array_equal(rotate_body_to_earth(psi, v)[:, 2:], v[:, 2:])
 
 
+def array_rotation(psi, v) -> np.ndarray:
+    """``rotate_body_to_earth`` as numpy arrays compute it, element by element (its array path)."""
+    psi, v = np.asarray(psi, dtype=float), np.asarray(v, dtype=float)
+    c, s = np.cos(psi), np.sin(psi)
+    out = v.copy()
+    out[..., 0] = c * v[..., 0] - s * v[..., 1]
+    out[..., 1] = s * v[..., 0] + c * v[..., 1]
+    return out
+
+
+def test_one_vector_rotates_as_the_array_path_does_to_the_bit() -> None:
+    """A single (4,) vector takes the plain-float path; its result is the array path's for the
+    same angle, bit for bit, whatever the angle's and the vector's scale and type."""
+    rng = np.random.default_rng(7)
+    psi = rng.uniform(-20, 20, 2000) * 10.0 ** rng.uniform(-9, 0, 2000)
+    v = rng.normal(size=(2000, 4)) * 10.0 ** rng.uniform(-6, 4, (2000, 1))
+    for i in range(len(psi)):
+        np.testing.assert_array_equal(rotate_body_to_earth(psi[i], v[i]), array_rotation(psi[i], v[i]))
+        np.testing.assert_array_equal(rotate_earth_to_body(float(psi[i]), list(v[i])), array_rotation(-psi[i], v[i]))
+    one = rotate_body_to_earth(np.array(np.pi / 2), np.array([1.0, 0.0, 3.0, 4.0], dtype=np.float32))
+    assert one.dtype == np.float64 and one.shape == (4,)
+    np.testing.assert_allclose(one, [0.0, 1.0, 3.0, 4.0], atol=1e-15)
+
+
 def test_step_moves_forward_along_heading() -> None:
     q = np.array([1.0, 2.0, 3.0, np.pi / 2])
     # forward 1 m in the body frame at heading 90 deg is +y in the earth frame

@@ -45,6 +45,13 @@ def rotate_body_to_earth(psi: ArrayLike, v: ArrayLike) -> Array:
     """
     psi = np.asarray(psi, dtype=float)
     v = np.asarray(v, dtype=float)
+    if v.shape == (4,) and psi.ndim == 0:
+        # one vector (most calls an agent makes): numpy's cos and sin of the same 0-d angle and
+        # the same IEEE products in plain floats, so the same bits as the array path below gives
+        # it, without one numpy call per element
+        c, s = float(np.cos(psi)), float(np.sin(psi))
+        x, y, z, w = v.tolist()
+        return np.array((c * x - s * y, s * x + c * y, z, w))
     c, s = np.cos(psi), np.sin(psi)
     out = v.copy()
     out[..., 0] = c * v[..., 0] - s * v[..., 1]
