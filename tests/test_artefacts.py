@@ -19,6 +19,7 @@ from ndmpc.control.artefacts import expressions, layout_key, layouts_dir, proble
 from ndmpc.control.codegen import cache_dir
 from ndmpc.control.layout import ProblemLayout
 from ndmpc.control.problem import build_problem
+from ndmpc.flight.agent_process import prepare_agent
 from ndmpc.flight.local import simulate
 
 from .helpers import CONFIGS, make_scenario
@@ -73,6 +74,22 @@ def test_a_process_with_cached_solvers_imports_no_casadi_and_flies_the_same(tmp_
     a, b, ref = np.load(tmp_path / "cold.npz"), np.load(tmp_path / "warm.npz"), simulate(sc)
     for name in ("q", "u", "plans"):
         assert np.array_equal(a[name], b[name]) and np.array_equal(a[name], getattr(ref, name)), name
+
+
+@pytest.mark.parametrize(
+    ("solver", "preloaded"),
+    [
+        ({}, False),  # the default deadline, 1000 ms: lean until a rescue
+        ({"deadline_ms": 100}, True),  # a first rescue's import would eat the budget
+        ({"deadline_ms": 100, "preload_rescue": False}, False),
+        ({"preload_rescue": True}, True),
+    ],
+)
+def test_an_agent_with_a_tight_deadline_builds_its_rescue_before_the_flight(solver: dict, preloaded: bool) -> None:
+    sc = make_scenario("solo", **{f"solver__{key}": value for key, value in solver.items()})
+    assert sc.solver.preloads_rescue is preloaded
+    agent = prepare_agent(sc, 1)
+    assert agent.controller.rescue is not None and agent.controller.rescue.built is preloaded
 
 
 def test_the_cached_layout_is_the_built_problems_to_the_bit() -> None:

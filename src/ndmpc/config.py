@@ -308,6 +308,12 @@ class Options(_Strict):
     )
 
 
+#: [ms] below this deadline an agent builds its Ipopt rescue before the flight: a first rescue
+#: built on the spot (CasADi imported, its solver loaded) took 25-35 ms on a quiet 2-core
+#: machine and 30-100 ms and more on a loaded one (docs/DESIGN.md, "Solvers")
+PRELOAD_RESCUE_BELOW_MS = 500.0
+
+
 class Solver(_Strict):
     method: Literal["sqp", "ipopt"] = "sqp"
     max_iter: int = Field(50, ge=1, description="iteration budget per solve (deterministic)")
@@ -318,6 +324,20 @@ class Solver(_Strict):
         description="distributed flight: an agent whose state arrives later than this after the "
         "tick misses its sample (wall time; the paper's Ts = 1 s by default)",
     )
+    preload_rescue: bool | None = Field(
+        None,
+        description="distributed flight: build the Ipopt rescue (importing CasADi) when the agent "
+        "starts, not at its first use; None: when deadline_ms is under PRELOAD_RESCUE_BELOW_MS",
+    )
+
+    @property
+    def preloads_rescue(self) -> bool:
+        """Whether an agent process builds its Ipopt rescue before the flight (``preload_rescue``,
+        or by default a deadline under :data:`PRELOAD_RESCUE_BELOW_MS`): a first rescue built on
+        the spot imports CasADi within its sample."""
+        if self.preload_rescue is not None:
+            return self.preload_rescue
+        return self.deadline_ms < PRELOAD_RESCUE_BELOW_MS
 
 
 class ReferenceSegment(_Strict):

@@ -134,6 +134,11 @@ class NlpSolver:
         """Whether CasADi's solver exists yet (with ``lazy``: whether it was ever asked)."""
         return self._built is not None
 
+    def prepare(self) -> None:
+        """Build CasADi's solver now if it is not built (a lazy one, ahead of its first solve)."""
+        if self._built is None:
+            self._built = self._make()
+
     @property
     def _solver(self) -> ca.Function:
         """The CasADi solver; with ``lazy``, built at the first solve (a rescue solver most
