@@ -309,8 +309,8 @@ class Options(_Strict):
 
 
 #: [ms] below this deadline an agent builds its Ipopt rescue before the flight: a first rescue
-#: built on the spot (CasADi imported, its solver loaded) took 25-35 ms on a quiet 2-core
-#: machine and 30-100 ms and more on a loaded one (docs/DESIGN.md, "Solvers")
+#: built on the spot imports CasADi and loads its solver within the sample (what that costs:
+#: docs/DESIGN.md, "Solvers")
 PRELOAD_RESCUE_BELOW_MS = 500.0
 
 
