@@ -14,12 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ndmpc.control.agent import make_agents
+from ndmpc.control.agent import Agent, make_agents
 from ndmpc.control.artefacts import expressions, layout_key, layouts_dir, problem_layout
 from ndmpc.control.codegen import cache_dir
 from ndmpc.control.layout import ProblemLayout
 from ndmpc.control.problem import build_problem
-from ndmpc.flight.agent_process import prepare_agent
 from ndmpc.flight.local import simulate
 
 from .helpers import CONFIGS, make_scenario
@@ -29,7 +28,7 @@ from .helpers import CONFIGS, make_scenario
 FLIGHT = """
 import sys, numpy as np
 from ndmpc.config import load_scenario
-from ndmpc.control.agent import make_agents
+from ndmpc.control.agent import Agent, make_agents
 from ndmpc.flight.local import simulate
 sc = load_scenario(sys.argv[1])
 agents = make_agents(sc)
@@ -88,7 +87,7 @@ def test_a_process_with_cached_solvers_imports_no_casadi_and_flies_the_same(tmp_
 def test_an_agent_with_a_tight_deadline_builds_its_rescue_before_the_flight(solver: dict, preloaded: bool) -> None:
     sc = make_scenario("solo", **{f"solver__{key}": value for key, value in solver.items()})
     assert sc.solver.preloads_rescue is preloaded
-    agent = prepare_agent(sc, 1)
+    agent = Agent(sc, 1)
     assert agent.controller.rescue is not None and agent.controller.rescue.built is preloaded
 
 

@@ -326,13 +326,13 @@ class Solver(_Strict):
     )
     preload_rescue: bool | None = Field(
         None,
-        description="distributed flight: build the Ipopt rescue (importing CasADi) when the agent "
-        "starts, not at its first use; None: when deadline_ms is under PRELOAD_RESCUE_BELOW_MS",
+        description="build the Ipopt rescue (importing CasADi) with the agent's other solvers, not "
+        "at its first use; None: when deadline_ms is under PRELOAD_RESCUE_BELOW_MS",
     )
 
     @property
     def preloads_rescue(self) -> bool:
-        """Whether an agent process builds its Ipopt rescue before the flight (``preload_rescue``,
+        """Whether an agent builds its Ipopt rescue before the flight (``preload_rescue``,
         or by default a deadline under :data:`PRELOAD_RESCUE_BELOW_MS`): a first rescue built on
         the spot imports CasADi within its sample."""
         if self.preload_rescue is not None:

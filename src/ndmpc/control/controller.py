@@ -243,8 +243,12 @@ class AgentController:
         # a failed SQP solve is retried once with Ipopt from the same warm start before falling
         # back (robust: the recovery solve, which is always feasible, is the one retried); both
         # counted.
+        # built at its first use, which most flights never reach, unless a first rescue's CasADi
+        # import would eat a tight deadline (``solver.preloads_rescue``)
         retried = self.problems.recovery if self.robust else self.problem
-        self.rescue = NlpSolver(retried, "ipopt", 200, jit=cfg.jit, lazy=True) if cfg.method == "sqp" else None
+        self.rescue = (
+            NlpSolver(retried, "ipopt", 200, jit=cfg.jit, lazy=not cfg.preloads_rescue) if cfg.method == "sqp" else None
+        )
         self.u_max = scenario.u_max
         self.du_max = scenario.du_max
         self.plan = np.zeros((self.horizon, 4))  # u[k-1..k+p-2|k-1]; at rest before k = 0

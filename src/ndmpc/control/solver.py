@@ -118,6 +118,7 @@ class NlpSolver:
         self._name, self._opts = name, opts
         # with jit the library is compiled (or found in the cache) now, never mid-flight
         self._library = str(compiled_nlp(problem, name, opts)) if jit else None
+        self.lazy = lazy
         self._built: ca.Function | None = None if lazy else self._make()
         self._args = {"lbx": problem.lbx, "ubx": problem.ubx, "lbg": problem.lbg, "ubg": problem.ubg}
 
@@ -133,11 +134,6 @@ class NlpSolver:
     def built(self) -> bool:
         """Whether CasADi's solver exists yet (with ``lazy``: whether it was ever asked)."""
         return self._built is not None
-
-    def prepare(self) -> None:
-        """Build CasADi's solver now if it is not built (a lazy one, ahead of its first solve)."""
-        if self._built is None:
-            self._built = self._make()
 
     @property
     def _solver(self) -> ca.Function:

@@ -32,17 +32,6 @@ def check_vehicle(scenario: Scenario, vid: int) -> None:
         )
 
 
-def prepare_agent(scenario: Scenario, vid: int) -> Agent:
-    """Vehicle ``vid``'s agent with its solvers loaded, and its Ipopt rescue built where the
-    scenario's deadline asks for it (``solver.preloads_rescue``); the vehicle is checked before
-    any compile work."""
-    check_vehicle(scenario, vid)
-    agent = Agent(scenario, vid)
-    if scenario.solver.preloads_rescue and agent.controller.rescue is not None:
-        agent.controller.rescue.prepare()
-    return agent
-
-
 def run(
     scenario: Scenario,
     vid: int,
@@ -54,7 +43,8 @@ def run(
 ) -> int:
     """Fly vehicle ``vid``'s agent until the flight ends; prints its statistics as one JSON line
     on stderr (the tests and benchmarks read it)."""
-    agent = prepare_agent(scenario, vid)
+    check_vehicle(scenario, vid)  # before any compile work
+    agent = Agent(scenario, vid)
 
     def step(k: int, q: np.ndarray, u_applied: np.ndarray, delivered: list[Broadcast]) -> StateMessage:
         dec = agent.step(k, q, u_applied, delivered)
@@ -113,7 +103,7 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
         "pss_mib": proportional_set_mib(),
         # the Ipopt rescue (CasADi's) at its first use; with its solvers cached an agent needs none else
         "casadi_loaded": "casadi" in sys.modules,
-        "rescue_preloaded": agent.controller.scenario.solver.preloads_rescue and agent.controller.rescue is not None,
+        "rescue_preloaded": agent.controller.rescue is not None and not agent.controller.rescue.lazy,
     }
 
 
