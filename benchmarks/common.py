@@ -94,6 +94,34 @@ def flight_cpu_s(out: Path, metrics: dict) -> float:
     return float(total)
 
 
+#: an agent's CPU in ``fly``, per agent-sample: the parts its endpoint counts
+#: (``ndmpc.bus.endpoint.CPU_PARTS``: the tick decoded on Zenoh's callback thread; the states
+#: heard taken, the decision, its state sent on the main thread), the rest of the main thread's
+#: (its loop, its waits), the rest of Zenoh's threads' (receiving, sending), the whole
+AGENT_CPU_COLUMNS = ("tick", "states", "step", "send", "main, rest", "zenoh, rest", "total")
+
+
+def agent_cpu_parts_us(out: Path) -> dict[str, float] | None:
+    """Where the agents of a finished ``ndmpc fly`` in ``out`` spent their CPU [us per
+    agent-sample, medians over the agents] (:data:`AGENT_CPU_COLUMNS`), from their logs' last
+    lines; None where the agents do not report their parts (an older version's)."""
+    agents = [json.loads(log.read_text().strip().splitlines()[-1]) for log in (out / "logs").glob("agent_*.log")]
+    if not agents or any("cpu_s_parts" not in a for a in agents):
+        return None
+    per: dict[str, list[float]] = {c: [] for c in AGENT_CPU_COLUMNS}
+    for a in agents:
+        n = max(1, a["samples"])
+        parts = a["cpu_s_parts"]
+        on_main = parts["states"] + parts["step"] + parts["send"]
+        figures = dict(parts)
+        figures["main, rest"] = a["cpu_s_main"] - on_main
+        figures["zenoh, rest"] = a["cpu_s_flying"] - a["cpu_s_main"] - parts["tick"]
+        figures["total"] = a["cpu_s_flying"]
+        for c in AGENT_CPU_COLUMNS:
+            per[c].append(figures[c] / n * 1e6)
+    return {c: float(np.median(v)) for c, v in per.items()}
+
+
 def at_commit(ref: str, module: str, argv: list[str]) -> str:
     """Run this checkout's benchmark ``python -m module *argv`` on the code of the git commit
     ``ref`` (a worktree of it, its ``src`` first on ``PYTHONPATH``, so the processes a flight

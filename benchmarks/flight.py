@@ -6,6 +6,10 @@ For each repeat: ``ndmpc simulate`` (in this process) and ``ndmpc fly`` (8 OS pr
 a Zenoh router on loopback). Prints the wall time of the flight proper (first sample to
 last; fly's start-up reported separately), messaging and synchronisation per sample, launch
 to first sample, CPU per sample, and bytes per vehicle per sample. Medians over the repeats.
+Then where an agent process's CPU goes in ``fly``, per agent-sample (its endpoint's parts:
+the tick decoded, the states heard taken, the decision, the state sent; the rest of its main
+thread and of Zenoh's threads: ``benchmarks.common.AGENT_CPU_COLUMNS``), beside ``simulate``'s
+wall time per agent-sample (the same decisions and the plant, in one process).
 
 ``--baseline CHECKOUT``: another checkout of this project with its own ``.venv`` (``git
 worktree add /tmp/base <commit>``, then ``scripts/ndmpc --help`` there) whose ``ndmpc fly``
@@ -25,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import ROOT, flight_cpu_s, machine, table, write_json
+from benchmarks.common import AGENT_CPU_COLUMNS, ROOT, agent_cpu_parts_us, flight_cpu_s, machine, table, write_json
 from ndmpc.config import load_scenario
 from ndmpc.flight.local import simulate
 
@@ -42,6 +46,7 @@ def main() -> int:
     simulate(sc.model_copy(update={"steps": 2}))  # warm the compile cache for both
     sim_s, fly_s, launch_s, msg_ms, comp_ms, sample_ms, sent_b, recv_b = [], [], [], [], [], [], [], []
     cpu_ms, cores = [], []  # CPU of all processes but the router per sample, and the cores it keeps busy
+    parts: list[dict[str, float]] = []  # an agent's CPU by part [us per agent-sample], per repeat
     for r in range(args.repeats):
         t0 = time.perf_counter()
         simulate(sc)
@@ -69,6 +74,7 @@ def main() -> int:
             m = json.loads((Path(tmp) / "metrics.json").read_text())
             d = m["distributed"]
             cpu_ms.append(flight_cpu_s(Path(tmp), m) / sc.steps * 1e3)
+            parts.append(agent_cpu_parts_us(Path(tmp)))
             cores.append(cpu_ms[-1] / (d["fly_s"] / sc.steps * 1e3))
         if args.baseline is not None:
             with tempfile.TemporaryDirectory() as tmp:
@@ -131,6 +137,13 @@ def main() -> int:
         "(fly without the Rerun recording)"
     )
     print(table([[k, v] for k, v in med.items()], ["figure", "value"]))
+    agent_us = {c: float(np.median([p[c] for p in parts])) for c in AGENT_CPU_COLUMNS}
+    simulate_us = med["simulate_s"] / (sc.steps * len(sc.vehicles)) * 1e6
+    print("\nan agent's CPU in fly [us per agent-sample, median over agents and repeats]:")
+    rows = [[c, agent_us[c]] for c in AGENT_CPU_COLUMNS] + [["simulate: wall per agent-sample", simulate_us]]
+    print(table(rows, ["part", "us"]))
+    med["agent_cpu_us_per_sample"] = agent_us
+    med["simulate_us_per_agent_sample"] = simulate_us
     write_json(
         args.out,
         {

@@ -9,9 +9,10 @@ separate processes, no Rerun recording) in the same run. Prints per-sample wall 
 the part of fly's sample that is messaging and synchronisation, launch to first sample, the
 memory of an agent process (its peak resident set and its proportional set, read from
 ``/proc`` while it flies: :class:`AgentMemory`), how many agents loaded CasADi, CPU per agent
-process and sample, the collision sets (largest, median), the bytes
-an agent receives per sample (its tick and the states it hears, SPEC 8) and the size of a
-tick; then the ratios the data-plane issue sets targets on. Writes JSON and a plot.
+process and sample (and by part: ``benchmarks.common.agent_cpu_parts_us``), the collision
+sets (largest, median), the bytes an agent receives per sample (its tick and the states it
+hears, SPEC 8) and the size of a tick; then the ratios the data-plane issue sets targets on.
+Writes JSON and a plot.
 
 ``--baseline REF`` flies the same sizes, in the same run, on the code of the git commit REF (a
 worktree of it, ``benchmarks.common.at_commit``) and prints its table after this checkout's,
@@ -34,7 +35,16 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from benchmarks.common import ROOT, at_commit, flight_cpu_s, machine, table, write_json
+from benchmarks.common import (
+    AGENT_CPU_COLUMNS,
+    ROOT,
+    agent_cpu_parts_us,
+    at_commit,
+    flight_cpu_s,
+    machine,
+    table,
+    write_json,
+)
 from ndmpc.config import parse_scenario
 from ndmpc.flight.agent_process import proc_mib
 from ndmpc.flight.local import simulate
@@ -112,6 +122,7 @@ def fly_once(cfg: Path, out: Path, n: int) -> dict:
         "casadi_loaded": [a.get("casadi_loaded") for a in agents],
         "agent_cpu_s": [a["cpu_s_flying"] for a in agents],
         "cpu_s": flight_cpu_s(out, m),
+        "agent_cpu_parts_us": agent_cpu_parts_us(out),
     }
 
 
@@ -145,6 +156,8 @@ def measure(n: int, steps: int, obstacles: int, tmp: Path) -> dict:
         "tick_bytes_per_vehicle_sample": d["tick_bytes_per_vehicle_sample"],
         # from its first tick to its end (its start-up, waiting for N others, excluded)
         "agent_cpu_ms_per_sample": float(np.median(r["agent_cpu_s"])) / sc.steps * 1e3,
+        # where it goes (None for a baseline whose agents do not report it)
+        "agent_cpu_parts_us": r["agent_cpu_parts_us"],
         "collision_set_max": m["robust"]["collision_set"]["max"],
         "collision_set_median": m["robust"]["collision_set"]["median"],
         "solver_failures": m["solver"]["failures"],
@@ -206,6 +219,11 @@ def report(results: list[dict], label: str) -> None:
     print(f"{label}:")
     print(table(rows_of(results), list(COLUMNS)))
     results = [r for r in results if "failed" not in r]
+    parted = [r for r in results if r.get("agent_cpu_parts_us")]
+    if parted:
+        print("an agent's CPU in fly by part [us per agent-sample, median over the agents]:")
+        rows = [[r["n"], *(r["agent_cpu_parts_us"][c] for c in AGENT_CPU_COLUMNS)] for r in parted]
+        print(table(rows, ["N", *AGENT_CPU_COLUMNS]))
     by_n = {r["n"]: r for r in results}
     for key, a, b, what in (
         ("agent_cpu_ms_per_sample", 10, 100, "CPU per agent per sample"),

@@ -20,7 +20,7 @@ from rerun.chunk import RrdReader
 
 from ndmpc.bus.auth import HMAC_TAG
 from ndmpc.bus.dataplane import Hearing
-from ndmpc.bus.endpoint import serve
+from ndmpc.bus.endpoint import CPU_PARTS, serve
 from ndmpc.bus.session import free_tcp_port, open_session
 from ndmpc.config import load_scenario
 from ndmpc.flight.leader_process import leader_step
@@ -199,6 +199,14 @@ def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
     plain = [r for r in reports if r["rescues"] == 0 and r["failures"] == 0]
     assert len(reports) == 5 and plain, reports
     assert not any(r["casadi_loaded"] for r in plain), [(r["agent"], r["casadi_loaded"]) for r in reports]
+    # where an agent's CPU went (benchmarks.flight): parts of its threads' CPU over the span
+    # of cpu_s_flying (the states, the step and the send the main thread's), so never more
+    # than their thread's; each part did some work
+    for r in reports:
+        parts = r["cpu_s_parts"]
+        assert tuple(parts) == CPU_PARTS and all(v > 0 for v in parts.values()), parts
+        assert parts["states"] + parts["step"] + parts["send"] <= r["cpu_s_main"], (parts, r["cpu_s_main"])
+        assert parts["tick"] <= r["cpu_s_flying"] - r["cpu_s_main"], (parts, r["cpu_s_flying"], r["cpu_s_main"])
 
 
 def test_fly_sigterm_ends_cleanly(tmp_path: Path) -> None:

@@ -141,7 +141,9 @@ class DataPlane:
     def drain(self) -> None:
         """Take every state waiting in the subscriptions. A subscription found holding
         :data:`RING` states was full: older ones may have been pushed out (Zenoh's ring does
-        not say), counted as ``ring full`` in the states not kept."""
+        not say), counted as ``ring full`` in the states not kept. Its CPU is counted as the
+        ``states`` part of the process's (:data:`ndmpc.bus.endpoint.CPU_PARTS`)."""
+        t0 = time.thread_time()
         for sub in self._subs.values():
             taken = 0
             while (sample := sub.try_recv()) is not None:
@@ -149,6 +151,7 @@ class DataPlane:
                 taken += 1
             if taken >= RING:
                 self.stats.dropped("ring full")
+        self.stats.cpu_s_parts["states"] += time.thread_time() - t0
 
     def follow(self, k: int, q_now: np.ndarray, q_next: np.ndarray) -> None:
         """Listen to the cells within the radius of ``q_now`` and ``q_next`` (4,) [m; earth
@@ -296,7 +299,10 @@ class DataPlane:
         key = keys.state(self.run, self.vid, cell)
         pub = self._pubs.get(key)
         if pub is None:
-            pub = (publisher(self.session, key), k)
+            # not express: the router batches the states it forwards to one receiver while that
+            # link is busy, and each receiver wakes once per batch, not per state (at N = 100 a
+            # third of a sample's time; benchmarks/README.md)
+            pub = (publisher(self.session, key, express=False), k)
         self._pubs[key] = (pub[0], k)
         with self._history_lock:
             self._history[k] = payload

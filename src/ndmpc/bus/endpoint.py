@@ -51,6 +51,13 @@ IDLE_POLL_S = 0.1
 ARRIVAL_WAIT_S = 0.2  # how long a named broadcast that has not arrived is waited for, before it is asked for
 
 
+#: the parts of a flying process's CPU that :class:`EndpointStats` counts: its ticks decoded and
+#: checked (on Zenoh's callback thread), the states heard taken from the subscriptions (decoded,
+#: checked, kept: at a tick and while waiting for one), the ``step`` (an agent's decision), and
+#: its state encoded, sealed and published (the last three on the main thread)
+CPU_PARTS = ("tick", "states", "step", "send")
+
+
 @dataclass
 class EndpointStats:
     samples: int = 0
@@ -67,6 +74,9 @@ class EndpointStats:
     subscription_changes: int = 0  # cells listened to and left
     cells_max: int = 0  # the most cells listened to at once
     cpu_s_flying: float = 0.0  # the process's CPU from its first tick to its end [s] (start-up excluded)
+    cpu_s_main: float = 0.0  # the main thread's share of it [s]; the rest is Zenoh's threads'
+    #: where it went [s], each part its own thread's CPU over the same span (:data:`CPU_PARTS`)
+    cpu_s_parts: dict[str, float] = field(default_factory=lambda: dict.fromkeys(CPU_PARTS, 0.0))
     unproven_tokens: int = 0  # supervisor tokens of sessions that never sent an authentic message
     challenges: int = 0  # the supervisor's challenges answered (its token's session proven)
     states_dropped: dict[str, int] = field(default_factory=dict)  # authentic states not kept, by why
@@ -156,13 +166,19 @@ class _Events:
         self.newest: int | None = None  # the newest tick believed since the supervisor's token came
 
         def on_tick(sample: zenoh.Sample) -> None:
+            t0 = time.thread_time()
             raw = sample.payload.to_bytes()
             stats.received(len(raw))
             try:
                 tick = decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps, session=sid)
-                self.queue.put(EndpointEvent(EventKind.TICK, tick=tick, sid=tick.sid))
             except BadMessage as err:
                 stats.bad(f"tick: {err}")
+                tick = None
+            # counted before it is handed over (only this thread adds to it): the main thread
+            # that takes the first tick opens the span the parts are counted over
+            stats.cpu_s_parts["tick"] += time.thread_time() - t0
+            if tick is not None:
+                self.queue.put(EndpointEvent(EventKind.TICK, tick=tick, sid=tick.sid))
 
         def on_stop(sample: zenoh.Sample) -> None:
             try:
@@ -315,6 +331,8 @@ def serve(
     token = session.liveliness().declare_token(keys.alive(run, role, vid, sid))  # last: we are ready
     done = -1  # the last sample flown
     cpu_first_tick: float | None = None
+    main_first_tick = 0.0
+    parts_before: dict[str, float] = {}  # what the parts held before the first tick (start-up's)
     try:
         while True:
             ticks = []
@@ -331,7 +349,8 @@ def serve(
             tick = ticks[-1]
             stats.skipped_ticks += len(ticks) - 1
             if cpu_first_tick is None:
-                cpu_first_tick = time.process_time()
+                cpu_first_tick, main_first_tick = time.process_time(), time.thread_time()
+                parts_before = dict(stats.cpu_s_parts)
             t0 = time.perf_counter()
             plane.follow(tick.k, tick.q, tick.q)  # the first tick, or a jump: listen where it is now
             delivered = [
@@ -339,11 +358,16 @@ def serve(
                 for t in ticks
                 for b in (plane.freshest(t.k) if t.named is None else plane.named(t.k, t.named, wait_s))
             ]
+            c1 = time.thread_time()
             out = step(tick.k, tick.q, tick.u_applied, delivered)
+            c2 = time.thread_time()
             out = dataclasses.replace(out, step_ms=(time.perf_counter() - t0) * 1e3, received=plane.received())
             payload = encode_state(run, out, keys=auth, sid=sid)
             stats.bytes_out += len(payload)
             plane.publish(tick.k, tick.q, payload)
+            parts = stats.cpu_s_parts
+            parts["step"] += c2 - c1
+            parts["send"] += time.thread_time() - c2
             # and where its plan takes it next: the next tick's cells are listened to already
             plane.follow(tick.k, tick.q, kinematics_step(tick.q, out.broadcast.plan[0]))
             stats.cells_max = max(stats.cells_max, plane.cells)
@@ -354,6 +378,9 @@ def serve(
     finally:
         if cpu_first_tick is not None:
             stats.cpu_s_flying = time.process_time() - cpu_first_tick
+            stats.cpu_s_main = time.thread_time() - main_first_tick
+            for name, before in parts_before.items():
+                stats.cpu_s_parts[name] -= before
         token.undeclare()
         hello.undeclare()
         plane.close()

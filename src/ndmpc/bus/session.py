@@ -99,11 +99,14 @@ def open_session(options: SessionOptions) -> zenoh.Session:
             time.sleep(0.2)
 
 
-def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for lock-step traffic: sent at once (``express``, no batching delay) and
-    never dropped under congestion (``BLOCK``): a lost tick or state would stall a sample."""
+def publisher(session: zenoh.Session, key: str, *, express: bool = True) -> zenoh.Publisher:
+    """A publisher for lock-step traffic, never dropped under congestion (``BLOCK``): a lost
+    tick or state would stall a sample. ``express``: each message in a batch of its own, sent
+    at once; otherwise sent at once too while its link is idle, and batched with the messages
+    queued behind it while the link is busy (zenoh's adaptive batching, at most 1 ms by
+    default): where many messages cross one link together, the receiver reads them at once."""
     return session.declare_publisher(
-        key, express=True, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+        key, express=express, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
     )
 
 

@@ -99,6 +99,8 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
         "solve_ms_total": float(sum(c.solve_ms)),
         "cpu_s_flight": cpu_s,
         "cpu_s_flying": stats.cpu_s_flying,
+        "cpu_s_main": stats.cpu_s_main,
+        "cpu_s_parts": stats.cpu_s_parts,
         "peak_rss_mib": peak_resident_mib(),
         "pss_mib": proportional_set_mib(),
         # the Ipopt rescue (CasADi's) at its first use; with its solvers cached an agent needs none else

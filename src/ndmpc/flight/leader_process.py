@@ -58,6 +58,9 @@ def run(
                 "unproven_tokens": stats.unproven_tokens,
                 "challenges": stats.challenges,
                 "cpu_s_flight": time.process_time() - cpu0,
+                "cpu_s_flying": stats.cpu_s_flying,
+                "cpu_s_main": stats.cpu_s_main,
+                "cpu_s_parts": stats.cpu_s_parts,
             }
         ),
         file=sys.stderr,
