@@ -28,7 +28,7 @@ from .helpers import CONFIGS, make_scenario
 FLIGHT = """
 import sys, numpy as np
 from ndmpc.config import load_scenario
-from ndmpc.control.agent import Agent, make_agents
+from ndmpc.control.agent import make_agents
 from ndmpc.flight.local import simulate
 sc = load_scenario(sys.argv[1])
 agents = make_agents(sc)

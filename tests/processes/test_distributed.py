@@ -199,6 +199,7 @@ def test_fly_paper_equals_simulate(tmp_path: Path) -> None:
     plain = [r for r in reports if r["rescues"] == 0 and r["failures"] == 0]
     assert len(reports) == 5 and plain, reports
     assert not any(r["casadi_loaded"] for r in plain), [(r["agent"], r["casadi_loaded"]) for r in reports]
+    assert not any(r["rescue_preloaded"] for r in reports)  # the default deadline: lean until a rescue
     # where an agent's CPU went (benchmarks.flight): parts of its threads' CPU over the span
     # of cpu_s_flying (the states, the step and the send the main thread's), so never more
     # than their thread's; each part did some work

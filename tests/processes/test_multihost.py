@@ -259,6 +259,7 @@ def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
     assert v4["switches"] >= 2 and v4["samples_in_mode"]["reparent"] > 0 and 2 in v4["followed"], v4
     assert rec.mode[-1].tolist() == [0] * 5 and rec.followed[-1, 3] == 3
     assert agent3["skipped_ticks"] + m["distributed"]["late_messages"] >= 1, agent3
+    assert agent3["rescue_preloaded"], agent3  # deadline_ms 100: its rescue built before the flight
     assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
     assert m["distributed"]["stop_reason"] == "done"
 

@@ -242,9 +242,8 @@ class AgentController:
         # sits on the kink of (25d)'s max(0, |e| - d)^2; how often: docs/DESIGN.md, Solvers):
         # a failed SQP solve is retried once with Ipopt from the same warm start before falling
         # back (robust: the recovery solve, which is always feasible, is the one retried); both
-        # counted.
-        # built at its first use, which most flights never reach, unless a first rescue's CasADi
-        # import would eat a tight deadline (``solver.preloads_rescue``)
+        # counted. It is built at its first use, which most flights never reach, unless a first
+        # rescue's CasADi import would eat a tight deadline (``solver.preloads_rescue``).
         retried = self.problems.recovery if self.robust else self.problem
         self.rescue = (
             NlpSolver(retried, "ipopt", 200, jit=cfg.jit, lazy=not cfg.preloads_rescue) if cfg.method == "sqp" else None

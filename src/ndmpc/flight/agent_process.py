@@ -43,7 +43,7 @@ def run(
 ) -> int:
     """Fly vehicle ``vid``'s agent until the flight ends; prints its statistics as one JSON line
     on stderr (the tests and benchmarks read it)."""
-    check_vehicle(scenario, vid)  # before any compile work
+    check_vehicle(scenario, vid)  # before any network or compile work
     agent = Agent(scenario, vid)
 
     def step(k: int, q: np.ndarray, u_applied: np.ndarray, delivered: list[Broadcast]) -> StateMessage:
