@@ -1,7 +1,8 @@
 """The Rerun recording of a flight: streamed live and always saved as ``DIR/flight.rrd``.
 
 This is the only module that imports rerun. Logging runs on a background thread fed by a
-queue, so it stays out of the lock-step loop (each ``log`` call costs 30-100 us).
+queue, so it stays out of the lock-step loop (each ``log`` call costs 30-100 us), and the
+scalar series, most of a sample's calls, are sent a batch of samples at a time (:class:`ScalarSeries`).
 
 Entities (timelines ``step`` = k and ``time`` = k Ts):
 
@@ -39,13 +40,15 @@ followers: the error bands and the errors by depth instead, what a person can re
 separation plots, the state timelines; every plot shows the whole flight; legends are hidden
 (each vehicle's colour is its label's in the 3D scene). Rows are batched into chunks of up to
 :data:`CHUNK_ROWS` rows or one second (``ChunkBatcherConfig``), so a flight's recording holds
-a few chunks per entity instead of one per sample.
+a few chunks per entity instead of one per sample; the scalar series go out as columns of up to
+:data:`SERIES_EVERY` samples or :data:`SERIES_WAIT_S` of waiting, which holds the same rows.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +72,8 @@ COMPONENTS = ("x", "y", "z", "psi")
 UNITS = {"x": "m", "y": "m", "z": "m", "psi": "rad"}
 DESIRED_EVERY = 4  #: samples between two dots of a desired value
 CHUNK_ROWS = 512  #: rows per chunk at most (a chunk is also closed after a second)
+SERIES_EVERY = 64  #: samples of the scalar series sent in one call at most
+SERIES_WAIT_S = 1.0  #: wall time the oldest buffered scalar waits at most [s]
 V0_COLOUR = (235, 235, 235)  # the virtual leader: white on the viewer's dark background
 # one colour per vehicle V1, V2, ... (matplotlib's tab10 without its grey), repeated beyond 9
 PALETTE = (
@@ -173,6 +178,54 @@ def blueprint(ids: list[int], *, robust: bool = False, obstacles: bool = False, 
     )
 
 
+class ScalarSeries:
+    """The scalar series of the recording, buffered and sent as columns.
+
+    A ``log`` call costs the recorder's thread about 30 us of Rerun's own work whatever it
+    carries, and the scalars are most of a sample's calls (four displacement components, the
+    solve time and the data age of every follower); one ``send_columns`` per series per batch
+    of up to :data:`SERIES_EVERY` samples carries the same rows on the same timelines. A batch
+    goes out when it is full or when its oldest row has waited :data:`SERIES_WAIT_S` (a live
+    viewer lags by that much more at most; the chunk batcher already holds rows up to a
+    second), and whatever is left at :meth:`flush` from ``drain``.
+    """
+
+    def __init__(self, stream: rr.RecordingStream, sample_time_s: float) -> None:
+        self.stream = stream
+        self.sample_time_s = sample_time_s
+        self._rows: dict[str, tuple[list[int], list[float]]] = {}  # entity -> (steps, values)
+        self._samples = 0
+        self._since = 0.0  # monotonic time of the batch's first sample
+
+    def add(self, entity: str, k: int, value: float) -> None:
+        """One value of the series ``entity`` at sample k (``rr.Scalars(value)`` at step k)."""
+        steps, values = self._rows.setdefault(entity, ([], []))
+        steps.append(k)
+        values.append(float(value))
+
+    def sampled(self) -> None:
+        """A sample's values are all added: send the batch if it is full or old enough."""
+        now = time.monotonic()
+        if self._samples == 0:
+            self._since = now
+        self._samples += 1
+        if self._samples >= SERIES_EVERY or now - self._since >= SERIES_WAIT_S:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send every buffered row, each series in one call (the buffer is emptied even when
+        Rerun refuses one: the caller counts the error, the next batch starts clean)."""
+        rows, self._rows, self._samples = self._rows, {}, 0
+        for entity, (steps, values) in rows.items():
+            # the nanoseconds set_time(duration=k Ts) gives: round(1e9 * seconds)
+            ns = np.array([round(1e9 * (k * self.sample_time_s)) for k in steps], dtype="timedelta64[ns]")
+            self.stream.send_columns(
+                entity,
+                indexes=[rr.TimeColumn("step", sequence=steps), rr.TimeColumn("time", duration=ns)],
+                columns=rr.Scalars.columns(scalars=values),
+            )
+
+
 class Recorder:
     """Streams and saves a flight. ``sample`` is cheap (a queue put); ``finish`` flushes."""
 
@@ -213,6 +266,7 @@ class Recorder:
             self.stream.spawn(connect=False)
             sinks.append(rr.GrpcSink())
         self.stream.set_sinks(*sinks, default_blueprint=bp)  # the only blueprint sent
+        self._series = ScalarSeries(self.stream, scenario.sample_time_s)
         self._static()
         self._thread = threading.Thread(target=self._run, name="rerun-recorder", daemon=True)
         self._thread.start()
@@ -309,13 +363,16 @@ class Recorder:
     def _run(self) -> None:
         while True:
             item = self._queue.get()
-            if item is None:
-                return
             try:
-                self._log(*item)
+                if item is None:
+                    self._series.flush()
+                else:
+                    self._log(*item)
             except Exception as err:  # a viewer problem must never stop the flight: counted
                 self.errors += 1
                 self.last_error = repr(err)
+            if item is None:
+                return
 
     def _log(
         self,
@@ -352,18 +409,18 @@ class Recorder:
         d[:, 3] = wrap_angle(d[:, 3])
         for n, v in enumerate(sc.vehicles):
             for c, comp in enumerate(COMPONENTS):
-                s.log(f"displacement/{comp}/V{v.id}", rr.Scalars(d[n, c]))
+                self._series.add(f"displacement/{comp}/V{v.id}", k, d[n, c])
                 if k % DESIRED_EVERY == 0:
-                    s.log(f"displacement/{comp}/V{v.id}_desired", rr.Scalars(v.offset[c]))
+                    self._series.add(f"displacement/{comp}/V{v.id}_desired", k, v.offset[c])
             if np.isfinite(solve_ms[n]):
-                s.log(f"solver/solve_ms/V{v.id}", rr.Scalars(solve_ms[n]))
+                self._series.add(f"solver/solve_ms/V{v.id}", k, solve_ms[n])
             mode, followed, age, lost, kind, detour = faults[:, n]
             if bool(detour) != self._detour.get(v.id, False):
                 say = "its way blocked: detour on V0's path" if detour else "its way clear: back to its place"
                 s.log("events", rr.TextLog(f"V{v.id}: {say}", level="WARN" if detour else "INFO"))
                 self._detour[v.id] = bool(detour)
             if age >= 0:
-                s.log(f"network/message_age/V{v.id}", rr.Scalars(age))
+                self._series.add(f"network/message_age/V{v.id}", k, age)
             shown = -1 if lost else int(mode)
             before = self._state.get(v.id)
             now = (shown, int(followed))
@@ -380,12 +437,13 @@ class Recorder:
                         s.log("events", rr.TextLog(f"V{v.id}: {SOLVE_KINDS[shown_kind]}", level="WARN"))
                 self._kind[v.id] = shown_kind
         if len(sc.ids) > 1:
-            s.log("safety/min_separation_m", rr.Scalars(horizontal_separations(q_k[1:]).min()))
+            self._series.add("safety/min_separation_m", k, horizontal_separations(q_k[1:]).min())
         if len(sc.ids) > PANELS_UP_TO:
-            self._log_error_bands(d)
-        self._log_world(q_hist[-2:], *world)
+            self._log_error_bands(k, d)
+        self._log_world(k, q_hist[-2:], *world)
+        self._series.sampled()
 
-    def _log_world(self, q_pair: np.ndarray, obstacles: np.ndarray, told: np.ndarray, wind: np.ndarray) -> None:
+    def _log_world(self, k: int, q_pair: np.ndarray, obstacles: np.ndarray, told: np.ndarray, wind: np.ndarray) -> None:
         """The obstacles and the plant at k (module docstring); ``q_pair`` (2, N + 1, 4) the
         configurations at k and k + 1."""
         s, sc = self.stream, self.sc
@@ -401,28 +459,27 @@ class Recorder:
         if sc.obstacles:
             gap = clearances(sc, q_pair[:, 1:])[0]
             for n, vid in enumerate(sc.ids):
-                s.log(f"safety/obstacle_clearance/V{vid}", rr.Scalars(float(gap[n])))
+                self._series.add(f"safety/obstacle_clearance/V{vid}", k, gap[n])
         if sc.plant.active:
             for c, comp in enumerate("xyz"):
-                s.log(f"plant/wind/{comp}", rr.Scalars(float(wind[c])))
+                self._series.add(f"plant/wind/{comp}", k, wind[c])
             s.log("world/wind", rr.Arrows3D(origins=[q_pair[0, 0, :3]], vectors=[10.0 * wind], colors=[[90, 200, 255]]))
             err = np.linalg.norm(told[1:, :3] - q_pair[0, 1:, :3], axis=1)
             for n, vid in enumerate(sc.ids):
-                s.log(f"plant/localisation_m/V{vid}", rr.Scalars(float(err[n])))
+                self._series.add(f"plant/localisation_m/V{vid}", k, err[n])
             s.log("world/measured", rr.Points3D(told[1:, :3], radii=0.25, colors=[[255, 255, 255, 120]]))
 
-    def _log_error_bands(self, d: np.ndarray) -> None:
+    def _log_error_bands(self, k: int, d: np.ndarray) -> None:
         """The followers' errors at k in a few series (module docstring), from their
         displacements ``d`` (N, 4) [follower frames]."""
-        s = self.stream
         e = d - np.array([v.offset for v in self.sc.vehicles])
         pos, yaw = np.linalg.norm(e[:, :3], axis=1), np.abs(wrap_angle(e[:, 3]))
         for what, err in (("position", pos), ("yaw", yaw)):
             p10, median, p90 = np.percentile(err, [10, 50, 90])
             for band, value in zip(BANDS, (err.max(), p90, median, p10), strict=True):
-                s.log(f"errors/{what}/{band}", rr.Scalars(float(value)))
+                self._series.add(f"errors/{what}/{band}", k, value)
         for depth in np.unique(self._depth):
-            s.log(f"errors/depth/d{depth}", rr.Scalars(float(np.median(pos[self._depth == depth]))))
+            self._series.add(f"errors/depth/d{depth}", k, np.median(pos[self._depth == depth]))
 
     def drain(self) -> dict[str, Any]:
         """Log every queued sample (the logging thread ends) and report how it went:
