@@ -9,6 +9,7 @@ from ndmpc.model import (
     displacement,
     formation_update,
     rollout,
+    rollout_many,
     rotate_body_to_earth,
     rotate_earth_to_body,
     step,
@@ -53,10 +54,46 @@ def test_one_vector_rotates_as_the_array_path_does_to_the_bit() -> None:
     np.testing.assert_allclose(one, [0.0, 1.0, 3.0, 4.0], atol=1e-15)
 
 
+def test_one_displacement_updates_as_the_array_path_does_to_the_bit() -> None:
+    """``formation_update`` of single (4,) vectors takes the plain-float path; its result is the
+    batch's (the array path) for the same values, bit for bit."""
+    rng = np.random.default_rng(5)
+    d = rng.normal(size=(2000, 4)) * 10.0 ** rng.uniform(-3, 3, (2000, 1))
+    d[:, 3] = rng.uniform(-20, 20, 2000)
+    uf, ul = rng.normal(size=(2000, 4)), rng.normal(size=(2000, 4))
+    batch = formation_update(d, uf, ul)
+    for i in range(len(d)):
+        np.testing.assert_array_equal(formation_update(d[i], uf[i], ul[i]), batch[i])
+    assert formation_update(list(d[0]), tuple(uf[0]), ul[0]).dtype == np.float64
+
+
 def test_step_moves_forward_along_heading() -> None:
     q = np.array([1.0, 2.0, 3.0, np.pi / 2])
     # forward 1 m in the body frame at heading 90 deg is +y in the earth frame
     np.testing.assert_allclose(step(q, [1.0, 0.0, 0.5, 0.1]), [1.0, 3.0, 3.5, np.pi / 2 + 0.1], atol=1e-15)
+
+
+def test_rollout_many_is_each_vehicles_step_loop() -> None:
+    """The running sums compute what p calls of ``step`` compute: the same products, added in
+    the same order (to round-off: numpy's cos of a 2-D array and of its columns one by one
+    agree to the bit on the machine this was written on, which no one promises elsewhere)."""
+    rng = np.random.default_rng(11)
+    for n, p in ((1, 1), (3, 4), (8, 3), (5, 12)):
+        q0 = rng.normal(size=(n, 4)) * 50.0
+        q0[:, 3] = rng.uniform(-20, 20, n)
+        u = rng.normal(size=(n, p, 4))
+        loop = np.stack([rollout(q0[i], u[i]) for i in range(n)])
+        got = rollout_many(q0, u)
+        assert got.shape == (n, p + 1, 4)
+        np.testing.assert_allclose(got, loop, rtol=0, atol=1e-12)
+    # analytic: 1 m forward a sample at a fixed heading of 30 deg, climbing 0.5 m a sample
+    psi = np.pi / 6
+    line = rollout_many([[2.0, -1.0, 4.0, psi]], np.tile([1.0, 0.0, 0.5, 0.0], (1, 6, 1)))[0]
+    h = np.arange(7)
+    np.testing.assert_allclose(line[:, 0], 2.0 + h * np.cos(psi), atol=1e-12)
+    np.testing.assert_allclose(line[:, 1], -1.0 + h * np.sin(psi), atol=1e-12)
+    np.testing.assert_allclose(line[:, 2:], np.stack([4.0 + 0.5 * h, np.full(7, psi)], axis=1), atol=1e-12)
+    assert rollout_many(np.zeros((2, 4)), np.zeros((2, 0, 4))).shape == (2, 1, 4)
 
 
 def test_exact_update_equals_recomputed_displacement() -> None:

@@ -696,6 +696,11 @@ class Scenario(_Strict):
         """Top horizontal speed [m per sample]: ``|u_max_xy|``."""
         return float(np.hypot(*self.u_max[:2]))
 
+    @functools.cached_property
+    def rate_xy(self) -> float:
+        """Top horizontal change of velocity in a sample [m per sample, per sample]: ``|du_max_xy|``."""
+        return float(np.hypot(*self.du_max[:2]))
+
     @property
     def robust(self) -> bool:
         """The robust formulation of SPEC 7 (``options.formulation: robust``)."""

@@ -117,7 +117,7 @@ def step_change_m(scenario: Scenario) -> float:
     """The most a vehicle's horizontal step can be longer than its step before [m]: the rate
     limit's ``|Ts^2 a_max_xy|`` plus the turn of a step at top speed by the largest yaw step,
     ``|u_max_xy| u_max_psi``."""
-    return float(np.hypot(*scenario.du_max[:2]) + scenario.speed_xy * scenario.u_max[3])
+    return float(scenario.rate_xy + scenario.speed_xy * scenario.u_max[3])
 
 
 @dataclass

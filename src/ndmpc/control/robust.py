@@ -32,7 +32,7 @@ from ndmpc.formation.information import (
     uncertainty_m,
 )
 from ndmpc.formation.topology import collision_set
-from ndmpc.model import rotate_earth_to_body, step
+from ndmpc.model import rollout_many, rotate_earth_to_body
 
 
 @dataclass(frozen=True)
@@ -105,17 +105,12 @@ def others_ahead(
     taken = [others[n] for n in near[:slots]]
     if taken:
         q, future = predict_aged_many(taken, k, p, hold_age)
-        path = np.empty((len(taken), p + 1, 4))
-        path[:, 0] = q
-        for h in range(p):
-            path[:, h + 1] = step(path[:, h], future[:, h])
-        rel = path - q_own[None, None, :]
+        rel = rollout_many(q, future) - q_own[None, None, :]
         rel[..., 3] = 0.0
         pos[: len(taken)] = rotate_earth_to_body(np.full(rel.shape[:2], q_own[3]), rel)[..., :2]
         ages = k - np.array([m.k for m in taken])
         plan_len = taken[0].plan.shape[0]
-        du_xy = float(np.hypot(*scenario.du_max[:2]))
-        unknown = uncertainty_m(held_steps(ages, plan_len, p, hold_age), du_xy, scenario.speed_xy)
+        unknown = uncertainty_m(held_steps(ages, plan_len, p, hold_age), scenario.rate_xy, scenario.speed_xy)
         radius[: len(taken)] = scenario.collision_radius_m + np.minimum(unknown, scenario.options.uncertainty_cap_m)
         active[: len(taken)] = 1.0
         if own_velocity is not None and scenario.options.passing_bias_m > 0:

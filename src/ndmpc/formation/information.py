@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, Scenario
-from ndmpc.model import step
+from ndmpc.model import rollout_many, step
 
 
 @dataclass(frozen=True)
@@ -116,9 +116,9 @@ def predict_aged_many(messages: list[Broadcast], k: int, horizon: int, hold_age:
     last = plans.shape[1] - 1
     held = ages > hold_age
     rolled = np.where(held, hold_age, ages)  # samples each configuration is rolled forward
-    for m in range(int(rolled.max(initial=0))):
-        moving = np.flatnonzero(rolled > m)
-        q[moving] = step(q[moving], plans[moving, min(m, last)])
+    most = int(rolled.max(initial=0))
+    if most:  # all rolled as far as the oldest, each taken where its own roll ends
+        q = rollout_many(q, plans[:, np.minimum(np.arange(most), last)])[np.arange(n), rolled]
     index = np.minimum(ages[:, None] + np.arange(horizon)[None, :], last)  # (n, horizon)
     future = plans[np.arange(n)[:, None], index]
     future[held] = 0.0

@@ -100,6 +100,35 @@ def rollout(q0: ArrayLike, inputs: ArrayLike) -> Array:
     return out
 
 
+def rollout_many(q0: ArrayLike, inputs: ArrayLike) -> Array:
+    """Integrate (14) over each of several vehicles' inputs at once: :func:`rollout` of each.
+
+    The yaw at each step is the running sum of the yaw inputs, and each coordinate the running
+    sum of its rotated inputs (numpy's ``cumsum``, which adds in order, as the loop of
+    :func:`step` does), so the work is a few array calls whatever the horizon; the products are
+    the ones :func:`step` computes, in its order.
+
+    Parameters
+    ----------
+    q0 : (n, 4) start configurations [earth frame].
+    inputs : (n, p, 4) normalised inputs of each [its body frame].
+
+    Returns
+    -------
+    (n, p + 1, 4) configurations, ``q0`` first.
+    """
+    q0 = np.asarray(q0, dtype=float)
+    u = np.asarray(inputs, dtype=float)
+    path = np.empty((u.shape[0], u.shape[1] + 1, 4))
+    path[:, 0] = q0
+    path[:, 1:] = u  # z and yaw move by their inputs; x and y by the rotated ones, below
+    psi = np.cumsum(path[:, :-1, 3], axis=1)  # the yaw at 0..p-1
+    c, s = np.cos(psi), np.sin(psi)
+    path[:, 1:, 0] = c * u[..., 0] - s * u[..., 1]
+    path[:, 1:, 1] = s * u[..., 0] + c * u[..., 1]
+    return np.cumsum(path, axis=1)
+
+
 def displacement(q_leader: ArrayLike, q_follower: ArrayLike) -> Array:
     """Displacement (16) of the leader j seen from follower i, in i's body frame.
 
@@ -137,6 +166,18 @@ def formation_update(d: ArrayLike, u_follower: ArrayLike, u_leader: ArrayLike) -
     """
     d = np.asarray(d, dtype=float)
     u_follower = np.asarray(u_follower, dtype=float)
+    u_leader = np.asarray(u_leader, dtype=float)
+    if d.shape == u_follower.shape == u_leader.shape == (4,):
+        # one displacement (the warm start's recurrence): the two rotations' plain-float path
+        # (rotate_body_to_earth) without the arrays between them; the same operations in order
+        dx, dy, dz, dw = d.tolist()
+        fx, fy, fz, fw = u_follower.tolist()
+        lx, ly, lz, lw = u_leader.tolist()
+        c, s = float(np.cos(d[3])), float(np.sin(d[3]))
+        ix, iy = (dx - fx) + (c * lx - s * ly), (dy - fy) + (s * lx + c * ly)
+        back = -u_follower[3]
+        c, s = float(np.cos(back)), float(np.sin(back))
+        return np.array((c * ix - s * iy, s * ix + c * iy, (dz - fz) + lz, (dw - fw) + lw))
     inner = d - u_follower + rotate_body_to_earth(d[..., 3], u_leader)
     return rotate_earth_to_body(u_follower[..., 3], inner)
 
