@@ -58,7 +58,7 @@ def predict(message: Broadcast, k: int, horizon: int) -> tuple[np.ndarray, np.nd
     q = np.asarray(message.q, dtype=float)
     for m in range(age):
         q = step(q, plan_element(message.plan, m))
-    future = np.stack([plan_element(message.plan, age + h) for h in range(horizon)])
+    future = message.plan[np.minimum(age + np.arange(horizon), message.plan.shape[0] - 1)]  # the last one held
     return q, future
 
 
