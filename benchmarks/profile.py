@@ -21,6 +21,10 @@ A wrapper costs about 1 us a call (measured against the loop's total without wra
 as ``unwrapped``, which includes the plant's set-up; ``median sample / N`` is the loop's median
 sample without wrappers, divided by N: no set-up in it). ``--baseline REF`` runs the same in a
 git worktree of REF (its ``src`` first on ``PYTHONPATH``) and prints both, this checkout first.
+``--repeats R`` (with a baseline) alternates R runs of each, every run a process of its own, and
+prints each figure's median over the R, and the median of the R paired ratios of the median
+sample: on a machine whose speed drifts within minutes, pairs taken close together compare
+better than one run of each.
 """
 
 from __future__ import annotations
@@ -28,6 +32,9 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import statistics
+import subprocess
+import sys
 import time
 from collections import defaultdict
 
@@ -146,22 +153,58 @@ def run_baseline(ref: str, sizes: list[int], steps: int) -> list[dict]:
     return json.loads(out.strip().splitlines()[-1])
 
 
+def run_here(sizes: list[int], steps: int) -> list[dict]:
+    """This benchmark's figures for this checkout, in a process of its own."""
+    argv = [sys.executable, "-m", "benchmarks.profile", "--json", "--steps", str(steps), "--sizes", *map(str, sizes)]
+    out = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def medians(runs: list[list[dict]]) -> list[dict]:
+    """Each size's figures, the median over several runs of them (lists of one dict a size)."""
+    out = []
+    for by_size in zip(*runs, strict=True):
+        merged = {key: statistics.median(r[key] for r in by_size) for key in by_size[0] if key != "phases_us"}
+        merged["phases_us"] = {ph: statistics.median(r["phases_us"][ph] for r in by_size) for ph in PHASES}
+        merged["n"] = by_size[0]["n"]
+        out.append(merged)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[5, 100])
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--baseline", metavar="REF", help="also run a git commit's code, in the same run")
+    ap.add_argument("--repeats", type=int, default=1, help="with --baseline: alternated runs of each, medians")
     ap.add_argument("--json", action="store_true", help="print the figures as one JSON line (for --baseline)")
     args = ap.parse_args()
-    results = [profile(n, args.steps) for n in args.sizes]
-    if args.json:
-        print(json.dumps(results))
-        return 0
-    runs = [("this checkout", results)]
-    if args.baseline:
-        runs.append((args.baseline, run_baseline(args.baseline, args.sizes, args.steps)))
+    if args.json or not args.baseline or args.repeats <= 1:
+        results = [profile(n, args.steps) for n in args.sizes]
+        if args.json:
+            print(json.dumps(results))
+            return 0
+        runs = [("this checkout", results)]
+        if args.baseline:
+            runs.append((args.baseline, run_baseline(args.baseline, args.sizes, args.steps)))
+        ratios = None
+    else:
+        here, base = [], []
+        for _ in range(args.repeats):
+            here.append(run_here(args.sizes, args.steps))
+            base.append(run_baseline(args.baseline, args.sizes, args.steps))
+        runs = [("this checkout", medians(here)), (args.baseline, medians(base))]
+        pairs = list(zip(here, base, strict=True))
+        ratios = [
+            statistics.median(h[i]["median_sample_us"] / b[i]["median_sample_us"] for h, b in pairs)
+            for i in range(len(args.sizes))
+        ]
     m = machine()
-    print(f"simulate's loop by phase [us per agent-sample], {args.steps} samples; {m['processor']}, {m['cpus']} CPUs")
+    what = f"medians of {args.repeats} alternated runs" if ratios else "one run"
+    print(
+        f"simulate's loop by phase [us per agent-sample], {args.steps} samples, {what}; "
+        f"{m['processor']}, {m['cpus']} CPUs"
+    )
     header = ["phase"] + [f"N={r['n']} {label}" for label, rs in runs for r in rs]
     rows = [[phase] + [r["phases_us"][phase] for _, rs in runs for r in rs] for phase in PHASES]
     rows.append(["all, wrapped"] + [r["wrapped_us"] for _, rs in runs for r in rs])
@@ -171,6 +214,9 @@ def main() -> int:
     rows.append(["solve p50"] + [r["solve_p50_us"] for _, rs in runs for r in rs])
     rows.append(["agents built [s]"] + [r["agents_built_s"] for _, rs in runs for r in rs])
     print(table(rows, header))
+    if ratios:
+        for n, r in zip(args.sizes, ratios, strict=True):
+            print(f"N={n}: median sample / N, this checkout over {args.baseline}, median of the paired ratios: {r:.3f}")
     return 0
 
 
