@@ -18,7 +18,7 @@ from ndmpc.output.rerun_log import COMPONENTS, SERIES_EVERY, Recorder
 
 from .helpers import make_scenario
 
-STEPS = SERIES_EVERY + 13  # two batches, the second one partial (flushed at the end only)
+STEPS = SERIES_EVERY + 13  # two batches at least, the last one partial (flushed at the end only)
 
 
 @pytest.fixture(scope="module")
@@ -77,17 +77,17 @@ def test_scalar_series_hold_every_sample_at_its_time_with_the_records_value(flig
     np.testing.assert_array_equal(value, [horizontal_separations(q[j, 1:]).min() for j in steps])
 
 
-def test_a_refused_batch_is_counted_and_the_recorder_still_ends(flight, tmp_path: Path, monkeypatch) -> None:
+def test_refused_series_count_every_sample_they_cost_and_the_recorder_ends(flight, tmp_path: Path, monkeypatch) -> None:
     sc, rec = flight
 
     def refuse(*args, **kwargs):
         raise RuntimeError("viewer gone")
 
-    monkeypatch.setattr(rerun_log, "SERIES_WAIT_S", 1e9)  # batches by count only: two of them
     recorder = Recorder(sc, tmp_path / "flight.rrd", run_id="refused")
     monkeypatch.setattr(recorder.stream, "send_columns", refuse)
     for k in range(STEPS):
         recorder.sample(k, rec)
     report = recorder.drain()  # returns: the thread ended though its last flush failed too
-    assert report["errors"] == 2 and "viewer gone" in report["last_error"]  # the full batch and the tail
+    assert report["errors"] == STEPS  # every sample lost its scalars: the full batch and the tail
+    assert "viewer gone" in report["last_error"]
     recorder.finish()

@@ -178,10 +178,18 @@ def blueprint(ids: list[int], *, robust: bool = False, obstacles: bool = False, 
     )
 
 
+class SeriesRefused(RuntimeError):
+    """Rerun refused some of a batch's series: ``samples`` samples lost rows (the cause chained)."""
+
+    def __init__(self, samples: int, refused: int, cause: Exception) -> None:
+        super().__init__(f"{refused} scalar series of {samples} samples refused: {cause!r}")
+        self.samples = samples
+
+
 class ScalarSeries:
     """The scalar series of the recording, buffered and sent as columns.
 
-    A ``log`` call costs the recorder's thread about 30 us of Rerun's own work whatever it
+    A ``log`` call costs the recorder's thread Rerun's fixed work per call whatever it
     carries, and the scalars are most of a sample's calls (four displacement components, the
     solve time and the data age of every follower); one ``send_columns`` per series per batch
     of up to :data:`SERIES_EVERY` samples carries the same rows on the same timelines. A batch
@@ -213,17 +221,24 @@ class ScalarSeries:
             self.flush()
 
     def flush(self) -> None:
-        """Send every buffered row, each series in one call (the buffer is emptied even when
-        Rerun refuses one: the caller counts the error, the next batch starts clean)."""
-        rows, self._rows, self._samples = self._rows, {}, 0
+        """Send every buffered row, each series in one call; raise :class:`SeriesRefused` after
+        trying them all if Rerun refused any (the buffer is emptied either way: the next batch
+        starts clean)."""
+        rows, samples, self._rows, self._samples = self._rows, self._samples, {}, 0
+        refused, cause = 0, None
         for entity, (steps, values) in rows.items():
             # the nanoseconds set_time(duration=k Ts) gives: round(1e9 * seconds)
             ns = np.array([round(1e9 * (k * self.sample_time_s)) for k in steps], dtype="timedelta64[ns]")
-            self.stream.send_columns(
-                entity,
-                indexes=[rr.TimeColumn("step", sequence=steps), rr.TimeColumn("time", duration=ns)],
-                columns=rr.Scalars.columns(scalars=values),
-            )
+            try:
+                self.stream.send_columns(
+                    entity,
+                    indexes=[rr.TimeColumn("step", sequence=steps), rr.TimeColumn("time", duration=ns)],
+                    columns=rr.Scalars.columns(scalars=values),
+                )
+            except Exception as err:  # the other series still go out
+                refused, cause = refused + 1, err
+        if cause is not None:
+            raise SeriesRefused(max(samples, 1), refused, cause) from cause
 
 
 class Recorder:
@@ -248,7 +263,7 @@ class Recorder:
         self._state: dict[int, tuple[int, int]] = {}  # agent -> (mode shown, vehicle followed)
         self._kind: dict[int, int] = {}  # agent -> robust solve kind shown last
         self._detour: dict[int, bool] = {}  # agent -> detouring (SPEC 9) shown last
-        self.errors = 0  # samples the viewer side failed to log (reported in metrics.json)
+        self.errors = 0  # samples the viewer side failed to log, whole or in part (metrics.json)
         self.last_error = ""
         if not enabled:
             return
@@ -368,6 +383,9 @@ class Recorder:
                     self._series.flush()
                 else:
                     self._log(*item)
+            except SeriesRefused as err:  # a batch's samples lost rows: each counted
+                self.errors += err.samples
+                self.last_error = str(err)
             except Exception as err:  # a viewer problem must never stop the flight: counted
                 self.errors += 1
                 self.last_error = repr(err)
