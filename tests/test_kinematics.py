@@ -56,14 +56,18 @@ def test_one_vector_rotates_as_the_array_path_does_to_the_bit() -> None:
 
 def test_one_displacement_updates_as_the_array_path_does_to_the_bit() -> None:
     """``formation_update`` of single (4,) vectors takes the plain-float path; its result is the
-    batch's (the array path) for the same values, bit for bit."""
+    array path's for the same angles (numpy's cos and sin of the same 0-d values), bit for bit,
+    and the batch's to round-off."""
     rng = np.random.default_rng(5)
     d = rng.normal(size=(2000, 4)) * 10.0 ** rng.uniform(-3, 3, (2000, 1))
     d[:, 3] = rng.uniform(-20, 20, 2000)
     uf, ul = rng.normal(size=(2000, 4)), rng.normal(size=(2000, 4))
     batch = formation_update(d, uf, ul)
     for i in range(len(d)):
-        np.testing.assert_array_equal(formation_update(d[i], uf[i], ul[i]), batch[i])
+        one = formation_update(d[i], uf[i], ul[i])
+        inner = d[i] - uf[i] + array_rotation(d[i][3], ul[i])
+        np.testing.assert_array_equal(one, array_rotation(-uf[i][3], inner))
+        np.testing.assert_allclose(one, batch[i], rtol=1e-13, atol=1e-12)
     assert formation_update(list(d[0]), tuple(uf[0]), ul[0]).dtype == np.float64
 
 
