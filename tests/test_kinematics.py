@@ -78,16 +78,21 @@ def test_step_moves_forward_along_heading() -> None:
 
 
 def test_rollout_many_is_each_vehicles_step_loop() -> None:
-    """The running sums compute what p calls of ``step`` compute: the same products, added in
-    the same order (to round-off: numpy's cos of a 2-D array and of its columns one by one
-    agree to the bit on the machine this was written on, which no one promises elsewhere)."""
+    """The running sums (``rollout`` is one vehicle's) compute what p calls of ``step``
+    compute: the same products, added in the same order (to round-off: numpy's cos of a 2-D
+    array and of its columns one by one agree to the bit on the machine this was written on,
+    which no one promises elsewhere)."""
     rng = np.random.default_rng(11)
     for n, p in ((1, 1), (3, 4), (8, 3), (5, 12)):
         q0 = rng.normal(size=(n, 4)) * 50.0
         q0[:, 3] = rng.uniform(-20, 20, n)
         u = rng.normal(size=(n, p, 4))
-        loop = np.stack([rollout(q0[i], u[i]) for i in range(n)])
+        loop = np.empty((n, p + 1, 4))  # (14) a step at a time
+        loop[:, 0] = q0
+        for h in range(p):
+            loop[:, h + 1] = step(loop[:, h], u[:, h])
         got = rollout_many(q0, u)
+        np.testing.assert_array_equal(rollout(q0[0], u[0]), got[0])  # one vehicle's, the same
         assert got.shape == (n, p + 1, 4)
         np.testing.assert_allclose(got, loop, rtol=0, atol=1e-12)
     # analytic: 1 m forward a sample at a fixed heading of 30 deg, climbing 0.5 m a sample

@@ -92,16 +92,11 @@ def rollout(q0: ArrayLike, inputs: ArrayLike) -> Array:
     -------
     (n + 1, 4) configurations, ``q0`` first.
     """
-    inputs = np.asarray(inputs, dtype=float)
-    out = np.empty((inputs.shape[0] + 1, 4))
-    out[0] = q0
-    for h in range(inputs.shape[0]):
-        out[h + 1] = step(out[h], inputs[h])
-    return out
+    return rollout_many(np.asarray(q0, dtype=float)[None], np.asarray(inputs, dtype=float)[None])[0]
 
 
 def rollout_many(q0: ArrayLike, inputs: ArrayLike) -> Array:
-    """Integrate (14) over each of several vehicles' inputs at once: :func:`rollout` of each.
+    """Integrate (14) over each of several vehicles' inputs at once (:func:`rollout` is one).
 
     The yaw at each step is the running sum of the yaw inputs, and each coordinate the running
     sum of its rotated inputs (numpy's ``cumsum``, which adds in order, as the loop of

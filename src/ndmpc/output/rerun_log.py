@@ -61,7 +61,7 @@ from ndmpc.control.diagnostics import SOLVE_KINDS, solve_kind
 from ndmpc.control.policy import MODES
 from ndmpc.formation.reference import reference_trajectory
 from ndmpc.formation.topology import ancestors
-from ndmpc.model import displacement, horizontal_separations, rollout, wrap_angle
+from ndmpc.model import displacement, horizontal_separations, rollout_many, wrap_angle
 from ndmpc.model.obstacles import clearances
 from ndmpc.output.plots import PANELS_UP_TO
 from ndmpc.output.record import FlightRecord
@@ -415,11 +415,11 @@ class Recorder:
         s.log("world/vehicles", rr.Points3D(q_k[:, :3], labels=labels, radii=0.6, class_ids=np.arange(len(ids))))
         heading = np.stack([np.cos(q_k[:, 3]), np.sin(q_k[:, 3]), np.zeros(len(ids))], axis=1) * 3.0
         s.log("world/headings", rr.Arrows3D(origins=q_k[:, :3], vectors=heading, class_ids=np.arange(len(ids))))
+        paths = rollout_many(q_k, plans)  # each agent's plan from where it is (V0's row unused)
         for n, vid in enumerate(ids):
             s.log(f"world/trails/V{vid}", rr.LineStrips3D([q_hist[:-1, n, :3]], class_ids=[n]))
             if vid != 0:
-                path = rollout(q_k[n], plans[n])
-                s.log(f"world/plans/V{vid}", rr.LineStrips3D([path[:, :3]], class_ids=[n], radii=0.08))
+                s.log(f"world/plans/V{vid}", rr.LineStrips3D([paths[n, :, :3]], class_ids=[n], radii=0.08))
         links = [np.stack([q_k[row[l], :3], q_k[row[v], :3]]) for v, l in zip(sc.ids, leaders, strict=True)]
         s.log("world/links", rr.LineStrips3D(links, colors=[[120, 120, 120]], radii=0.03))
         lead_rows = [row[l] for l in leaders]
