@@ -249,5 +249,5 @@ def test_a_negative_perturb_is_refused_by_name(tmp_path: Path) -> None:
 
 
 def test_the_shipped_suite_is_what_its_generator_writes() -> None:
-    shipped = {p.stem: yaml.safe_load(p.read_text()) for p in SUITE.glob("*.yaml")}
+    shipped = {str(p.relative_to(SUITE).with_suffix("")): yaml.safe_load(p.read_text()) for p in SUITE.rglob("*.yaml")}
     assert shipped == suite_scenarios()  # regenerate with: ndmpc make-suite --out src/ndmpc/configs/suite

@@ -16,11 +16,11 @@ from ndmpc.flight.local import simulate
 from ndmpc.model.obstacles import clearances, point_segment_distance, segment_segment_distance
 from ndmpc.output.metrics import compute_metrics
 from ndmpc.plant.disturbance import Disturbances
-from ndmpc.scenarios import world_scenarios
+from ndmpc.scenarios import world_family, world_scenarios
 from ndmpc.suite.criteria import judge
 from ndmpc.suite.perturb import perturb
 
-WORLD = world_scenarios()
+WORLD = {**world_scenarios(), **world_family()}
 
 
 def _with(name: str, **changes) -> dict:
@@ -178,7 +178,7 @@ def test_the_shipped_world_is_flown_safely_and_the_formation_reforms(name: str, 
     assert verdict["passed"], (verdict, m["min_obstacle_clearance_m"], m["final_error"])
     assert m["min_obstacle_clearance_m"] >= 0.5 * sc.safety.d_safe_m
     for e in m["final_error"].values():
-        assert e["end_position_m"] <= 0.5 and e["end_yaw_rad"] <= 0.3
+        assert e["end_position_m"] <= 0.5 and e["end_yaw_rad"] <= 0.3  # in place, even in windy's gusts
     assert rec.last_resort.sum() < 0.01 * rec.last_resort.size
     if name == "wall_gap":  # the gap is narrower than the V: some must have queued through it
         assert sum(m["obstacles"]["detour_samples"].values()) > 0
@@ -186,12 +186,39 @@ def test_the_shipped_world_is_flown_safely_and_the_formation_reforms(name: str, 
         assert m["plant"]["disturbed"] and m["plant"]["localisation_rms_m"] > 0.1
 
 
-def test_without_the_filter_the_windy_flight_misses_its_places() -> None:
+def test_agents_that_take_their_command_for_their_velocity_miss_their_places_in_the_wind() -> None:
     """What happens when the paper's assumption does not hold: the same world, the agents
-    taking what they are told for the truth and knowing no drift."""
-    sc = parse_scenario(_with("windy", options={}))
-    m = compute_metrics(simulate(sc), sc, wall_s=0.0)
+    taking what they are told for the truth and their command for their velocity (SPEC 1's
+    model); the flown prediction, even without the filter's estimate of the position (``raw``),
+    cancels the wind and puts them back in their places (SPEC 11)."""
+    papers = parse_scenario(_with("windy", options={}, model={"prediction": "commanded"}))
+    m = compute_metrics(simulate(papers), papers, wall_s=0.0)
     assert max(e["end_position_m"] for e in m["final_error"].values()) > 0.5
+    flown = parse_scenario(_with("windy", options={}))
+    m = compute_metrics(simulate(flown), flown, wall_s=0.0)
+    assert flown.flown and max(e["end_position_m"] for e in m["final_error"].values()) < 0.5
+
+
+#: a few of the world family (SPEC 11), each a different hazard: pillars in every disturbance at
+#: once, the wall's gap over a delayed lossy network, the crossers (an arc, head-on, faster than
+#: the vehicles) with the loop's lag and the noise, the corridor entered in a column with a lag
+FAMILY = ["pillars-all", "wall_gap-all-tau2-loss10", "crossers-all", "corridor-lag"]
+
+
+@pytest.mark.parametrize("name", FAMILY)
+@pytest.mark.parametrize("variant", [0, 1])
+def test_the_world_family_is_flown_safely_and_the_formation_reforms(name: str, variant: int) -> None:
+    """The suite's verdict (:func:`ndmpc.suite.criteria.judge`) on a few of the world family,
+    as written and with every start moved by a seeded hair: no centre within d_safe / 2 of an
+    obstacle at or between samples, no pair within d_safe, every follower back in its place
+    (within the band the world's gusts and noise allow), rarely a last resort."""
+    data = WORLD[name] if variant == 0 else perturb(WORLD[name], variant)
+    sc = parse_scenario(data)
+    rec = simulate(sc)
+    m = compute_metrics(rec, sc, wall_s=0.0)
+    verdict = judge(m, sc)
+    assert verdict["passed"], (verdict, m["min_obstacle_clearance_m"], m["min_separation_m"], m["final_error"])
+    assert sc.flown and m["plant"]["margins"]["margin_m"]["max"] > 0
 
 
 def test_a_place_inside_an_obstacle_all_flight_long_is_refused_by_name() -> None:

@@ -480,6 +480,57 @@ class PlantModel(_Strict):
         return bool(lag or wind or noise)
 
 
+class AgentModel(_Strict):
+    """What the agents know of their vehicle and of the world beyond the paper's model (SPEC 11).
+
+    ``prediction: commanded`` is SPEC 1's model: a vehicle flies its command. ``flown`` predicts
+    what the vehicle will do: its velocity loop's lag (``velocity_lag_s``, by default the
+    plant's), the drift its filter estimates, from the velocity it flies; and the margins kept
+    from obstacles and vehicles widen by how far the vehicle may be from that prediction: the
+    bounds declared here, and at least what the agent has measured of its own prediction errors
+    over the last ``margin_window`` samples. ``None``: ``flown`` where the plant differs from the
+    model (``plant`` active) or this section declares anything, with the robust formulation.
+    """
+
+    prediction: Literal["commanded", "flown"] | None = Field(
+        None, description="commanded (SPEC 1, the paper's) or flown (SPEC 11); None: flown where the world is disturbed"
+    )
+    velocity_lag_s: Vec4 | None = Field(
+        None,
+        description="the velocity loop's time constant per body axis the agents model (vx, vy, vz, wr) [s]; "
+        "None: the plant's (0 where the plant declares none)",
+    )
+    localisation_m: float = Field(
+        0.0, ge=0, le=100.0, description="the largest horizontal error of what an agent is told of its position [m]"
+    )
+    motion_mps: float = Field(
+        0.0,
+        ge=0,
+        le=100.0,
+        description="the largest error of the predicted horizontal velocity over a sample (the wind's "
+        "change, the velocity loop's mismatch) [m/s]",
+    )
+    wind_mps: float | None = Field(
+        None, ge=0, le=100.0, description="the largest wind speed [m/s] (ndmpc check: against the vehicles' authority)"
+    )
+    margin_window: int = Field(
+        30, ge=1, le=10_000, description="samples over which an agent keeps its measured prediction errors"
+    )
+
+    @model_validator(mode="after")
+    def _lags(self) -> AgentModel:
+        if self.velocity_lag_s is not None and any(t < 0 or t > 1e4 for t in self.velocity_lag_s):
+            raise ValueError("velocity_lag_s: every time constant must be in 0..1e4 s")
+        return self
+
+    @property
+    def declared(self) -> bool:
+        """Whether the section declares anything beyond the prediction: a value other than its
+        default (a round trip through a file or a mapping keeps the answer)."""
+        mine = self.model_dump(exclude={"prediction"})
+        return mine != AgentModel().model_dump(exclude={"prediction"})
+
+
 class Vehicle(_Strict):
     id: VehicleId = Field(description="vehicle id (1 .. 1e6); 0 is the virtual leader V0")
     leader: int = Field(ge=0, le=MAX_ID, description="id of the vehicle this one follows (0 = V0)")
@@ -506,6 +557,7 @@ class Scenario(_Strict):
     vehicles: list[Vehicle] = Field(min_length=1)
     obstacles: list[Obstacle] = Field(default_factory=list, max_length=MAX_OBSTACLES)
     plant: PlantModel = PlantModel()
+    model: AgentModel = AgentModel()
 
     @field_validator("horizon")
     @classmethod
@@ -604,6 +656,20 @@ class Scenario(_Strict):
         return self
 
     @model_validator(mode="after")
+    def _flown_is_robust(self) -> Scenario:
+        if self.model.prediction == "flown" and not self.robust:
+            raise ValueError(
+                "model.prediction: flown needs options.formulation: robust (the paper's formulation "
+                "keeps SPEC 1's model: a vehicle flies its command)"
+            )
+        if self.options.localisation == "filtered" and not self.flown:
+            raise ValueError(
+                "options.localisation: filtered needs the flown prediction (model.prediction: flown, "
+                "the robust formulation's default where the plant is disturbed): the filter is its model"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _fault_ages_ordered(self) -> Scenario:
         ages = self.fault_ages
         if not ages[0] <= ages[1] <= ages[2]:
@@ -680,16 +746,37 @@ class Scenario(_Strict):
     def obstacle_reach_m(self, n: int) -> float:
         """Obstacle ``n`` enters an agent's problem while its horizontal distance from the
         obstacle's segment (:func:`obstacle_segment`) is under this [m] (SPEC 9): its radius and
-        margin plus what the vehicle (and the obstacle, moving) can travel over the horizon,
-        the look-ahead and, for a moving one, the worst delay."""
+        margin plus what the vehicle can travel over the horizon and its look-ahead
+        (:meth:`obstacle_lookahead_m` at top speed), and, for a moving one, what the obstacle
+        travels over both and what both travel over the worst delay."""
         ob = self.obstacles[n]
         radius = obstacle_segment(ob)[4]
         margin = self.safety.d_safe_m + ob.uncertainty_m
-        samples = self.horizon + self.options.lookahead_samples
+        ahead = self.speed_xy * self.horizon + self.obstacle_lookahead_m(self.speed_xy)
         if not ob.moving:
-            return radius + margin + self.speed_xy * samples
-        travel = (self.speed_xy + obstacle_speed(ob)) * (samples + self.worst_delay + 1)
+            return radius + margin + ahead
+        travel = ahead + obstacle_speed(ob) * (self.horizon + self.options.lookahead_samples)
+        travel += (self.speed_xy + obstacle_speed(ob)) * (self.worst_delay + 1)
         return radius + margin + self.options.uncertainty_cap_m + travel
+
+    @property
+    def brake_lag_samples(self) -> float:
+        """The agents' model of the horizontal velocity loop's lag in samples (its larger axis;
+        0 with SPEC 1's model): what braking waits on before the flown velocity follows."""
+        return max(self.modelled_lag_s[:2]) / self.sample_time_s if self.flown else 0.0
+
+    def obstacle_lookahead_m(self, step_m: float) -> float:
+        """How far past the horizon an obstacle matters to a vehicle moving ``step_m`` a sample
+        [m]: its ``options.lookahead_samples`` at that speed, or, if longer, the distance it
+        needs to brake to a hover (the obstacles' look-ahead row,
+        :func:`ndmpc.control.problem.obstacle_lookahead`): ``step^2 / (2 du)`` at the rate limit
+        (its lower horizontal axis) plus ``step`` for every sample of its loop's lag
+        (:attr:`brake_lag_samples`). 0 without a look-ahead."""
+        samples = self.options.lookahead_samples
+        if not samples:
+            return 0.0
+        du = float(min(self.du_max[:2]))
+        return max(samples * step_m, step_m**2 / (2.0 * du) + step_m * self.brake_lag_samples)
 
     @functools.cached_property
     def speed_xy(self) -> float:
@@ -731,6 +818,33 @@ class Scenario(_Strict):
         """``options.detour_trail_m`` resolved [m]."""
         trail = self.options.detour_trail_m
         return float(trail) if trail is not None else 3.0 * self.collision_radius_m
+
+    @property
+    def flown(self) -> bool:
+        """Whether the agents predict what their vehicles fly (SPEC 11; ``model.prediction``
+        resolved): explicitly, or where the plant is disturbed, ``model`` declares anything or
+        the localisation is filtered, with the robust formulation."""
+        if self.model.prediction is not None:
+            return self.model.prediction == "flown"
+        filtered = self.options.localisation == "filtered"
+        return self.robust and (self.plant.active or self.model.declared or filtered)
+
+    @property
+    def modelled_lag_s(self) -> list[float]:
+        """The velocity loop's time constants the agents model per body axis [s] (0: no lag):
+        ``model.velocity_lag_s``, else the plant's, else none."""
+        lag = self.model.velocity_lag_s if self.model.velocity_lag_s is not None else self.plant.velocity_lag_s
+        return [0.0] * 4 if lag is None else [float(t) for t in lag]
+
+    @functools.cached_property
+    def velocity_alpha(self) -> np.ndarray:
+        """(4,) the agents' model of the velocity loop per body axis: over a sample the flown
+        velocity moves by this fraction of its command's difference, ``1 - exp(-Ts / T)`` (1: no
+        lag; SPEC 10's lag), ``T`` from :attr:`modelled_lag_s`."""
+        t = np.asarray(self.modelled_lag_s)
+        out = np.ones(4)
+        out[t > 0] = 1.0 - np.exp(-self.sample_time_s / t[t > 0])
+        return out
 
     @property
     def problem_others(self) -> int:

@@ -23,11 +23,12 @@ from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.policy import MODES
 from ndmpc.formation.information import Broadcast
 
-# 7: role keys (two tags), ticks name a state by the SHA-256 of its bytes, per-vehicle stops,
-# the hello; 6: the obstacle diagnostics, moving obstacles' states (SPEC 9); 5: ticks name what the links
+# 8: the flown prediction's diagnostics (the tube, the obstacles dropped; SPEC 11); 7: role keys
+# (two tags), ticks name a state by the SHA-256 of its bytes, per-vehicle stops, the hello; 6:
+# the obstacle diagnostics, moving obstacles' states (SPEC 9); 5: ticks name what the links
 # deliver, states carry what their agent received; 4: authenticated, with the sender's session;
 # 3: the robust diagnostics; 2: one tick per vehicle
-SCHEMA = 7
+SCHEMA = 8
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
 #: bytes of a state's SHA-256 that the ticks delivering it name
 DIGEST_BYTES = 16

@@ -11,7 +11,9 @@
 - V0's path passes an obstacle closer than a vehicle's margin (V1's place is V0's, and the
   detour column follows V0's path, SPEC 9), a vehicle's place lies inside an obstacle for a
   stretch of the flight (the formation deforms there), the wind is stronger than a vehicle can
-  fly against (SPEC 10).
+  fly against (SPEC 10);
+- V0's path goes through a passage between two obstacles narrower than the vehicles need with
+  their margins widened for the world's disturbance (SPEC 11: :func:`narrow_gaps`).
 
 :func:`unreachable_places` is a refusal: a place inside a static obstacle at every sample of
 the flight can never be reached (``ndmpc check`` and both flights refuse it).
@@ -23,7 +25,8 @@ import math
 
 import numpy as np
 
-from ndmpc.config import VIRTUAL_LEADER_ID, ConfigError, Scenario
+from ndmpc.config import VIRTUAL_LEADER_ID, ConfigError, Scenario, obstacle_segment
+from ndmpc.control.margins import expected_tube_m
 from ndmpc.control.policy import FaultPolicy
 from ndmpc.formation.reference import reference_trajectory
 from ndmpc.model import rotate_body_to_earth
@@ -50,6 +53,7 @@ def warnings(scenario: Scenario) -> list[str]:
         *_turns(scenario),
         *_dead(scenario),
         *_obstacles(scenario),
+        *_gaps(scenario),
         *_wind(scenario),
     ]
 
@@ -117,18 +121,78 @@ def _obstacles(sc: Scenario) -> list[str]:
     return out
 
 
-def _wind(sc: Scenario) -> list[str]:
+def strongest_wind_mps(sc: Scenario) -> tuple[float, str]:
+    """The strongest wind the scenario declares [m/s] and where it says so: ``model.wind_mps``,
+    or the plant's mean plus three gusts' deviations (0 without wind)."""
     wind = sc.plant.wind
-    if wind is None:
+    plant = 0.0 if wind is None else float(np.linalg.norm(wind.mean_mps[:2])) + 3.0 * wind.gust_mps
+    declared = sc.model.wind_mps or 0.0
+    if declared >= plant:
+        return declared, "model.wind_mps"
+    return plant, "plant.wind (mean + 3 gusts' deviations)"
+
+
+def _wind(sc: Scenario) -> list[str]:
+    strong, where = strongest_wind_mps(sc)
+    if strong == 0:
         return []
-    strong = float(np.linalg.norm(wind.mean_mps[:2])) + 3.0 * wind.gust_mps
     top = float(min(sc.limits.v_max[:2]))
     if strong < top - max(abs(s.speed_mps) for s in sc.leader.reference):
         return []
     return [
-        f"plant.wind: {strong:.2f} m/s (mean + 3 gusts' deviations) with V0's speed is beyond what a vehicle "
-        f"flies ({top:g} m/s): it will be blown off its place"
+        f"{where}: {strong:.2f} m/s with V0's speed is beyond what a vehicle flies ({top:g} m/s): it will "
+        f"be blown off its place"
     ]
+
+
+def narrow_gaps(sc: Scenario, tube_m: float) -> list[str]:
+    """The passages between two static obstacles that V0's path goes through and that the
+    vehicles cannot pass with their margins widened by ``tube_m`` [m] (SPEC 11): each keeps
+    ``d_safe + tube_m`` from an obstacle's surface, so a passage narrower than twice that is
+    closed to all of them (the detour column follows V0's path); one sentence each.
+
+    V0 passes between obstacles i and j at a sample where the nearest points of the two lie on
+    opposite sides of it; the passage's width there is at most the sum of its two distances."""
+    statics = [(j, ob) for j, ob in enumerate(sc.obstacles) if not ob.moving]
+    if len(statics) < 2:
+        return []
+    v0, _ = place_tracks(sc)
+    need = 2.0 * (sc.safety.d_safe_m + tube_m)
+    gaps = np.stack([surface_gap(ob, v0) for _, ob in statics])  # (m, K+1)
+    toward = np.stack([_toward(ob, v0) for _, ob in statics])  # (m, K+1, 2) unit vectors
+    out = []
+    near = [n for n in range(len(statics)) if np.any(gaps[n] < need)]
+    for a in near:
+        for b in near:
+            if b <= a:
+                continue
+            width = gaps[a] + gaps[b]
+            between = np.einsum("kc,kc->k", toward[a], toward[b]) < 0
+            tight = between & (width < need)
+            if tight.any():
+                k = int(np.flatnonzero(tight)[np.argmin(width[tight])])
+                out.append(
+                    f"V0's path passes between obstacles.{statics[a][0]} and obstacles.{statics[b][0]} at "
+                    f"sample {k} through {width[k]:.2f} m, narrower than the {need:.2f} m its vehicles need "
+                    f"(2 x (d_safe + a margin of {tube_m:.2f} m for the world's disturbance, SPEC 11)): the "
+                    f"formation cannot pass there"
+                )
+    return out
+
+
+def _toward(ob, points: np.ndarray) -> np.ndarray:
+    """(K, 2) the horizontal unit vector from each point (K, 3) to obstacle ``ob``'s segment."""
+    ax, ay, bx, by, _ = obstacle_segment(ob)
+    a, ext = np.array([ax, ay]), np.array([bx - ax, by - ay])
+    w = points[:, :2] - a
+    length2 = float(ext @ ext)
+    t = np.clip(w @ ext / length2, 0.0, 1.0) if length2 > 0 else np.zeros(len(w))
+    v = a + t[:, None] * ext - points[:, :2]
+    return v / np.maximum(np.linalg.norm(v, axis=1), 1e-12)[:, None]
+
+
+def _gaps(sc: Scenario) -> list[str]:
+    return narrow_gaps(sc, expected_tube_m(sc))
 
 
 def _horizon(sc: Scenario) -> list[str]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -19,13 +19,22 @@ from ndmpc.control.compiled_sqp import CompiledSqp
 from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.estimator import LocalisationFilter
 from ndmpc.control.last_resort import ObstacleRows, clearance, last_resort_plan
-from ndmpc.control.layout import ProblemLayout, step_change_m
+from ndmpc.control.layout import ProblemLayout, braking, step_change_m
+from ndmpc.control.margins import PredictionTube
 from ndmpc.control.obstacles import BLOCKED_SAMPLES, CLEAR_SAMPLES, ObstaclesAhead, ObstacleView, column_place
 from ndmpc.control.policy import MODES, FaultPolicy, LeaderChoice
 from ndmpc.control.robust import OthersAhead, others_ahead
 from ndmpc.control.solver import LocalSolver, NlpSolver, SolveResult
 from ndmpc.formation.information import Broadcast, predict_aged, predict_aged_many
-from ndmpc.model import clip_to_limits, displacement, fallback_plan, formation_update, rotate_body_to_earth
+from ndmpc.model import (
+    clip_to_limits,
+    displacement,
+    fallback_plan,
+    formation_update,
+    rotate_body_to_earth,
+    rotate_earth_to_body,
+)
+from ndmpc.model.vehicle import VelocityLoop
 
 SLACK_TOL = 1e-6  # a relaxation slack above this counts as active
 SLACK_START = 1e-3  # the recovery solve starts this far inside its relaxed collision rows
@@ -74,6 +83,28 @@ class SolveOutcome:
     result: SolveResult
     rescued: bool = False
     recovery: bool = False
+
+
+@dataclass(frozen=True)
+class Motion:
+    """What a flown agent (SPEC 11) knows of its own motion at sample k.
+
+    Attributes
+    ----------
+    v_prev : (4,) the velocity flown over k-1, as its model of the loop has it [normalised; body frame].
+    drift : (4,) the drift its filter estimates [m per sample; own frame at k, yaw 0].
+    tube : (p,) how far the vehicle may be from its predicted path h = 1..p samples ahead [m]
+        (:mod:`ndmpc.control.margins`).
+    """
+
+    v_prev: np.ndarray
+    drift: np.ndarray
+    tube: np.ndarray
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """(4,) how the vehicle moved over k-1: the velocity flown plus the drift [own frame]."""
+        return self.v_prev + self.drift
 
 
 @dataclass
@@ -260,11 +291,17 @@ class AgentController:
         self.step_change_m = step_change_m(scenario)  # the obstacle rows' delta
         self.obstacle_view = ObstacleView(scenario, scenario.problem_obstacles) if scenario.problem_obstacles else None
         self._obstacle_senders = sorted(self.obstacle_view.moving) if self.obstacle_view else []
+        # SPEC 11: predict what the vehicle flies (its loop, the drift its filter estimates) and
+        # widen the margins by how far it may be from that (the tube); SPEC 1 without
+        self.flown = scenario.flown
+        self.loop = VelocityLoop(scenario.velocity_alpha) if self.flown else None
         self.filter = (
-            LocalisationFilter(scenario.vehicle(vehicle_id).start, tuple(scenario.options.filter_gains))
-            if scenario.options.localisation == "filtered"
+            LocalisationFilter(scenario.vehicle(vehicle_id).start, tuple(scenario.options.filter_gains), self.loop)
+            if self.flown
             else None
         )
+        self.tube = PredictionTube(scenario, self.loop) if self.flown else None
+        self.margin = np.zeros(self.horizon)  # the tube of the last sample [m]
         self.detour = False  # in the column behind V0 (module docstring of ndmpc.control.obstacles)
         self._blocked_samples = self._clear_samples = 0
         self._column_m = column_place(scenario, vehicle_id) * scenario.detour_trail_m
@@ -331,6 +368,7 @@ class AgentController:
         news: dict[int, Broadcast],
         choice: LeaderChoice,
         arrived: Iterable[int] | None = None,
+        motion: Motion | None = None,
     ) -> tuple[np.ndarray, OthersAhead | None]:
         """The NLP parameters of sample k from this agent's information, and (robust) the view
         of the others they were built from.
@@ -344,6 +382,7 @@ class AgentController:
         choice : the vehicle to follow and at which displacement (:class:`~ndmpc.control.policy.FaultPolicy`).
         arrived : the senders whose broadcast in ``news`` changed since the last sample (None:
             any may have: every sender is looked at).
+        motion : flown (SPEC 11): the loop's state, the drift and the tube of sample k.
         """
         p = self.horizon
         q_lead, u_lead = predict_aged(news[choice.leader], k, p, self.hold_age)
@@ -359,7 +398,13 @@ class AgentController:
             known = self._heard(k, news, arrived)
             self.stats.unheard += len(self._held) - len(known)
             ahead = others_ahead(
-                self.scenario, self.vehicle_slots, k, q_own, known, self.hold_age, own_velocity=u_applied[:2]
+                self.scenario,
+                self.vehicle_slots,
+                k,
+                q_own,
+                known,
+                self.hold_age,
+                own_velocity=u_applied[:2] if motion is None else motion.velocity[:2],
             )
             root = self._root(k, q_own, news, choice)
             if self.obstacle_view is not None:
@@ -368,6 +413,9 @@ class AgentController:
                 self.stats.obstacles_dropped += obstacles.dropped
                 ahead = ahead.with_obstacles(obstacles)
                 root = self._detour(common, root, obstacles)
+            if motion is not None:  # every row tightened by the tube (SPEC 11)
+                ahead = replace(ahead, radius=ahead.radius + motion.tube[None, :])
+                common.update(v_prev=motion.v_prev, drift=motion.drift)
             return self.problem.pack(
                 **common,
                 others_pos=ahead.pos,
@@ -419,7 +467,8 @@ class AgentController:
             return root
         angle = root[1][3] - root[0][3]  # own heading less the formation's (formation_angles)
         place = common["d0"][:2] - rotate_body_to_earth(-angle, common["d_des"])[:2]
-        if obstacles.blocks(place):
+        # leaving the column asks for a way clear by a collision radius more (hysteresis)
+        if obstacles.blocks(place, self.scenario.collision_radius_m if self.detour else 0.0):
             self._blocked_samples += 1
             self._clear_samples = 0
             self.detour = self.detour or self._blocked_samples >= BLOCKED_SAMPLES
@@ -451,18 +500,14 @@ class AgentController:
         :meth:`parameters` takes them."""
         u_applied = np.asarray(u_applied, dtype=float)
         q_own = np.asarray(q_own, dtype=float)
-        drift = np.zeros(4)
-        if self.filter is not None:  # plan in what the vehicle flies: its command plus the drift
-            q_own = self.filter.update(q_own, u_applied)
-            drift = self.filter.drift_body()
-        command = u_applied
-        if self.filter is not None:  # (no addition without it: not even a zero's sign may change)
-            u_applied = u_applied + drift
+        motion = self._observe(k, q_own, u_applied) if self.flown else None
+        if motion is not None and self.scenario.options.localisation == "filtered":
+            q_own = self.filter.q.copy()
         choice = self._choose(k, news)
-        params, ahead = self.parameters(k, q_own, u_applied, news, choice, arrived)
-        x0 = self._warm_start(params, choice)
+        params, ahead = self.parameters(k, q_own, u_applied, news, choice, arrived, motion)
+        x0 = self._warm_start(params, choice, motion)
         t0 = time.perf_counter()
-        outcome = self._solve_robust(params, x0, ahead) if self.robust else self._solve(params, x0)
+        outcome = self._solve_robust(params, x0, ahead, motion) if self.robust else self._solve(params, x0)
         res, rescued, recovery = outcome.result, outcome.rescued, outcome.recovery
         solve_ms = (time.perf_counter() - t0) * 1e3
         self.stats.solves += 1
@@ -471,15 +516,11 @@ class AgentController:
         if res.success:
             # the recovery problem's multipliers do not fit the nominal one's (Ipopt's do: kept)
             plan = self._accept(res, u_applied, warm=not (self.robust and (rescued or recovery)))
-            if self.filter is not None:  # within the limits as commands
-                plan = self._commands(plan - drift[None, :], command) + drift[None, :]
             relaxed = self.robust and float(np.max(res.x[self.problem.shape.x_slices["t"]])) > SLACK_TOL
         elif self.robust:
-            plan = self._last_resort(command, ahead)
+            plan = self._last_resort(u_applied, ahead, motion)
         else:
-            plan = self._fall_back(command)
-        if self.filter is not None and not res.success:
-            plan = plan + drift[None, :]
+            plan = self._fall_back(u_applied)
         self.plan = plan
         self.stats.relaxations += int(relaxed)
         self.stats.recoveries += int(recovery)
@@ -495,6 +536,8 @@ class AgentController:
             obstacles=ahead.obstacles if ahead else 0,
             detour=self.detour,
             dropped=ahead.dropped if ahead else 0,
+            obstacles_dropped=ahead.obstacles_dropped if ahead else 0,
+            margin_m=float(motion.tube[-1]) if motion is not None else 0.0,
             iterations=res.iterations,
             mode=choice.mode,
             followed=choice.leader,
@@ -502,18 +545,30 @@ class AgentController:
         )
         if ahead is not None:
             self.stats.dropped += ahead.dropped
-        if self.filter is None:
+        if motion is None:
             return Decision(plan[0].copy(), plan, res.f, res.status, choice, diag, q_own)
-        return Decision(plan[0] - drift, plan, res.f, res.status, choice, diag, q_own, drift)
+        # it publishes how it will move (SPEC 4, 11); the plant applies plan[0] - drift, its command
+        moves = self._motion(plan, motion)
+        return Decision(plan[0].copy(), moves, res.f, res.status, choice, diag, q_own, moves[0] - plan[0])
 
-    def _commands(self, plan: np.ndarray, u_applied: np.ndarray) -> np.ndarray:
-        """``plan`` (p, 4) clipped, row by row from the command applied at k-1, to the limits
-        (a plan corrected for the drift may pass them by the drift's change)."""
-        out = np.empty_like(plan)
-        prev = u_applied
-        for h in range(plan.shape[0]):
-            prev = out[h] = clip_to_limits(plan[h], prev, self.u_max, self.du_max)
-        return out
+    def _observe(self, k: int, told: np.ndarray, u_applied: np.ndarray) -> Motion:
+        """A flown agent's sample k (SPEC 11): its filter and its tube take in what it is told
+        ``told`` (4,) [earth frame] and the command applied over k-1 ``u_applied`` (4,); returns
+        the loop's state, the drift in the own frame and the tube the plan of k uses."""
+        self.filter.update(told, u_applied)
+        self.tube.observe(k, told, u_applied)
+        start = self.filter.q if self.scenario.options.localisation == "filtered" else told
+        self.tube.start(k, start, self.filter.v, self.filter.drift)
+        drift = np.zeros(4)
+        drift[:3] = self.filter.drift
+        added = float(np.hypot(*drift[:2]) + np.hypot(*(self.filter.v - u_applied)[:2]))
+        self.margin = self.tube.margins(added)
+        return Motion(self.filter.v.copy(), rotate_earth_to_body(start[3], drift), self.margin.copy())
+
+    def _motion(self, plan: np.ndarray, motion: Motion | None) -> np.ndarray:
+        """(p, 4) how the vehicle moves for the commands ``plan`` (p, 4): the commands themselves
+        (SPEC 1), or what it flies for them (SPEC 11, :meth:`~ndmpc.model.vehicle.VelocityLoop.motion`)."""
+        return plan if motion is None else self.loop.motion(plan, motion.v_prev, motion.drift)
 
     def _choose(self, k: int, news: dict[int, Broadcast]) -> LeaderChoice:
         """The fault policy's choice of sample k, counted (mode, and switches of mode or leader)."""
@@ -524,9 +579,9 @@ class AgentController:
         self._last_choice = (choice.mode, choice.leader)
         return choice
 
-    def _warm_start(self, params: np.ndarray, choice: LeaderChoice) -> np.ndarray:
+    def _warm_start(self, params: np.ndarray, choice: LeaderChoice, motion: Motion | None = None) -> np.ndarray:
         """The previous solution shifted by one sample, with (a, s) re-initialised for it (and
-        the robust slack t at zero)."""
+        the robust slack t at zero); flown, (a, s) fit the motion the shifted commands give."""
         p = self.horizon
         xs = self.problem.shape.x_slices
         x0 = self._x.copy()
@@ -537,7 +592,7 @@ class AgentController:
         x0[xs["a"]], x0[xs["s"]] = auxiliary_warm_start(
             params[sl["d0"]],
             choice.d_des,
-            plan0,
+            self._motion(plan0, motion),
             params[sl["u_leader"]].reshape(p, 4),
             self.scenario.safety.d_contraction_m,
             self.scenario.safety.s_max,
@@ -561,7 +616,9 @@ class AgentController:
         self.stats.status(f"rescue:{res.status}")
         return SolveOutcome(res, rescued=res.success)
 
-    def _solve_robust(self, params: np.ndarray, x0: np.ndarray, ahead: OthersAhead) -> SolveOutcome:
+    def _solve_robust(
+        self, params: np.ndarray, x0: np.ndarray, ahead: OthersAhead, motion: Motion | None = None
+    ) -> SolveOutcome:
         """The robust sequence (class docstring)."""
         res = self.solver.solve(params, x0, self._lam_x, self._lam_g)
         self.stats.status(res.status)
@@ -573,17 +630,16 @@ class AgentController:
         if self.problems.recovery.shape.n_obstacles:
             groups.append(slice(self.vehicle_slots, None))
         sigma0 = []
-        for group in groups:
+        moves = self._motion(x0[: 4 * p].reshape(p, 4), motion)
+        lookahead = self.scenario.options.lookahead_samples
+        for n, group in enumerate(groups):
             active = np.zeros_like(ahead.active)
             active[group] = ahead.active[group]
-            gap = clearance(
-                x0[: 4 * p].reshape(p, 4),
-                ahead.pos,
-                ahead.radius,
-                active,
-                self.scenario.options.lookahead_samples,
-                self._obstacle_rows(ahead),
-            )
+            rows = self._obstacle_rows(ahead)
+            gap = clearance(moves, ahead.pos, ahead.radius, active, 0 if n else lookahead, rows)
+            if n:  # the obstacles' look-ahead has a slack of its own, after their steps'
+                ahead_gap = clearance(moves, ahead.pos, ahead.radius, active, lookahead, rows)[-1:]
+                gap = np.concatenate([gap, ahead_gap if lookahead else np.full(1, np.inf)])
             sigma0.append(np.where(np.isfinite(gap), np.maximum(0.0, -gap), 0.0) + SLACK_START)
         xr = np.concatenate([x0, *sigma0])
         res = self.recovery.solve(params, xr)
@@ -624,8 +680,9 @@ class AgentController:
         self.stats.fallbacks += 1
         return self._replan(fallback_plan(self.plan, u_applied, self.u_max, self.du_max))
 
-    def _last_resort(self, u_applied: np.ndarray, ahead: OthersAhead) -> np.ndarray:
-        """The robust last resort (:func:`~ndmpc.control.last_resort.last_resort_plan`), counted."""
+    def _last_resort(self, u_applied: np.ndarray, ahead: OthersAhead, motion: Motion | None = None) -> np.ndarray:
+        """The robust last resort (:func:`~ndmpc.control.last_resort.last_resort_plan`), counted;
+        flown, each braking plan scored by what the vehicle flies for it."""
         self.stats.failures += 1
         self.stats.fallbacks += 1
         self.stats.last_resorts += 1
@@ -639,13 +696,16 @@ class AgentController:
             ahead.active,
             self.scenario.options.lookahead_samples,
             self._obstacle_rows(ahead),
+            motion=None if motion is None else (lambda plan: self._motion(plan, motion)),
         )
         self.stats.status(f"last_resort:{name}")
         return self._replan(plan)
 
     def _obstacle_rows(self, ahead: OthersAhead) -> ObstacleRows | None:
         """How ``ahead``'s obstacle slots are scored in numpy, as the problem's rows form them."""
-        return None if ahead.ext is None else ObstacleRows(ahead.ext, self.vehicle_slots, self.step_change_m)
+        if ahead.ext is None:
+            return None
+        return ObstacleRows(ahead.ext, self.vehicle_slots, self.step_change_m, braking(self.scenario))
 
     def _replan(self, plan: np.ndarray) -> np.ndarray:
         """A plan no solve produced becomes the next warm start; the multipliers of a failed

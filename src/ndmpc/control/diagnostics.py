@@ -38,6 +38,8 @@ class Diagnostics:
     obstacles : robust: the obstacle discs in reach at k (SPEC 9).
     detour : robust: the way to its place was blocked; it trailed its leader (SPEC 9).
     dropped : robust: collision-set members left out, beyond ``options.collision_slots``.
+    obstacles_dropped : robust: obstacles in reach left out, beyond ``options.obstacle_slots``.
+    margin_m : flown (SPEC 11): the tube the rows of the horizon's last step were widened by [m].
     iterations : solver iterations (-1 where the solver does not report them).
     mode : fault mode (:data:`ndmpc.control.policy.MODES` index; -1 in the record: not flown).
     followed : the vehicle followed at k (its leader unless re-parented; -1 for V0).
@@ -55,6 +57,8 @@ class Diagnostics:
     obstacles: int = _diag(0, "i4", -1)
     detour: bool = _diag(False, "?", False)
     dropped: int = _diag(0, "i4", 0)
+    obstacles_dropped: int = _diag(0, "i4", 0)
+    margin_m: float = _diag(0.0, "f8", math.nan)
     iterations: int = _diag(0, "i4", 0)
     mode: int = _diag(0, "i1", -1)
     followed: int = _diag(-1, "i4", None)  # unknown: the vehicle's own leader (set by the record)

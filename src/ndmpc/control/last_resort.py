@@ -11,6 +11,7 @@ must stay ``r`` away from the other's.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,11 +37,13 @@ class ObstacleRows:
     ext : (n, 2) each slot's segment from its point (0 for a vehicle or a disc) [m; own frame].
     first : the first obstacle slot (the vehicles' before it).
     step_change : the rows' ``delta`` (:func:`ndmpc.control.layout.step_change_m`) [m].
+    brake : the look-ahead's ``(du, lag)`` (:func:`ndmpc.control.layout.braking`).
     """
 
     ext: np.ndarray
     first: int
     step_change: float
+    brake: tuple[float, float]
 
 
 def clearance(
@@ -89,10 +92,25 @@ def clearance(
         gap = np.where(ob[:, None], ob_gap, gap)
     gap = gap.min(axis=0)
     if lookahead:
-        start = rel[:, -1] + _segment_t(-rel[:, -1], e[:, 0])[:, None] * e[:, 0]
-        ahead = lookahead_distance(start, chord[:, -1], lookahead) - others_r[on][:, -1]
+        ahead = lookahead_distance(rel[:, -1], chord[:, -1], lookahead) - others_r[on][:, -1]
+        if obstacles is not None:  # an obstacle's row: the whole segment against each sample ahead
+            ob_ahead = obstacle_lookahead(rel[:, -1], chord[:, -1], e[:, 0], others_r[on][:, -1], obstacles.brake)
+            ahead = np.where(ob, ob_ahead, ahead)
         gap[-1] = min(gap[-1], float(ahead.min()))
     return gap
+
+
+def obstacle_lookahead(
+    start: np.ndarray, step: np.ndarray, e: np.ndarray, r: np.ndarray, brake: tuple[float, float]
+) -> np.ndarray:
+    """:func:`ndmpc.control.problem.obstacle_lookahead` in numpy, for ``start``, ``step``, ``e``
+    (n, 2) and ``r`` (n,): (n,) the room left once the approach is braked [m] (without its
+    smoothing)."""
+    du, lag = brake
+    near = start + _segment_t(-start, e)[..., None] * e
+    d = np.linalg.norm(near, axis=-1)
+    v = np.maximum(0.0, -np.einsum("ij,ij->i", step, near) / np.maximum(d, 1e-12))
+    return d - r - v**2 / (2.0 * du) - lag * v
 
 
 def _segment_t(w: np.ndarray, e: np.ndarray) -> np.ndarray:
@@ -140,16 +158,15 @@ def last_resort_plan(
     active: np.ndarray,
     lookahead: int = 0,
     obstacles: ObstacleRows | None = None,
+    motion: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[str, np.ndarray]:
     """The braking plan that stays clearest of the others (the first of :func:`braking_plans`
     whose every segment, and look-ahead (:func:`clearance`), is clear, else the one with the
-    largest least clearance)."""
+    largest least clearance). ``motion`` maps a plan of commands (p, 4) to how the vehicle moves
+    for it (SPEC 11: its velocity loop lags them); None: it flies its commands."""
+    moved = (lambda plan: plan) if motion is None else motion
     scored = [
-        (
-            name,
-            plan,
-            float(clearance(plan, others_pos, others_r, active, lookahead, obstacles).min()),
-        )
+        (name, plan, float(clearance(moved(plan), others_pos, others_r, active, lookahead, obstacles).min()))
         for name, plan in braking_plans(previous_plan, u_applied, u_max, du_max)
     ]
     clear = [(name, plan) for name, plan, gap in scored if gap >= 0]

@@ -28,7 +28,8 @@ class ProblemShape:
 
     ``collision`` is ``one_step`` or ``horizon`` (paper) or ``robust``; ``stage`` is
     ``nominal`` or ``recovery`` (robust only); ``n_obstacles`` obstacle slots follow the
-    ``n_others`` vehicle slots (robust only, SPEC 9).
+    ``n_others`` vehicle slots (robust only, SPEC 9); ``flown``: the plan is commands, and the
+    own motion is what the vehicle flies for them (SPEC 11: the parameters ``v_prev``, ``drift``).
     """
 
     horizon: int
@@ -37,6 +38,7 @@ class ProblemShape:
     collision: str
     stage: str = "nominal"
     n_obstacles: int = 0
+    flown: bool = False
 
     @property
     def robust(self) -> bool:
@@ -46,10 +48,11 @@ class ProblemShape:
     def n_sigma(self) -> int:
         """The recovery stage's slacks: one a step for the vehicles' rows and, with obstacles,
         one a step for theirs (a slack shared with a vehicle's conflict would let a vehicle cut
-        through a wall for free)."""
+        through a wall for free) and one for their look-ahead rows (an early warning relaxed
+        would otherwise relax the last step's rows with it)."""
         if self.stage != "recovery":
             return 0
-        return self.horizon * (2 if self.n_obstacles else 1)
+        return self.horizon * (2 if self.n_obstacles else 1) + (1 if self.n_obstacles else 0)
 
     @property
     def n_x(self) -> int:
@@ -81,6 +84,7 @@ def problem_shape(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
         collision,
         stage,
         n_obstacles if scenario.robust else 0,
+        scenario.flown,
     )
 
 
@@ -101,6 +105,8 @@ def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
         ]
         if shape.n_obstacles:
             names_sizes.append(("obstacles_ext", 2 * shape.n_obstacles))
+        if shape.flown:
+            names_sizes += [("v_prev", 4), ("drift", 4)]
     else:
         names_sizes += [("others_d", 4 * n), ("others_active", n)]
         if shape.collision == "horizon":
@@ -111,6 +117,13 @@ def parameter_slices(shape: ProblemShape) -> dict[str, slice]:
         slices[name] = slice(offset, offset + size)
         offset += size
     return slices
+
+
+def braking(scenario: Scenario) -> tuple[float, float]:
+    """``(du, lag)``: the rate limit a vehicle brakes at (its lower horizontal axis) [m per
+    sample, per sample] and its loop's lag [samples], for the obstacles' look-ahead row
+    (:func:`ndmpc.control.problem.obstacle_lookahead`)."""
+    return float(min(scenario.du_max[:2])), scenario.brake_lag_samples
 
 
 def step_change_m(scenario: Scenario) -> float:
@@ -179,6 +192,8 @@ class ProblemLayout:
         others_r: np.ndarray | None = None,
         root: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
         obstacles_ext: np.ndarray | None = None,
+        v_prev: np.ndarray | None = None,
+        drift: np.ndarray | None = None,
     ) -> np.ndarray:
         """Pack the information of sample k into the parameter vector (shapes as the tables of
         :mod:`ndmpc.control.problem`; ``root`` is ``(root_d0, root_des, u_root, root_on)``)."""
@@ -188,6 +203,8 @@ class ProblemLayout:
             "others_pos": others_pos,
             "others_r": others_r,
             "obstacles_ext": obstacles_ext,
+            "v_prev": v_prev,
+            "drift": drift,
         }
         if root is not None:
             given.update(zip(("root_d0", "root_des", "u_root", "root_on"), root, strict=True))

@@ -14,8 +14,9 @@ For agent i at sample k:
 3. the radius against each: its own plus ``d_safe`` (a vehicle is a disc of radius
    ``d_safe / 2``: this keeps it that far off the surface, with as much again to spare) plus
    its declared ``uncertainty_m``, and for a moving one what a constant-velocity prediction
-   can miss since its measurement: ``turn_m`` a sample after a change of velocity, up to
-   ``options.uncertainty_cap_m``.
+   can miss since its measurement (:meth:`~ndmpc.model.obstacles.MovingObstacle.deviation_m`:
+   each change of velocity its path can still make adds its size a sample, so on an arc it
+   grows with the time since squared; a bound, not capped).
 
 The slots sit after the vehicles' (:func:`ndmpc.control.problem.robust_collision_rows`): each
 step between samples kept clear (by rows of their own), the look-ahead past the horizon, the
@@ -32,8 +33,10 @@ through V0 along the formation's heading): at its place in a column behind V0
 ``detour_trail_m`` ahead of it (a target far ahead presses a vehicle against the obstacle
 harder than it pulls it along; V0's path is the scenario's to keep clear, and ``ndmpc check``
 warns where it is not),
-until its way has been clear for :data:`CLEAR_SAMPLES` samples. Passing a pillar blocks the way
-for a few samples only, and leaves the formation alone.
+until its way has been clear for :data:`CLEAR_SAMPLES` samples, clear by a collision radius more
+than it takes to block it (a way that is clear by a hair at a gap's edge would let the vehicle
+leave the column there and slide along the wall past the gap, back and forth). Passing a pillar
+blocks the way for a few samples only, and leaves the formation alone.
 """
 
 from __future__ import annotations
@@ -73,15 +76,16 @@ class ObstaclesAhead:
     in_reach: int
     dropped: int
 
-    def blocks(self, target: np.ndarray) -> bool:
+    def blocks(self, target: np.ndarray, extra_m: float = 0.0) -> bool:
         """Whether the straight way from the vehicle (the origin) to ``target`` (2,) [m; own
-        frame at k] comes within an active obstacle's radius of the first step."""
+        frame at k] comes within an active obstacle's radius of the first step, widened by
+        ``extra_m`` [m]."""
         on = self.active > 0.5
         if not on.any():
             return False
         origin = np.zeros((int(on.sum()), 2))
         gap = segment_segment_distance(origin, origin + target[None, :], self.pos[on, 0], self.ext[on])
-        return bool(np.any(gap < self.radius[on, 0]))
+        return bool(np.any(gap < self.radius[on, 0] + extra_m))
 
 
 class ObstacleView:
@@ -110,7 +114,7 @@ class ObstacleView:
     def ahead(self, k: int, q_own: np.ndarray, news: list[Broadcast], hold_age: int) -> ObstaclesAhead:
         """The obstacles in reach at k (module docstring) from the own configuration ``q_own``
         (4,) [earth frame] and the freshest state of each moving obstacle heard (``news``)."""
-        sc, p, slots = self.scenario, self.scenario.horizon, self.slots
+        p, slots = self.scenario.horizon, self.slots
         z = float(q_own[2])
         own = np.asarray(q_own[:2], dtype=float)
         st = self.static
@@ -122,17 +126,16 @@ class ObstacleView:
         exts = [st.ext[n] for n in near]
         radii = [np.full(p, st.r[n] + self.d_safe + st.uncertainty[n]) for n in near]
         heard = [b for b in news if b.vehicle in self.moving]
-        if heard:
-            q, future = predict_aged_many(heard, k, p, hold_age)
+        if heard:  # an obstacle does not stop when its news does: no hold, its deviation bound grows instead
+            q, future = predict_aged_many(heard, k, p, k + 2)  # every age is at most k + 1
             track = np.concatenate([q[:, None, :3], q[:, None, :3] + np.cumsum(future[:, :, :3], axis=1)], axis=1)
             for b, t in zip(heard, track, strict=True):
                 m = self.moving[b.vehicle]
                 lo, hi = (t[0, 2] + m.lo, t[0, 2] + m.hi) if m.sphere else (m.lo, m.hi)
                 gap = float(np.hypot(*(t[0, :2] - own)))
-                if gap >= self.moving_reach[b.vehicle] or not lo - self.z_margin <= z <= hi + self.z_margin:
+                grow = m.deviation_m((k - b.k) + np.arange(1, p + 1), moving=bool(np.any(b.plan[0, :2])))
+                if gap - grow[-1] >= self.moving_reach[b.vehicle] or not lo - self.z_margin <= z <= hi + self.z_margin:
                     continue
-                since = (k - b.k) + np.arange(1, p + 1)
-                grow = np.minimum(m.turn_m * since, sc.options.uncertainty_cap_m)
                 gaps.append(gap - m.radius_m)
                 paths.append(t[:, :2])
                 exts.append(np.zeros(2))

@@ -20,7 +20,8 @@ others_u         (n, p, 4)  l's inputs over the horizon (only with ``collision: 
 Constraints ``g`` in order: rate (p x 4, linear), contraction (p), collision (n or n x p).
 
 **robust** (SPEC 7). ``x = [U, a, s, t (p)]`` and, for the recovery stage, ``sigma (p)`` after
-them (``2 p`` with obstacles: the vehicles' rows' slacks, then the obstacles'); ``t_h >= 0``
+them (``2 p + 1`` with obstacles: the vehicles' rows' slacks, the obstacles', then the obstacles'
+look-ahead's); ``t_h >= 0``
 relaxes the contraction row h by an exact penalty (``W_CONTRACTION t_h`` in the cost, zero
 whenever (25d) can be met), ``sigma_h >= 0`` every collision row of step h (``W_SEPARATION
 sigma_h``: the recovery stage restores separation as fast as the limits allow).
@@ -35,7 +36,14 @@ others_pos       (n, p+1, 2)   l's predicted horizontal position at k..k+p [m; i
 others_r         (n, p)        the collision radius against l over step h: ``d_safe +
                                horizon_margin_m`` plus the uncertainty of l's position [m]
 others_active    (n,)          1 for a vehicle of the collision set, 0 for an empty slot
+v_prev           (4,)          flown (SPEC 11): the velocity flown over k-1 [normalised; body frame]
+drift            (4,)          flown: the drift the world adds a sample [m; own frame at k, yaw 0]
 ===============  ============  ==================================================================
+
+With ``flown`` (SPEC 11) the plan ``U`` is the commands, and wherever the own motion enters (the
+formation update, the effort, the own path) it is what the vehicle flies for them
+(:func:`ndmpc.model.symbolic.flown_motion`: the velocity loop's lag and the drift); the rate
+rows and the consistency term stay on the commands, which the plant's limits bound.
 
 The robust formulation measures the formation errors in the formation's frame (V0's heading
 less each vehicle's composed yaw offset, :func:`formation_error`), not the follower's, and its
@@ -65,7 +73,14 @@ import casadi as ca
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.control.layout import ProblemLayout, ProblemShape, parameter_slices, problem_shape, step_change_m
+from ndmpc.control.layout import (
+    ProblemLayout,
+    ProblemShape,
+    braking,
+    parameter_slices,
+    problem_shape,
+    step_change_m,
+)
 from ndmpc.model import symbolic as sym
 
 # |e| is evaluated as sqrt(|e|^2 + eps) so that its derivative exists at e = 0; there the
@@ -111,6 +126,7 @@ def agent_terms(
     u_prev_plan: ca.SX | None,
     contraction_slack: ca.SX | None = None,
     frame_angles: list[ca.SX] | None = None,
+    motion: ca.SX | None = None,
 ) -> tuple[ca.SX, list[ca.SX], list[ca.SX]]:
     """Cost (24) and constraints (25d), (25g) of one agent over the horizon.
 
@@ -119,7 +135,8 @@ def agent_terms(
     in a centralised problem), ``u_applied`` (4,), ``u_prev_plan`` (4, p-1) or None for p = 1;
     ``contraction_slack`` (p,) the robust formulation's ``t``, subtracted from row h;
     ``frame_angles`` (p of them): the error measured in the formation's frame
-    (:func:`formation_error`), not the follower's.
+    (:func:`formation_error`), not the follower's; ``motion`` (4, p): what the vehicle flies for
+    ``U`` (SPEC 11), in the formation update and the effort (None: ``U`` itself, SPEC 1).
 
     Returns the cost, the rate-constraint rows (each (4,), bounded by ``+-Ts^2 a_max``) and
     the contraction rows (each scalar, ``<= 0``).
@@ -133,13 +150,14 @@ def agent_terms(
     a_h = a  # a[h-1] = S^(h-1) a
     for h in range(p_h):
         u_h = U[:, h]
+        m_h = u_h if motion is None else motion[:, h]  # how the vehicle moves over step h
         d_psi = d[3]
         # effort term: the paper's mu |u|^2, or (option) relative to the leader's input
         if scenario.effort_reference == "leader":
-            effort = u_h - sym.rotate_body_to_earth(d_psi, u_lead[:, h])
+            effort = m_h - sym.rotate_body_to_earth(d_psi, u_lead[:, h])
         else:
-            effort = u_h
-        d = sym.formation_update(d, u_h, u_lead[:, h])  # d[k+h+1|k]
+            effort = m_h
+        d = sym.formation_update(d, m_h, u_lead[:, h])  # d[k+h+1|k]
         e = formation_error(d, d_des, frame_angles[h]) if frame_angles is not None else d - d_des
         f += rho[0] * e[0] ** 2 + rho[1] * e[1] ** 2 + rho[2] * e[2] ** 2
         f += rho[3] * ca.sin(e[3] / 2) ** 2
@@ -162,7 +180,23 @@ def agent_terms(
     # middle of its range makes the optimum regular; it changes the cost by at most
     # S_REGULARISATION * s_max^2 / 4 and leaves U's optimum unchanged to solver tolerance.
     f += S_REGULARISATION * ca.sumsqr(s - scenario.safety.s_max / 2)
+    if motion is not None:  # flown: where the heading stops, not only where the horizon ends
+        f += rho[3] * ca.sin((e[3] + yaw_stop(scenario, motion[3, p_h - 1])) / 2) ** 2
     return f, g_rate, g_contr
+
+
+def yaw_stop(scenario: Scenario, w: ca.SX) -> ca.SX:
+    """How much further the heading turns after the horizon's end, turning at ``w`` [rad per
+    sample] there, if the yaw command brakes at its rate limit from then on and the loop lags
+    it (SPEC 11): ``w |w| / (2 du_max_psi)`` plus the lag's ``T / Ts`` samples of ``w`` [rad]
+    (``|w|`` smoothed at 0). The flown cost weighs the heading error there too: a horizon of p
+    samples sees a yaw turn's end only once it is too late to brake it (a vehicle at the yaw rate
+    limit needs 15 samples to stop at the paper's limits, and a lagging loop more: without it the
+    headings overshot by half a radian and oscillated for minutes). The sign: turning positive
+    lowers ``d_psi = psi_leader - psi_own``."""
+    du = float(scenario.du_max[3])
+    lag = float(scenario.modelled_lag_s[3]) / scenario.sample_time_s
+    return -(w * ca.sqrt(w**2 + 1e-12) / (2.0 * du) + lag * w)
 
 
 def formation_error(d: ca.SX, d_des: ca.SX, angle: ca.SX) -> ca.SX:
@@ -229,9 +263,11 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
         return P[slices[name]]
 
     u_prev_plan = ca.reshape(par("u_prev_plan"), 4, p_h - 1) if p_h > 1 else None
+    # the own motion: the commands themselves (SPEC 1), or what the vehicle flies for them (SPEC 11)
+    motion = sym.flown_motion(U, par("v_prev"), par("drift"), scenario.velocity_alpha) if shape.flown else U
     angles = root_d = None
     if shape.robust:
-        root_d = root_displacements(U, par("root_d0"), ca.reshape(par("u_root"), 4, p_h))
+        root_d = root_displacements(motion, par("root_d0"), ca.reshape(par("u_root"), 4, p_h))
         angles = formation_angles(root_d, par("root_des"))
     f, g_rate, g_contr = agent_terms(
         scenario,
@@ -245,11 +281,12 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
         u_prev_plan,
         contraction_slack=t,
         frame_angles=angles,
+        motion=None if motion is U else motion,
     )
     if shape.robust:
         f += W_CONTRACTION * ca.sum1(t) + W_SLACK_CURVATURE * ca.sumsqr(t)
         f += par("root_on") * scenario.options.root_weight * tracking_cost(scenario, root_d, par("root_des"), angles)
-        g_coll = robust_collision_rows(scenario, shape, U, par, sigma) if n_others + shape.n_obstacles else []
+        g_coll = robust_collision_rows(scenario, shape, motion, par, sigma) if n_others + shape.n_obstacles else []
         if sigma is not None:
             f += W_SEPARATION * ca.sum1(sigma) + W_SLACK_CURVATURE * ca.sumsqr(sigma)
     else:
@@ -317,8 +354,11 @@ def own_positions(U: ca.SX) -> list[ca.SX]:
     return track
 
 
-def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par, sigma: ca.SX | None) -> list[ca.SX]:
-    """The robust formulation's collision rows (each ``>= 0``), l by l and step by step:
+def robust_collision_rows(
+    scenario: Scenario, shape: ProblemShape, motion: ca.SX, par, sigma: ca.SX | None
+) -> list[ca.SX]:
+    """The robust formulation's collision rows (each ``>= 0``) for the own ``motion`` (4, p)
+    (the plan, or what the vehicle flies for it: SPEC 11), l by l and step by step:
     ``|M| - L/2 - r_lh (+ sigma_h)``, the segment between samples h-1 and h kept clear (module
     docstring), against l's predicted path ``others_pos`` with radius ``others_r``.
 
@@ -334,17 +374,18 @@ def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par
     vehicle pressed against a wall by a place behind it could then slide along the wall only
     where the pull along it exceeds half the push into it (seen: stuck at a slanted wall's end);
     this bound costs a sliding vehicle about ``(L + delta)^2 / 8r`` of room, not ``L/2``. Its
-    look-ahead row takes the segment's point nearest the horizon's end as the point that
-    moves."""
+    look-ahead row asks that the vehicle can still brake before the whole segment
+    (:func:`obstacle_lookahead`)."""
     n, p_h = shape.n_others, shape.horizon
     slots = n + shape.n_obstacles
     pos = ca.reshape(par("others_pos"), 2 * (p_h + 1), slots)  # column l: x0, y0, x1, y1, ...
     radius = ca.reshape(par("others_r"), p_h, slots)
     active = par("others_active")
     ext = ca.reshape(par("obstacles_ext"), 2, shape.n_obstacles) if shape.n_obstacles else None
-    own = own_positions(U)
+    own = own_positions(motion)
     lookahead = scenario.options.lookahead_samples
     delta = step_change_m(scenario)
+    brake = braking(scenario)
     rows = []
     for l in range(slots):
         rel = [pos[2 * h : 2 * h + 2, l] - own[h] for h in range(p_h + 1)]
@@ -368,10 +409,12 @@ def robust_collision_rows(scenario: Scenario, shape: ProblemShape, U: ca.SX, par
                 )
                 rows.append(active[l] * (row if sigma is None else row + sigma[p_h + h - 1]))
         if lookahead:
-            start = rel[p_h] if e is None else rel[p_h] + _segment_t(-rel[p_h], e) * e
-            row = lookahead_distance(start, rel[p_h] - rel[p_h - 1], lookahead) - radius[p_h - 1, l]
-            if sigma is not None:
-                row = row + sigma[p_h - 1 + (p_h if e is not None else 0)]
+            if e is None:  # a vehicle: the exact distance to the straight relative path
+                row = lookahead_distance(rel[p_h], rel[p_h] - rel[p_h - 1], lookahead) - radius[p_h - 1, l]
+            else:  # an obstacle: the whole segment (a wall) against every sample of that path
+                row = obstacle_lookahead(rel[p_h], rel[p_h] - rel[p_h - 1], e, radius[p_h - 1, l], brake)
+            if sigma is not None:  # a vehicle's shares its last step's slack; an obstacle's has its own
+                row = row + (sigma[p_h - 1] if e is None else sigma[2 * p_h])
             rows.append(active[l] * row)
     return rows
 
@@ -380,6 +423,30 @@ def _segment_t(w: ca.SX, e: ca.SX) -> ca.SX:
     """Where along the segment ``e`` (2,) the point ``w`` (2,) (relative to its first end) is
     nearest, in 0..1 (0 for a point: ``e = 0``)."""
     return ca.fmin(1, ca.fmax(0, ca.dot(w, e) / (ca.sumsqr(e) + _DIST_EPS)))
+
+
+def obstacle_lookahead(start: ca.SX, step: ca.SX, e: ca.SX, r: ca.SX, brake: tuple[float, float]) -> ca.SX:
+    """The look-ahead row of an obstacle slot (``>= 0``: clear): whether the vehicle, at the
+    horizon's end, can still brake before the obstacle. With ``c`` the obstacle's nearest point
+    to the vehicle there (its whole segment, from ``start`` (2,), the point of its path at the
+    horizon's end seen from the vehicle, along ``e`` (2,)), ``d`` its distance and ``v`` the
+    vehicle's speed towards it (``step`` (2,) is the obstacle's relative step: its own motion
+    less the vehicle's), the row is
+
+        d - r - v+^2 / (2 du) - lag v+         (v+ = max(0, v), smoothed)
+
+    the room left once the approach is braked at the rate limit ``du`` through a loop lagging
+    ``lag`` samples (``brake``, :func:`ndmpc.control.layout.braking`). It grows with the
+    distance and shrinks with the approach speed, so no relaxed solve gains by speeding up (a
+    row on points sampled along the straight path did: their spacing grew with the speed, and a
+    recovery solve flew through a wall faster to spread them). A vehicle sliding along a wall
+    approaches it at 0."""
+    du, lag = brake
+    near = start + _segment_t(-start, e) * e  # the obstacle's nearest point, from the vehicle
+    d = ca.sqrt(ca.sumsqr(near) + _DIST_EPS)
+    v = -ca.dot(step, near) / d  # the vehicle's speed towards it
+    approach = 0.5 * (v + ca.sqrt(v**2 + _DIST_EPS))
+    return d - r - approach**2 / (2.0 * du) - lag * approach
 
 
 def lookahead_distance(start: ca.SX, step: ca.SX, samples: int) -> ca.SX:

@@ -47,6 +47,9 @@ class OthersAhead:
     ids : the vehicles in the slots, nearest first.
     neighbours : the size of the collision set (before the slots' limit).
     dropped : members left out for want of slots.
+    obstacles : robust with obstacles: how many were in reach (SPEC 9).
+    ext : (n, 2) each slot's segment (0 for a vehicle or a disc) [m; own frame]; None without obstacles.
+    obstacles_dropped : obstacles in reach left out for want of slots.
     """
 
     pos: np.ndarray
@@ -57,12 +60,14 @@ class OthersAhead:
     dropped: int
     obstacles: int = 0
     ext: np.ndarray | None = None
+    obstacles_dropped: int = 0
 
     def with_obstacles(self, view) -> OthersAhead:
         """These vehicles' slots followed by the obstacle slots of ``view``
         (:class:`ndmpc.control.obstacles.ObstaclesAhead`): the problem's rows treat both alike;
-        ``obstacles`` counts those in reach, ``ext`` (n, 2) holds each slot's segment (0 for a
-        vehicle or a disc; :func:`ndmpc.control.problem.robust_collision_rows`)."""
+        ``obstacles`` counts those in reach and ``obstacles_dropped`` those left out for want of
+        slots, ``ext`` (n, 2) holds each slot's segment (0 for a vehicle or a disc;
+        :func:`ndmpc.control.problem.robust_collision_rows`)."""
         return OthersAhead(
             np.concatenate([self.pos, view.pos]),
             np.concatenate([self.radius, view.radius]),
@@ -72,6 +77,7 @@ class OthersAhead:
             self.dropped,
             view.in_reach,
             np.concatenate([np.zeros((self.pos.shape[0], 2)), view.ext]),
+            view.dropped,
         )
 
 

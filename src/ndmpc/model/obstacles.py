@@ -5,8 +5,8 @@ Every obstacle is seen horizontally, as the vehicles see each other: the points 
 of a segment (:func:`ndmpc.config.obstacle_segment`: a disc for a cylinder or a sphere's widest
 section, a capsule for a wall), which matters to a vehicle whose altitude is within its vertical
 extent. The clearance the
-flight reports (:func:`clearances`) is the true distance to the surface: horizontal inside a
-cylinder's or a wall's extent, three-dimensional to a sphere and beyond an extent's ends.
+flight reports (:func:`clearances`) is the true distance to the solid, in three dimensions, at
+the samples and between them.
 
 Moving obstacles follow their ``path`` (linear between timed points, the last one held), so
 between two samples each moves on a straight segment, as a vehicle does.
@@ -15,6 +15,7 @@ between two samples each moves on a straight segment, as a vehicle does.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -104,8 +105,8 @@ def segment_segment_distance(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, ext:
 
 @dataclass(frozen=True)
 class MovingObstacle:
-    """One moving obstacle as the agents know it from the scenario: its shape, not its path
-    (its state comes over the network).
+    """One moving obstacle as the agents know it from the scenario: its shape and how its path
+    turns, not where on it it is (its state comes over the network).
 
     Attributes
     ----------
@@ -114,8 +115,13 @@ class MovingObstacle:
     sphere : a sphere (its extent follows its centre's z) or a cylinder.
     lo, hi : a cylinder's vertical extent, a sphere's relative to its centre [m].
     uncertainty_m : its declared ``uncertainty_m`` [m].
-    turn_m : the largest change of its velocity at a point of its path [m per sample], which
-        bounds how far a constant-velocity prediction can be off per sample after it.
+    turn_m : the largest change of its velocity at an inner point of its path [m per sample]
+        (0 on a straight path).
+    start_m, stop_m : its speed along its first and its last piece [m per sample]: the change
+        of velocity when it sets off, and when it stops at its path's end.
+    every : the fewest samples between two points of its path (its velocity changes at most
+        this often).
+    speed : its top horizontal speed [m per sample].
     """
 
     sender: int
@@ -125,6 +131,23 @@ class MovingObstacle:
     hi: float
     uncertainty_m: float
     turn_m: float
+    start_m: float = 0.0
+    stop_m: float = 0.0
+    every: int = 1
+    speed: float = 0.0
+
+    def deviation_m(self, since: np.ndarray, *, moving: bool = True) -> np.ndarray:
+        """How far from a constant-velocity prediction made ``since`` samples ago (any shape of
+        integers >= 0) the obstacle can be [m], measured ``moving`` (else at rest: before it
+        sets off). Each change of velocity adds its size a sample from then on: setting off or
+        stopping at most once (``start_m`` at rest, ``stop_m`` moving), turning at most
+        ``turn_m`` every ``every`` samples, so on an arc the error grows with ``since`` squared
+        (its corners passed one after another); never more than twice its top speed a sample."""
+        n = np.asarray(since, dtype=float)
+        corners = np.ceil(n / self.every)  # inner corners passed, the first at once
+        turns = self.turn_m * (corners * n - self.every * corners * (corners - 1) / 2)
+        ends = (self.stop_m if moving else self.start_m) * n
+        return np.minimum(turns + ends, 2.0 * self.speed * n)
 
 
 def moving_obstacles(scenario: Scenario) -> list[MovingObstacle]:
@@ -132,18 +155,27 @@ def moving_obstacles(scenario: Scenario) -> list[MovingObstacle]:
     out = []
     for j, n in enumerate(scenario.moving_obstacles):
         ob = scenario.obstacles[n]
-        velocities = [np.zeros(len(ob.path[0].at))]
-        for a, b in zip(ob.path, ob.path[1:], strict=False):
-            velocities.append((np.asarray(b.at) - np.asarray(a.at))[:2] / (b.step - a.step))
-        velocities.append(np.zeros(2))
-        turn = max(float(np.linalg.norm(v1[:2] - v0[:2])) for v0, v1 in itertools.pairwise(velocities))
+        pieces = [(np.asarray(b.at) - np.asarray(a.at))[:2] / (b.step - a.step) for a, b in itertools.pairwise(ob.path)]
+        turn = max((float(np.linalg.norm(v1 - v0)) for v0, v1 in itertools.pairwise(pieces)), default=0.0)
+        speeds = [float(np.linalg.norm(v)) for v in pieces] or [0.0]
+        every = min((b.step - a.step for a, b in itertools.pairwise(ob.path)), default=1)
         if ob.kind == "sphere":
             lo, hi = -float(ob.radius_m), float(ob.radius_m)
         else:
             lo, hi = obstacle_extent(ob)
         out.append(
             MovingObstacle(
-                OBSTACLE_ID_BASE + j, float(ob.radius_m), ob.kind == "sphere", lo, hi, ob.uncertainty_m, turn
+                OBSTACLE_ID_BASE + j,
+                float(ob.radius_m),
+                ob.kind == "sphere",
+                lo,
+                hi,
+                ob.uncertainty_m,
+                turn,
+                speeds[0],
+                speeds[-1],
+                int(every),
+                max(speeds),
             )
         )
     return out
@@ -192,45 +224,84 @@ def clearances(scenario: Scenario, q: np.ndarray) -> np.ndarray:
     over the segment to the next sample folded into the earlier one, ``q`` (K + 1, N, 4) the
     vehicles' configurations [m; earth frame] (+inf without obstacles; negative: inside one).
 
-    Between samples both the vehicle and a moving obstacle move on straight segments. For a
-    disc the horizontal distance is least at the closest point of the relative segment, where
-    the vertical part is taken too (exact for a sphere, and for a cylinder whose extent the
-    vehicle is within); for a wall, the least distance between the vehicle's segment and the
-    wall's, at the lower of the vehicle's two heights."""
+    Exact in three dimensions for every kind (:func:`solid_distance`: a sphere, a finite
+    cylinder, a wall's capsule between its bottom and top), at the samples and between them:
+    between two samples the vehicle and a moving obstacle move on straight segments, and the
+    signed distance to a convex solid is convex along a segment, so its least value there is
+    found by a golden-section search (:func:`segment_least`), run only where the segment could
+    come closer than what is already known (the distance is 1-Lipschitz)."""
     K1, N = q.shape[:2]
     out = np.full((K1, N), np.inf)
     if not scenario.obstacles:
         return out
     world = ObstacleWorld(scenario)
     for n, ob in enumerate(scenario.obstacles):
-        if ob.kind == "wall":
-            ax, ay, bx, by, r = obstacle_segment(ob)
-            a, ext = np.array([ax, ay]), np.array([bx - ax, by - ay])
-            horizontal = point_segment_distance(q[..., :2] - a, ext) - r
-            out = np.minimum(out, _with_height(ob, horizontal, q[..., 2]))
-            if K1 > 1:
-                between = segment_segment_distance(q[:-1, :, :2], q[1:, :, :2], a, ext) - r
-                out[:-1] = np.minimum(out[:-1], _with_height(ob, between, np.minimum(q[:-1, :, 2], q[1:, :, 2])))
-            continue
         if ob.moving:
             j = scenario.moving_obstacles.index(n)
-            centre = np.broadcast_to(world.track[:K1, j][:, None, :], (K1, N, 3))
+            anchor = world.track[:K1, j][:, None, :]
         else:
-            z = ob.center[2] if ob.kind == "sphere" else 0.0
-            centre = np.broadcast_to(np.array([ob.center[0], ob.center[1], z]), (K1, N, 3))
-        r = float(ob.radius_m)
-        rel = q[..., :3] - centre  # (K1, N, 3)
-        out = np.minimum(out, _gap(ob, rel, r))
+            ax, ay = obstacle_segment(ob)[:2]
+            anchor = np.array([ax, ay, ob.center[2] if ob.kind == "sphere" else 0.0])[None, None, :]
+        rel = q[..., :3] - anchor  # (K1, N, 3): the vehicle seen from the obstacle's anchor
+
+        def gap(points: np.ndarray, ob: Obstacle = ob) -> np.ndarray:
+            return solid_distance(ob, points)
+
+        at = gap(rel)
+        out = np.minimum(out, at)
         if K1 > 1:
-            a, chord = rel[:-1], rel[1:] - rel[:-1]
-            dims = slice(None) if ob.kind == "sphere" else slice(0, 2)
-            w = np.clip(
-                -np.einsum("knc,knc->kn", a[..., dims], chord[..., dims])
-                / np.maximum(np.einsum("knc,knc->kn", chord[..., dims], chord[..., dims]), 1e-300),
-                0,
-                1,
-            )
-            out[:-1] = np.minimum(out[:-1], _gap(ob, a + w[..., None] * chord, r))
+            out[:-1] = np.minimum(out[:-1], segment_least(gap, rel[:-1], rel[1:], at[:-1], at[1:], out[:-1]))
+    return out
+
+
+def solid_distance(ob: Obstacle, rel: np.ndarray) -> np.ndarray:
+    """Signed distance [m] from points ``rel`` (..., 3) to obstacle ``ob``'s solid (negative
+    inside), the points relative to its anchor: a sphere's or a cylinder's centre (a cylinder's
+    z from 0, its extent ``z_m`` absolute), a wall's first end (z from 0)."""
+    r = float(obstacle_segment(ob)[4])
+    if ob.kind == "sphere":
+        return np.linalg.norm(rel, axis=-1) - r
+    if ob.kind == "wall":
+        ax, ay, bx, by, _ = obstacle_segment(ob)
+        horizontal = point_segment_distance(rel[..., :2], np.array([bx - ax, by - ay])) - r
+    else:
+        horizontal = np.linalg.norm(rel[..., :2], axis=-1) - r
+    lo, hi = obstacle_extent(ob)
+    dz = np.maximum(lo - rel[..., 2], rel[..., 2] - hi)  # negative within the extent
+    outside = np.hypot(np.maximum(horizontal, 0.0), np.maximum(dz, 0.0))
+    return np.where((horizontal <= 0) & (dz <= 0), np.maximum(horizontal, dz), outside)
+
+
+GOLDEN_STEPS = 60  #: golden-section steps of :func:`segment_least`: the interval shrinks by 0.618^60, 3e-13
+
+
+def segment_least(f, a: np.ndarray, b: np.ndarray, fa: np.ndarray, fb: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """The least of a convex ``f`` (points (..., 3) -> values (...)) over each segment from
+    ``a`` to ``b`` (..., 3), given its ends' values ``fa``, ``fb``; where even a 1-Lipschitz
+    function could not come below ``known`` on the segment, the ends' least is returned without
+    searching (``known`` (...) what is already known to be lower)."""
+    least = np.minimum(fa, fb)
+    chord = b - a
+    length = np.linalg.norm(chord, axis=-1)
+    search = (0.5 * (fa + fb - length) < np.minimum(least, known)) & (length > 0)
+    if not search.any():
+        return least
+    a, chord = a[search], chord[search]
+    lo, hi = np.zeros(a.shape[0]), np.ones(a.shape[0])
+    g = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = hi - g, lo + g
+    fc, fd = f(a + c[:, None] * chord), f(a + d[:, None] * chord)
+    for _ in range(GOLDEN_STEPS):
+        left = fc < fd  # the least lies in [lo, d]
+        hi, lo = np.where(left, d, hi), np.where(left, lo, c)
+        d_new, c_new = np.where(left, c, lo + g * (hi - lo)), np.where(left, hi - g * (hi - lo), d)
+        f_keep = np.where(left, fc, fd)
+        moved = np.where(left, c_new, d_new)
+        f_moved = f(a + moved[:, None] * chord)
+        fc, fd = np.where(left, f_moved, f_keep), np.where(left, f_keep, f_moved)
+        c, d = c_new, d_new
+    out = least.copy()
+    out[search] = np.minimum(least[search], np.minimum(fc, fd))
     return out
 
 
@@ -238,25 +309,10 @@ def surface_gap(ob: Obstacle, points: np.ndarray) -> np.ndarray:
     """Distance from ``points`` (..., 3) [m; earth frame] to a static obstacle's surface at its
     first point (negative inside), as :func:`clearances` measures it at a sample."""
     points = np.asarray(points, dtype=float)
+    at = ob.center if ob.center is not None else (ob.path[0].at if ob.path else None)
     if ob.kind == "wall":
-        ax, ay, bx, by, r = obstacle_segment(ob)
-        horizontal = point_segment_distance(points[..., :2] - np.array([ax, ay]), np.array([bx - ax, by - ay])) - r
-        return _with_height(ob, horizontal, points[..., 2])
-    at = ob.center if ob.center is not None else ob.path[0].at
-    centre = np.array([at[0], at[1], at[2] if ob.kind == "sphere" else 0.0])
-    return _gap(ob, points - centre, float(ob.radius_m))
-
-
-def _with_height(ob: Obstacle, horizontal: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """A cylinder's or a wall's clearance from its horizontal part and the vehicle's height."""
-    lo, hi = obstacle_extent(ob)
-    dz = np.maximum(np.maximum(lo - z, 0.0), z - hi)
-    return np.where(dz > 0, np.hypot(np.maximum(horizontal, 0.0), dz), horizontal)
-
-
-def _gap(ob: Obstacle, rel: np.ndarray, r: float) -> np.ndarray:
-    """Distance to the surface of a disc obstacle at relative positions ``rel`` (..., 3)
-    (vehicle less the centre; a cylinder's z relative to 0)."""
-    if ob.kind == "sphere":
-        return np.linalg.norm(rel, axis=-1) - r
-    return _with_height(ob, np.linalg.norm(rel[..., :2], axis=-1) - r, rel[..., 2])
+        ax, ay = obstacle_segment(ob)[:2]
+        anchor = np.array([ax, ay, 0.0])
+    else:
+        anchor = np.array([at[0], at[1], at[2] if ob.kind == "sphere" else 0.0])
+    return solid_distance(ob, points - anchor)

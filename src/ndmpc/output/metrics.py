@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ndmpc.config import Scenario
+from ndmpc.control.advice import narrow_gaps
 from ndmpc.control.policy import MODES
 from ndmpc.model import horizontal_separations, wrap_angle
 from ndmpc.model.obstacles import clearances
@@ -39,11 +41,43 @@ def count_violations(u: np.ndarray, u_max: np.ndarray, du_max: np.ndarray) -> di
     return {"box": box, "rate": rate}
 
 
-def reform_step(position_m: np.ndarray, yaw_rad: np.ndarray) -> int | None:
-    """The first sample from which a follower stays in place (:data:`IN_PLACE_POSITION_M`,
-    :data:`IN_PLACE_YAW_RAD`) to the end of the flight, from its errors (K+1,) [m], [rad];
-    None when it is not in place at the end."""
-    inside = (np.asarray(position_m) < IN_PLACE_POSITION_M) & (np.asarray(yaw_rad) < IN_PLACE_YAW_RAD)
+def in_place_band(scenario: Scenario) -> tuple[float, float]:
+    """How close to its place a follower must be to be in place, ``(position [m], heading
+    [rad])``: :data:`IN_PLACE_POSITION_M` and :data:`IN_PLACE_YAW_RAD`, widened where the plant
+    moves a vehicle by what no controller within its limits can cancel at once (SPEC 11):
+
+    - gusts (``plant.wind.gust_mps`` = g): each sample the wind changes by ``g sqrt(1 - phi^2)``
+      per axis, seen by a vehicle a sample late and by its followers as its leader's motion the
+      worst delay later, and answered through the loop's lag and the rate limit, so two
+      deviations of it (horizontally, ``2 sqrt 2``) times the time to answer one, ``(1 +
+      worst delay) Ts + T_xy + g / a_max`` (``T_xy`` the plant's larger horizontal lag);
+    - localisation noise (``plant.noise``): two deviations of it (the vehicle goes where it is
+      told it is), ``2 sqrt 2 s`` and ``2 s_yaw``.
+
+    A mean wind, a bias and a lag add nothing: they can be estimated and cancelled (the flown
+    prediction, SPEC 11, does). Measured: 0.3 m/s gusts of 5 s keep V1 0.5-1.7 m from the
+    wind-free V0 (benchmarks/README.md), where 0.5 m would call it lost."""
+    pm, ts = scenario.plant, scenario.sample_time_s
+    position, yaw = IN_PLACE_POSITION_M, IN_PLACE_YAW_RAD
+    if pm.wind is not None and pm.wind.gust_mps > 0:
+        g = pm.wind.gust_mps
+        change = g * math.sqrt(1.0 - math.exp(-2.0 * ts / pm.wind.gust_time_s))
+        lag = 0.0 if pm.velocity_lag_s is None else max(pm.velocity_lag_s[:2])
+        seen = (1 + scenario.worst_delay) * ts
+        position += 2.0 * math.sqrt(2.0) * change * (seen + lag + g / min(scenario.limits.a_max[:2]))
+    if pm.noise is not None:
+        position += 2.0 * math.sqrt(2.0) * pm.noise.position_m
+        yaw += 2.0 * pm.noise.yaw_rad
+    return position, yaw
+
+
+def reform_step(
+    position_m: np.ndarray, yaw_rad: np.ndarray, band: tuple[float, float] = (IN_PLACE_POSITION_M, IN_PLACE_YAW_RAD)
+) -> int | None:
+    """The first sample from which a follower stays in place (within ``band``, by default
+    :data:`IN_PLACE_POSITION_M`, :data:`IN_PLACE_YAW_RAD`: :func:`in_place_band`) to the end of
+    the flight, from its errors (K+1,) [m], [rad]; None when it is not in place at the end."""
+    inside = (np.asarray(position_m) < band[0]) & (np.asarray(yaw_rad) < band[1])
     if inside.size == 0 or not inside[-1]:
         return None
     outside = np.flatnonzero(~inside)
@@ -67,8 +101,9 @@ def compute_metrics(record: FlightRecord, scenario: Scenario, *, wall_s: float) 
     e_pos = np.linalg.norm(e[..., :3], axis=-1)  # (K+1, N)
     e_yaw = np.abs(e[..., 3])
     final = {}
+    band = in_place_band(scenario)
     for n, vid in enumerate(record.ids[1:]):
-        step = reform_step(e_pos[:, n], e_yaw[:, n])
+        step = reform_step(e_pos[:, n], e_yaw[:, n], band)
         final[str(int(vid))] = {
             "leader": int(record.leaders[n + 1]),
             "position_m": float(np.max(e_pos[window, n])),
@@ -121,9 +156,10 @@ def obstacle_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]
     vehicle's centre to an obstacle's surface over the flight, its samples and the segments
     between them (:func:`ndmpc.model.obstacles.clearances`; a vehicle is safe while it is at
     least ``d_safe / 2``, its own radius), its sample, the same per vehicle, and the samples
-    each agent flew detouring (the column behind V0), and the vehicles still detouring over the
+    each agent flew detouring (the column behind V0), the vehicles still detouring over the
     last 10 samples (``blocked_at_the_end``: stuck behind an obstacle, a dead end or V0's own path
-    through one; ``ndmpc check`` warns of the latter)."""
+    through one; ``ndmpc check`` warns of the latter), and the obstacles in reach left out of the
+    problems for want of slots (``dropped``, summed over samples, and by agent)."""
     K = record.steps
     c = clearances(scenario, record.q[: K + 1, 1:])
     worst = float(c.min()) if c.size else float("inf")
@@ -138,6 +174,12 @@ def obstacle_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]
             "clearance_m": {str(int(v)): float(c[:, n].min()) for n, v in enumerate(record.ids[1:])},
             "detour_samples": {str(int(v)): int(record.detour[:, n].sum()) for n, v in enumerate(record.ids[1:])},
             "blocked_at_the_end": stuck,
+            "dropped": int(record.obstacles_dropped.sum()),
+            "dropped_by_agent": {
+                str(int(v)): int(record.obstacles_dropped[:, n].sum())
+                for n, v in enumerate(record.ids[1:])
+                if record.obstacles_dropped[:, n].any()
+            },
         },
     }
 
@@ -159,6 +201,36 @@ def disturbance_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, A
         "localisation_rms_m": float(np.sqrt(np.mean(err**2))) if err.size else 0.0,
         "localisation_max_m": float(err.max()) if err.size else 0.0,
         "velocity_lag_s": list(lag) if lag is not None else None,
+        "margins": margin_metrics(record, scenario),
+    }
+
+
+def margin_metrics(record: FlightRecord, scenario: Scenario) -> dict[str, Any]:
+    """What the agents predicted and how far their margins were widened (SPEC 11): the
+    prediction (``flown`` or ``commanded``), the velocity loop they modelled [s], the tube of
+    the horizon's last step (``margin_m``: median and largest over the flight, and per agent)
+    [m; 0 where the agents keep SPEC 1's model]; and what the formation could not answer: the
+    passages on V0's path too narrow for the widest tube used (``too_narrow``,
+    :func:`ndmpc.control.advice.narrow_gaps`) and the samples whose wind was at least the
+    vehicles' speed less V0's (``wind_beyond_authority_samples``)."""
+    flown = np.isfinite(record.solve_ms)
+    m = np.where(flown, record.margin_m, np.nan)
+
+    def figures(values: np.ndarray) -> dict[str, float]:
+        v = values[np.isfinite(values)]
+        return {"median": float(np.median(v)) if v.size else 0.0, "max": float(v.max()) if v.size else 0.0}
+
+    widest = figures(m)["max"]
+    wind = np.linalg.norm(record.wind[: record.steps, :2], axis=1)
+    authority = float(min(scenario.limits.v_max[:2])) - max(abs(s.speed_mps) for s in scenario.leader.reference)
+    return {
+        "prediction": "flown" if scenario.flown else "commanded",
+        "modelled_lag_s": scenario.modelled_lag_s if scenario.flown else None,
+        "margin_m": figures(m),
+        "agents": {str(int(v)): figures(m[:, n]) for n, v in enumerate(record.ids[1:])},
+        # what the world did that the formation cannot answer, by name (SPEC 11)
+        "too_narrow": narrow_gaps(scenario, widest) if scenario.obstacles else [],
+        "wind_beyond_authority_samples": int(np.sum(wind >= authority)) if wind.size else 0,
     }
 
 
@@ -267,8 +339,27 @@ def summary(metrics: dict, out: Path) -> str:
         f"solve ms p50 {s['solve_ms']['p50']:.3f} p99 {s['solve_ms']['p99']:.3f}\n"
         + _faults_line(metrics)
         + _robust_line(metrics)
+        + _margin_line(metrics)
         + f"  artefacts in {out}/"
     )
+
+
+def _margin_line(metrics: dict) -> str:
+    """The flown prediction's line of :func:`summary` (SPEC 11; empty with SPEC 1's model), with
+    what the world did that the formation could not answer, by name."""
+    m = metrics.get("plant", {}).get("margins", {})
+    if m.get("prediction") != "flown":
+        return ""
+    widened = m["margin_m"]
+    out = f"  flown prediction: margins widened by {widened['median']:.2f} m (median), {widened['max']:.2f} m at most\n"
+    for sentence in m.get("too_narrow", []):
+        out += f"  TOO NARROW: {sentence}\n"
+    if m.get("wind_beyond_authority_samples"):
+        out += (
+            f"  WIND BEYOND AUTHORITY: for {m['wind_beyond_authority_samples']} samples the wind was at least what a "
+            f"vehicle flies less V0's speed\n"
+        )
+    return out
 
 
 def _obstacle_line(metrics: dict) -> str:

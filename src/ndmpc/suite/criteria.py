@@ -6,10 +6,12 @@ from its metrics and record: one function per question, and :func:`judge` for al
   sample or between two (``min_obstacle_clearance_m``, SPEC 9);
 - **no vehicle lost**: every follower (a dead agent's vehicle excepted: it hovers by design)
   is back in its place by the end of the flight: within 0.5 m and 0.3 rad over its last 10
-  samples (:data:`ndmpc.output.metrics.END_WINDOW`), or, over a faulty network, within a tenth
-  of its initial position error. How long it took is a figure of its own (``reform_s``: from
-  when every follower stayed in place), reported, not judged: a vehicle that re-forms late
-  but re-forms is not lost, and a verdict on the edge of a window would flip on round-off;
+  samples (:data:`ndmpc.output.metrics.END_WINDOW`), widened in a world of gusts and noise by
+  what it moves a vehicle before it can answer (:func:`ndmpc.output.metrics.in_place_band`), or,
+  over a faulty network, within a tenth of its initial position error. How long it took is a
+  figure of its own (``reform_s``: from when every follower stayed in place), reported, not
+  judged: a vehicle that re-forms late but re-forms is not lost, and a verdict on the edge of
+  a window would flip on round-off;
 - **within limits**: no box or rate violation in the applied inputs;
 - **rarely desperate**: under 1 % of the solves end in the last resort.
 """
@@ -21,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from ndmpc.config import Scenario
-from ndmpc.output.metrics import IN_PLACE_POSITION_M, IN_PLACE_YAW_RAD
+from ndmpc.output.metrics import IN_PLACE_POSITION_M, IN_PLACE_YAW_RAD, in_place_band
 from ndmpc.output.record import FlightRecord
 
 FINAL_POSITION_M = IN_PLACE_POSITION_M
@@ -48,13 +50,14 @@ def faulty_network(scenario: Scenario) -> bool:
 def lost_vehicles(metrics: dict[str, Any], scenario: Scenario) -> list[int]:
     """The followers that did not reach their place (module docstring), dead agents excepted."""
     faulty = faulty_network(scenario)
+    position, yaw = in_place_band(scenario)
     lost = []
     for vid, e in metrics["final_error"].items():
         if int(vid) in scenario.faults.dead_agents:
             continue
         pos = e["end_position_m"]
-        near = pos < FINAL_POSITION_M or (faulty and pos < FAULTY_FRACTION * e["initial_position_m"])
-        if not (near and e["end_yaw_rad"] < FINAL_YAW_RAD):
+        near = pos < position or (faulty and pos < FAULTY_FRACTION * e["initial_position_m"])
+        if not (near and e["end_yaw_rad"] < yaw):
             lost.append(int(vid))
     return lost
 

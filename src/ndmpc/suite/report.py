@@ -1,6 +1,6 @@
 """What a suite leaves in its output folder: the table (``suite.csv``, ``suite.json``), the
-robustness map (``robustness_map.png``: success over delay x loss, and over N) and the errors
-along the leader tree of its deepest formations (``string_stability.png``)."""
+robustness map (``robustness_map.png``: success over delay x loss, over N, and over wind x
+lag) and the errors along the leader tree of its deepest formations (``string_stability.png``)."""
 
 from __future__ import annotations
 
@@ -102,7 +102,7 @@ def _cell(value: Any) -> Any:
 
 def robustness_map(rows: list[dict[str, Any]], path: Path) -> None:
     """Left: the fraction of flights that passed for each (delay, loss) met; middle: over N;
-    right: over the plant's disturbances (wind, gusts, lag, noise: SPEC 10)."""
+    right: over the plant's wind and lag (SPEC 10)."""
     fig, (ax_net, ax_n, ax_w) = plt.subplots(1, 3, figsize=(18, 4.8), gridspec_kw={"width_ratios": [4, 3, 3]})
     _disturbance_panel(ax_w, rows)
     taus = sorted({r["tau"] + r["jitter"] for r in rows})
@@ -140,23 +140,29 @@ def robustness_map(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def _disturbance_panel(ax, rows: list[dict[str, Any]]) -> None:
-    """The fraction of flights passed for each disturbance met (a bar each, labelled wind /
-    gust [m/s], lag [s], noise [m]; the number above: its flights)."""
-
-    def label(r: dict[str, Any]) -> str:
-        w, g, lag, n = (r.get(key, 0) for key in ("wind_mps", "gust_mps", "lag_s", "noise_m"))
-        return f"w{w:.2g} g{g:.2g}\nl{lag:.2g} n{n:.2g}"
-
-    labels = sorted({label(r) for r in rows})
-    passed = [np.mean([r["passed"] for r in rows if label(r) == lab]) for lab in labels]
-    ax.bar(labels, passed, color=["tab:green" if p == 1 else "tab:red" for p in passed])
-    for x, lab in enumerate(labels):
-        ax.text(x, passed[x] + 0.02, str(sum(label(r) == lab for r in rows)), ha="center", fontsize=7)
-    ax.set_ylim(0, 1.15)
-    ax.tick_params(axis="x", labelsize=7)
-    ax.set_xlabel("wind w, gusts g [m/s], lag l [s], noise n [m]")
-    ax.set_ylabel("fraction passed")
-    ax.set_title("flights passed, by the plant's disturbances")
+    """The fraction of flights passed over the plant's wind (its mean plus its gusts'
+    deviation [m/s]) and its velocity loop's lag [s] (SPEC 10; the number: flights there, over
+    every localisation noise met): the robustness map of the world, beside the network's."""
+    winds = sorted({round(r.get("wind_mps", 0) + r.get("gust_mps", 0), 3) for r in rows})
+    lags = sorted({round(r.get("lag_s", 0), 3) for r in rows})
+    grid = np.full((len(winds), len(lags)), np.nan)
+    counts = np.zeros_like(grid)
+    for r in rows:
+        i = winds.index(round(r.get("wind_mps", 0) + r.get("gust_mps", 0), 3))
+        j = lags.index(round(r.get("lag_s", 0), 3))
+        grid[i, j] = (0 if np.isnan(grid[i, j]) else grid[i, j] * counts[i, j]) + r["passed"]
+        counts[i, j] += 1
+        grid[i, j] /= counts[i, j]
+    ax.imshow(grid, origin="lower", cmap="RdYlGn", vmin=0, vmax=1, aspect="auto")
+    for i in range(len(winds)):
+        for j in range(len(lags)):
+            if counts[i, j]:
+                ax.text(j, i, f"{grid[i, j]:.0%}\n({int(counts[i, j])})", ha="center", va="center", fontsize=8)
+    ax.set_xticks(range(len(lags)), [f"{x:g}" for x in lags])
+    ax.set_yticks(range(len(winds)), [f"{x:g}" for x in winds])
+    ax.set_xlabel("velocity loop's lag [s] (the largest axis)")
+    ax.set_ylabel("wind: mean + gusts' deviation [m/s]")
+    ax.set_title("flights passed, by the plant's wind and lag")
 
 
 def string_stability(rows: list[dict[str, Any]], path: Path) -> None:

@@ -1,4 +1,4 @@
-"""Generated scenarios of any size, for scaling studies (``ndmpc make-scenario``).
+"""Generated formations of any size (``ndmpc make-scenario``) and the suite's encounters.
 
 A grid formation five vehicles wide, 20 m apart, flying behind V1: row 0 is
 ``V(col 0) V(col 1) V1 V(col 3) V(col 4)`` with the outer ones following their inner
@@ -12,15 +12,13 @@ every pair starts outside the 7.82 m collision radius), 3 m vertically and 0.2 r
 V0 flies straight, turns by 0.005 rad/s for the middle third, and flies straight again,
 ramping its speed and yaw rate at a tenth of the vehicles' limits.
 
-The suite's scenarios (:func:`suite_scenarios`, shipped in ``configs/suite/``) are built here
-too: long chains, a binary tree, grids, vehicles that must cross, the encounters
+Also here: long chains, a binary tree, vehicles that must cross, the encounters
 (:func:`encounter_scenarios`: head-on groups of 2 to 10 a side, crossings at several angles,
 swaps of places), a dead agent in the path, and the paper's V over delays, jitter and losses.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -152,7 +150,7 @@ def chain_scenario(n: int, *, spacing_m: float = 10.0, steps: int = 400, seed: i
     # that many times V0's yaw acceleration; the paper's ramp (half the yaw rate limit a second)
     # would ask 0.47 m/s^2 of a 20-vehicle tail, beyond a_max: V0 ramps at a tenth instead
     data["leader"]["accel_fraction"] = 0.1
-    return _checked(data)
+    return checked(data)
 
 
 def tree_scenario(depth: int = 3, *, spacing_m: float = 12.0, steps: int = 300, seed: int = 0) -> dict[str, Any]:
@@ -174,7 +172,7 @@ def tree_scenario(depth: int = 3, *, spacing_m: float = 12.0, steps: int = 300, 
         level = nxt
     starts = {i: _perturbed(rng, targets[i][0] - 4.0, targets[i][1], size=2.0) for i in targets}
     n = len(targets)
-    return _checked(
+    return checked(
         _base(
             f"tree{n}",
             steps=steps,
@@ -195,7 +193,7 @@ def crossing_scenario(n: int = 6, *, width_m: float = 60.0, steps: int = 250, se
     starts = {i + 1: _perturbed(rng, -10.0, float(-ys[i]), size=1.0) for i in range(n)}
     leaders = {1: 0, **dict.fromkeys(range(2, n + 1), 1)}
     reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
-    return _checked(
+    return checked(
         _base(
             f"crossing{n}", steps=steps, seed=seed, reference=reference, vehicles=_vehicles_at(targets, leaders, starts)
         )
@@ -220,7 +218,7 @@ def _led_by_v1(
         leaders[vid] = 1
     reference = [{"until_step": steps, "speed_mps": 0.5, "yaw_rate_rps": 0.0}]
     vehicles = _vehicles_at(targets, leaders, starts)
-    return _checked(_base(name, steps=steps, seed=seed, reference=reference, vehicles=vehicles))
+    return checked(_base(name, steps=steps, seed=seed, reference=reference, vehicles=vehicles))
 
 
 def head_on_scenario(per_group: int = 4, *, gap_m: float = 80.0, steps: int = 250, seed: int = 0) -> dict[str, Any]:
@@ -309,7 +307,7 @@ def dead_agent_scenario(*, steps: int = 300, seed: int = 0) -> dict[str, Any]:
     starts = {i: _perturbed(rng, targets[i][0] - 3.0, targets[i][1]) for i in targets if i != 6}
     starts[6] = [80.0, -4.0, 10.0, 0.0]  # hovering across the path of V1 and V3
     reference = [{"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
-    return _checked(
+    return checked(
         _base(
             "dead_agent",
             steps=steps,
@@ -329,7 +327,7 @@ def network_scenario(name: str, network: dict[str, Any], *, steps: int = 450, se
     targets = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0)}
     leaders = {1: 0, 2: 1, 3: 1, 4: 2, 5: 3}
     starts = {i: _perturbed(rng, targets[i][0] - 4.0, targets[i][1], size=3.0) for i in targets}
-    return _checked(
+    return checked(
         _base(
             name,
             steps=steps,
@@ -341,189 +339,7 @@ def network_scenario(name: str, network: dict[str, Any], *, steps: int = 450, se
     )
 
 
-V_TARGETS = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0)}
-V_LEADERS = {1: 0, 2: 1, 3: 1, 4: 2, 5: 3}
-
-
-def _v_world(name: str, *, steps: int, seed: int, **sections: Any) -> dict[str, Any]:
-    """The paper's V (a tree of depth 2) on a straight reference at 1 m/s along +x, starting
-    near its places, with the given world (``obstacles``, ``plant``...)."""
-    rng = np.random.default_rng(seed)
-    starts = {i: _perturbed(rng, V_TARGETS[i][0] - 3.0, V_TARGETS[i][1]) for i in V_TARGETS}
-    reference = [{"until_step": steps, "speed_mps": 1.0, "yaw_rate_rps": 0.0}]
-    return _base(
-        name,
-        steps=steps,
-        seed=seed,
-        reference=reference,
-        vehicles=_vehicles_at(V_TARGETS, V_LEADERS, starts),
-        **sections,
-    )
-
-
-def pillar_field(
-    rng: np.random.Generator,
-    count: int,
-    *,
-    x_m: tuple[float, float],
-    y_m: tuple[float, float],
-    radius_m: tuple[float, float] = (1.0, 2.0),
-    spacing_m: float = 9.0,
-    clear: list[tuple[tuple[float, float], tuple[float, float], float]] = (),
-) -> list[dict[str, Any]]:
-    """``count`` vertical cylinders scattered uniformly over the box ``x_m`` x ``y_m`` [m],
-    radii uniform in ``radius_m``, their surfaces at least ``spacing_m`` apart (room for a
-    vehicle between any two) and clear of each segment ``(a, b, width)`` in ``clear`` (a
-    corridor kept for V0's path: no surface within ``width`` of it). Draws until ``count`` fit
-    or 100 x ``count`` tries; returns those that fit."""
-    out: list[tuple[float, float, float]] = []
-    for _ in range(100 * count):
-        if len(out) == count:
-            break
-        x, y = rng.uniform(*x_m), rng.uniform(*y_m)
-        r = float(rng.uniform(*radius_m))
-        if any(np.hypot(x - ox, y - oy) - r - orad < spacing_m for ox, oy, orad in out):
-            continue
-        if any(_segment_distance((x, y), a, b) - r < width for a, b, width in clear):
-            continue
-        out.append((float(x), float(y), r))
-    return [{"kind": "cylinder", "center": [round(x, 3), round(y, 3)], "radius_m": round(r, 3)} for x, y, r in out]
-
-
-def _segment_distance(p: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
-    """Distance from the point ``p`` to the segment ``a b`` [m]."""
-    pa, ba = np.subtract(p, a), np.subtract(b, a)
-    t = float(np.clip(pa @ ba / max(float(ba @ ba), 1e-300), 0.0, 1.0))
-    return float(np.linalg.norm(pa - t * ba))
-
-
-def leader_path(data: dict[str, Any]) -> np.ndarray:
-    """(steps + 1, 3) V0's reference path ``[x, y, psi]`` [m, rad; earth frame] from a scenario
-    mapping's segments, at their speeds (V0's ramp left out: where to scatter, not where to fly)."""
-    x, y, _, psi = (float(c) for c in data["leader"]["start"])
-    ts = float(data["sample_time_s"])
-    out = [(x, y, psi)]
-    seg = iter(data["leader"]["reference"])
-    current = next(seg)
-    for k in range(int(data["steps"])):
-        while k >= current["until_step"]:
-            current = next(seg)
-        x += ts * current["speed_mps"] * math.cos(psi)
-        y += ts * current["speed_mps"] * math.sin(psi)
-        psi += ts * current.get("yaw_rate_rps", 0.0)
-        out.append((x, y, psi))
-    return np.array(out)
-
-
-def with_forest(
-    data: dict[str, Any],
-    count: int,
-    *,
-    seed: int = 0,
-    radius_m: tuple[float, float] = (1.0, 2.0),
-    spacing_m: float = 9.0,
-    corridor_m: float = 3.0,
-) -> dict[str, Any]:
-    """``data`` with ``count`` pillars scattered over the band its formation sweeps (from a
-    fifth to four fifths of V0's path, as wide as the formation and 10 m more each side),
-    their surfaces ``spacing_m`` apart, none within ``corridor_m`` of V0's path nor of a
-    vehicle's start (SPEC 9: V0's path is the scenario's to keep clear). Draws until ``count``
-    fit or 200 x ``count`` tries; the pillars that fit are kept."""
-    rng = np.random.default_rng(seed)
-    path = leader_path(data)
-    starts = np.array([v["start"][:2] for v in data["vehicles"]])
-    half = float(np.max(np.abs(starts[:, 1] - data["leader"]["start"][1]))) + 10.0
-    lo, hi = len(path) // 5, max(len(path) // 5 + 1, 4 * len(path) // 5)
-    placed: list[tuple[float, float, float]] = []
-    for _ in range(200 * count):
-        if len(placed) == count:
-            break
-        k = int(rng.integers(lo, hi))
-        lateral = float(rng.uniform(-half, half))
-        r = float(rng.uniform(*radius_m))
-        px, py, psi = (float(c) for c in path[k])
-        x, y = px - lateral * math.sin(psi), py + lateral * math.cos(psi)
-        if np.min(np.hypot(path[:, 0] - x, path[:, 1] - y)) - r < corridor_m:
-            continue
-        if np.min(np.hypot(starts[:, 0] - x, starts[:, 1] - y)) - r < corridor_m:
-            continue
-        if any(math.hypot(x - ox, y - oy) - r - orad < spacing_m for ox, oy, orad in placed):
-            continue
-        placed.append((x, y, r))
-    pillars = [
-        {"kind": "cylinder", "center": [round(x, 3), round(y, 3)], "radius_m": round(r, 3)} for x, y, r in placed
-    ]
-    return {**data, "obstacles": [*data.get("obstacles", []), *pillars]}
-
-
-def world_scenarios() -> dict[str, dict[str, Any]]:
-    """The world family of the suite (SPEC 9, 10): the paper's V through a field of pillars, at
-    a wall with one gap narrower than the formation, across the path of a vehicle-sized
-    obstacle, and in wind with a lagging velocity loop and a noisy localisation."""
-    out: dict[str, dict[str, Any]] = {}
-    steps = 300
-    path = [((-10.0, 0.0), (float(steps), 0.0), 3.0)]  # V0's corridor (and V1's, on it)
-    out["pillars"] = _v_world(
-        "pillars",
-        steps=steps,
-        seed=0,
-        obstacles=pillar_field(np.random.default_rng(7), 14, x_m=(50.0, 200.0), y_m=(-30.0, 30.0), clear=path),
-    )
-    wall = {"kind": "wall", "thickness_m": 1.0, "z_m": [0.0, 30.0]}
-    out["wall_gap"] = _v_world(
-        "wall_gap",
-        steps=360,  # the V queues through the gap one by one, then takes 150 s to re-form
-        seed=0,
-        obstacles=[{**wall, "ends": [[100.0, -40.0], [100.0, -4.0]]}, {**wall, "ends": [[100.0, 4.0], [100.0, 40.0]]}],
-    )
-    out["crossing_obstacle"] = _v_world(
-        "crossing_obstacle",
-        steps=250,
-        seed=0,
-        obstacles=[
-            {
-                "kind": "sphere",
-                "radius_m": 1.0,
-                # crosses V0's path (y = 0) at sample 90, when V1 is there; V3 and V5 meet it first
-                "path": [{"step": 20, "at": [86.0, -70.0, 10.0]}, {"step": 160, "at": [86.0, 70.0, 10.0]}],
-            }
-        ],
-    )
-    plant = {
-        "velocity_lag_s": [1.5, 1.5, 1.0, 2.0],
-        "wind": {"mean_mps": [0.3, -0.2, 0.0], "gust_mps": 0.05, "gust_time_s": 5.0},
-        "noise": {"position_m": 0.1, "yaw_rad": 0.005},
-    }
-    out["windy"] = _checked(
-        network_scenario("windy", {"tau": 1}) | {"plant": plant, "options": {"localisation": "filtered"}}
-    )
-    for name in ("pillars", "wall_gap", "crossing_obstacle"):
-        _checked(out[name])
-    return out
-
-
-def suite_scenarios() -> dict[str, dict[str, Any]]:
-    """The robustness suite (``configs/suite/``, ``ndmpc suite``): file stem -> scenario."""
-    out: dict[str, dict[str, Any]] = {}
-    for n in (10, 20):
-        out[f"chain{n}"] = chain_scenario(n)
-    out["tree15"] = tree_scenario(3)
-    for n in (25, 50, 100):
-        out[f"grid{n}"] = grid_scenario(n, steps=360)  # the last 100 samples well after the turn (120-240)
-    out["crossing6"] = crossing_scenario(6)
-    out.update(encounter_scenarios())  # headon8 among them
-    out["dead_agent"] = dead_agent_scenario()
-    for tau in range(1, 6):
-        out[f"tau{tau}"] = network_scenario(f"tau{tau}", {"tau": tau, "jitter": 1 if tau < 3 else 2})
-    for loss in (10, 20, 30):
-        out[f"loss{loss}"] = network_scenario(f"loss{loss}", {"tau": 1, "loss": loss / 100})
-    out["burst"] = network_scenario(
-        "burst", {"tau": 2, "jitter": 1, "loss": 0.05, "burst_enter": 0.05, "burst_leave": 0.3}
-    )
-    out.update(world_scenarios())
-    return out
-
-
-def _checked(data: dict[str, Any]) -> dict[str, Any]:
+def checked(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` once it parses as a scenario (refused here rather than at flight time)."""
     parse_scenario(data, source=data["name"])  # refuse here rather than at flight time
     return data
