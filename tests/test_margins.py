@@ -16,7 +16,7 @@ import pytest
 from ndmpc.config import ConfigError, parse_scenario
 from ndmpc.control.advice import narrow_gaps, warnings
 from ndmpc.control.last_resort import lookahead_distance, obstacle_lookahead
-from ndmpc.control.margins import MODEL_ERROR, PredictionTube
+from ndmpc.control.margins import MODEL_ERROR, TAIL_DEVIATIONS, PredictionTube
 from ndmpc.control.problem import obstacle_lookahead as symbolic_lookahead
 from ndmpc.flight.local import simulate
 from ndmpc.model import rollout, rotate_earth_to_body
@@ -26,10 +26,12 @@ from ndmpc.model.vehicle import VelocityLoop
 from ndmpc.output.metrics import compute_metrics, in_place_band, summary
 from ndmpc.plant.disturbance import Disturbances
 from ndmpc.plant.world import World
-from ndmpc.scenarios import obstacle_worlds, with_crossers, with_wall_gap
+from ndmpc.scenarios import DISTURBANCES, obstacle_worlds, with_crossers, with_wall_gap
 from ndmpc.scenarios.worlds import _v_world
 
 BASES = obstacle_worlds()
+# the world family's lag: flights here share their compiled problems with the family's
+LAG = DISTURBANCES["lag"]["velocity_lag_s"]
 
 
 def _world(name: str, **sections) -> dict:
@@ -93,9 +95,9 @@ def test_the_agents_keep_the_papers_model_in_the_papers_world_and_refuse_what_ca
 # ---- the tube --------------------------------------------------------------------------------
 def test_the_tube_holds_what_the_agent_measured_what_is_declared_and_its_floor() -> None:
     """A vehicle at rest (its model exact) is told it moved by 0.2 m at sample 5: each replay
-    that crosses sample 5 ends 0.2 m off, so the tube holds 0.2 m at every step while the error
-    is within the window, then falls back to the declared bound; never below a tenth of what
-    the model adds a sample (the floor)."""
+    that crosses sample 5 ends 0.2 m off, so the tube holds at least 0.2 m at every step while
+    the error is within the window (the window's mean plus three deviations), then falls back
+    to the declared bound; never below a tenth of what the model adds a sample (the floor)."""
     sc = parse_scenario(_world("pillars", model={"localisation_m": 0.05, "motion_mps": 0.01, "margin_window": 6}))
     tube = PredictionTube(sc, VelocityLoop(sc.velocity_alpha))
     q = np.zeros(4)
@@ -107,13 +109,17 @@ def test_the_tube_holds_what_the_agent_measured_what_is_declared_and_its_floor()
         seen.append(tube.margins())
     declared = 0.05 + 0.01 * np.arange(1, 4)
     np.testing.assert_allclose(seen[3], declared)  # nothing measured yet but the bound
-    np.testing.assert_allclose(seen[7], [0.2, 0.2, 0.2])  # every replay over sample 5 ended 0.2 m off
+    # every replay over sample 5 ended 0.2 m off: the windows of misses at sample 7, h = 1, 2, 3
+    windows = [[0, 0, 0, 0.2, 0, 0], [0, 0, 0, 0.2, 0.2, 0], [0, 0, 0.2, 0.2, 0.2]]
+    tails = [max(max(w), np.mean(w) + TAIL_DEVIATIONS * np.std(w)) for w in windows]
+    np.testing.assert_allclose(seen[7], np.maximum.accumulate(tails))
+    assert seen[7][0] > 0.2  # one miss in six: the mean and three deviations read more than it
     np.testing.assert_allclose(seen[15], declared)  # the window has forgotten it
     np.testing.assert_allclose(tube.margins(unknown_m=1.0), np.maximum(declared, MODEL_ERROR * np.arange(1, 4)))
 
 
 def test_a_flight_reports_its_margins_per_agent_and_the_papers_world_has_none() -> None:
-    sc = parse_scenario(_world("pillars", steps=40, plant={"noise": {"position_m": 0.1}}))
+    sc = parse_scenario(_world("pillars", steps=40, plant={"velocity_lag_s": LAG, "noise": {"position_m": 0.1}}))
     rec = simulate(sc)
     m = compute_metrics(rec, sc, wall_s=0.0)["plant"]["margins"]
     assert m["prediction"] == "flown" and m["margin_m"]["max"] > 0.1 and set(m["agents"]) == {"1", "2", "3", "4", "5"}
@@ -138,7 +144,7 @@ def test_the_lookahead_asks_whether_the_vehicle_can_still_brake_before_the_whole
     assert lookahead_distance(np.array([[6.0, 0.0]]), -step[None], 5)[0] == pytest.approx(6.0 * math.sin(math.pi / 4))
 
     def row(approach: np.ndarray, lag: float = 0.0) -> float:
-        return obstacle_lookahead(first_end[None], -approach[None], wall[None], np.array([r]), (0.25, lag))[0]
+        return obstacle_lookahead(first_end[None], approach[None], wall[None], np.array([r]), (0.25, lag))[0]
 
     assert row(step) == pytest.approx(6.0 - r - 2.0 / (2 * 0.25))
     assert row(step, lag=1.5) == pytest.approx(6.0 - r - 4.0 - 1.5 * math.sqrt(2.0)) and row(step, 1.5) < 0
@@ -174,6 +180,55 @@ def test_a_moving_obstacle_on_an_arc_stays_within_its_deviation_bound() -> None:
     assert worst_old > 0.1
 
 
+def test_a_moving_obstacle_is_a_capsule_back_to_where_it_could_have_stopped() -> None:
+    """The agents' view of ``crossing_obstacle``'s sphere, measured 3 samples ago moving at v: at
+    step h it is where the prediction puts it or anywhere back along its path to where it was
+    measured (a capsule from there back by 3 + p samples of v, the longest), its radius not
+    widened (a straight path has no corner ahead)."""
+    from ndmpc.control.obstacles import ObstacleView
+    from ndmpc.formation.information import Broadcast
+
+    sc = parse_scenario(_world("crossing_obstacle", network={"tau": 3}))
+    view = ObstacleView(sc, sc.problem_obstacles)
+    sender = next(iter(view.moving))
+    v = np.array([0.0, 140.0 / 140.0, 0.0, 0.0])  # 1 m a sample along +y
+    news = [Broadcast(sender, 57, np.array([86.0, -40.0, 10.0, 0.0]), np.tile(v, (sc.horizon, 1)))]
+    ahead = view.ahead(60, np.array([80.0, -30.0, 10.0, 0.0]), news, sc.fault_ages[1])
+    assert ahead.active[0] == 1.0
+    np.testing.assert_allclose(ahead.ext[0], -v[:2] * (3 + sc.horizon))  # own heading 0: the earth's axes
+    np.testing.assert_allclose(ahead.pos[0, 0], [86.0 - 80.0, -40.0 + 3 * v[1] + 30.0])  # the prediction at k
+    np.testing.assert_allclose(ahead.radius[0], 1.0 + sc.safety.d_safe_m)
+
+
+def test_a_moving_obstacle_silent_for_longer_than_a_loss_explains_has_left_hearing() -> None:
+    """An obstacle never falls silent on its own. Over a 10 % lossy network at tau 2, six losses
+    in a row have probability 1e-6: silent for more than 3 + 6 samples it is beyond the listen
+    radius, wherever it was last heard, while the agent hears its leader; with its own links
+    silent (its leader's news old too), what is known stands. Near the radius's edge at its
+    stamp (its top speed and the vehicle's a sample), it has left after the worst delay and a
+    sample, as a vehicle does."""
+    from ndmpc.control.controller import AgentController
+    from ndmpc.formation.information import Broadcast
+
+    sc = parse_scenario(_world("crossing_obstacle", network={"tau": 2, "loss": 0.1, "listen_radius_m": 40.0}))
+    assert sc.obstacle_silence_samples == 3 + 6
+    burst = parse_scenario(_world("crossing_obstacle", network={"burst_enter": 0.01, "burst_leave": 0.5}))
+    assert burst.obstacle_silence_samples == 2 + 20  # 0.5 ** 20 < 1e-6 <= 0.5 ** 19
+    assert parse_scenario(_world("crossing_obstacle")).obstacle_silence_samples == 2
+    ctrl = AgentController(sc, 1)
+    sender, m = next(iter(ctrl.obstacle_view.moving.items()))
+    own = np.array(sc.vehicle(1).start, float)
+    ctrl._own_q[5] = own
+    at = lambda d: Broadcast(sender, 5, own + [d, 0.0, 0.0, 0.0], np.zeros((sc.horizon, 4)))  # noqa: E731
+    deep, edge = 10.0, 40.0 - sc.speed_xy - m.speed
+    assert not ctrl._obstacle_gone(5 + 9, at(deep), hearing=True)  # six losses in a row: a loss
+    assert ctrl._obstacle_gone(5 + 10, at(deep), hearing=True)
+    assert not ctrl._obstacle_gone(5 + 100, at(deep), hearing=False)  # the agent's own links are down
+    assert ctrl._obstacle_gone(5 + 4, at(edge + 0.01), hearing=False)
+    assert not ctrl._obstacle_gone(5 + 4, at(edge - 0.01), hearing=True)
+    assert not ctrl._obstacle_gone(5 + 3, at(edge + 0.01), hearing=True)  # not silent long enough
+
+
 def test_the_clearance_is_exact_over_a_cylinders_edge_and_a_floating_walls_underside() -> None:
     """Issue 32's step from (0.5, 0, 11) to (3, 0, 9) past a cylinder of radius 1 whose top is
     at 10 comes within 0.4685 m of its edge (brute force over the segment), not 1.0 m; under a
@@ -199,7 +254,7 @@ def test_the_clearance_is_exact_over_a_cylinders_edge_and_a_floating_walls_under
 
 
 def test_obstacles_dropped_for_want_of_slots_are_counted_in_the_metrics() -> None:
-    sc = parse_scenario(_world("forest", steps=120, options={"obstacle_slots": 1}))
+    sc = parse_scenario(_world("forest", steps=120, options={"obstacle_slots": 1}))  # crossing_obstacle's shape
     rec = simulate(sc)
     ob = compute_metrics(rec, sc, wall_s=0.0)["obstacles"]
     assert ob["dropped"] == int(rec.obstacles_dropped.sum()) > 0
@@ -212,13 +267,25 @@ def test_check_and_the_flight_say_when_the_tightened_formation_cannot_pass_a_gap
     the vehicles need 2 x (0.75 + 1.5) = 4.5 m; ``ndmpc check`` says so before, the flight after
     (``plant.margins.too_narrow``, TOO NARROW in its summary); without the bound, neither."""
     data = with_wall_gap(_v_world("gap", steps=110, seed=0), at=0.3, gap_m=5.0)
-    bounded = parse_scenario({**data, "model": {"localisation_m": 1.5}})
+    bounded = parse_scenario({**data, "model": {"localisation_m": 1.5}, "plant": {"velocity_lag_s": LAG}})
     said = [w for w in warnings(bounded) if "narrower than" in w]
     assert len(said) == 1 and "obstacles.0 and obstacles.1" in said[0]
     assert not [w for w in warnings(parse_scenario(data)) if "narrower than" in w]
     assert narrow_gaps(parse_scenario(data), 0.0) == []
     m = compute_metrics(simulate(bounded), bounded, wall_s=0.0)
     assert m["plant"]["margins"]["too_narrow"] and "TOO NARROW" in summary(m, out=".")
+
+
+def test_check_says_when_the_declared_wind_is_beyond_the_vehicles_authority() -> None:
+    """2.0 m/s of wind against vehicles of 2.5 m/s behind a V0 of 1 m/s: said, from the model's
+    bound or from the plant's mean and gusts; 0.5 m/s: not."""
+    said = [w for w in warnings(parse_scenario(_world("pillars", model={"wind_mps": 2.0}))) if "beyond what" in w]
+    assert len(said) == 1 and said[0].startswith("model.wind_mps: 2.00 m/s")
+    gusty = _world("pillars", plant={"wind": {"mean_mps": [1.0, 0.0, 0.0], "gust_mps": 0.2}})
+    assert any(
+        w.startswith("plant.wind (mean + 3 gusts' deviations): 1.60 m/s") for w in warnings(parse_scenario(gusty))
+    )
+    assert not [w for w in warnings(parse_scenario(_world("pillars", model={"wind_mps": 0.5}))) if "beyond what" in w]
 
 
 def test_the_in_place_band_widens_for_gusts_and_noise_only() -> None:
@@ -228,18 +295,19 @@ def test_the_in_place_band_widens_for_gusts_and_noise_only() -> None:
     assert in_place_band(steady) == (0.5, 0.3)
     gusty = parse_scenario(_world("pillars", plant={"wind": {"gust_mps": 0.3, "gust_time_s": 5.0}}))
     change = 0.3 * math.sqrt(1 - math.exp(-2 / 5))
-    assert in_place_band(gusty)[0] == pytest.approx(0.5 + 2 * math.sqrt(2) * change * (2 + 0.3 / 0.25))  # tau 1
+    assert in_place_band(gusty)[0] == pytest.approx(0.5 + 4 * math.sqrt(2) * change * (2 + 0.3 / 0.25))  # tau 1
     noisy = parse_scenario(_world("pillars", plant={"noise": {"position_m": 0.1, "yaw_rad": 0.01}}))
     assert in_place_band(noisy) == pytest.approx((0.5 + 2 * math.sqrt(2) * 0.1, 0.32))
 
 
 # ---- the paper's claim under a disturbed plant, both ways ------------------------------------
 def test_a_crosswind_and_a_lagging_loop_put_the_papers_vehicles_inside_a_pillar_not_the_flown_ones() -> None:
-    """Issue 32's first world: pillars, a 0.3 m/s crosswind, a lag of [0.8, 0.8, 0.5, 1] s, tau 2.
-    Agents that take their command for their velocity (SPEC 1) brake late and slide into a
-    pillar; agents that predict what they fly (SPEC 11) keep every centre clear of every surface
-    by d_safe / 2, and are all in place at the end."""
-    world = {"plant": {"velocity_lag_s": [0.8, 0.8, 0.5, 1.0], "wind": {"mean_mps": [0.0, 0.3, 0.0]}}}
+    """Issue 32's first world: pillars, a 0.3 m/s crosswind, a lagging loop, tau 2 (the issue's
+    lag was [0.8, 0.8, 0.5, 1] s; the world family's, longer, is used here so that the flight
+    shares its compiled problem). Agents that take their command for their velocity (SPEC 1)
+    brake late and slide into a pillar; agents that predict what they fly (SPEC 11) keep every
+    centre clear of every surface by d_safe / 2, and are all in place at the end."""
+    world = {"plant": {"velocity_lag_s": LAG, "wind": {"mean_mps": [0.0, 0.3, 0.0]}}}
     data = _world("pillars", network={"tau": 2}, **world)
     papers = parse_scenario({**data, "model": {"prediction": "commanded"}})
     flown = parse_scenario(data)

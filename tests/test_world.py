@@ -194,7 +194,7 @@ def test_agents_that_take_their_command_for_their_velocity_miss_their_places_in_
     papers = parse_scenario(_with("windy", options={}, model={"prediction": "commanded"}))
     m = compute_metrics(simulate(papers), papers, wall_s=0.0)
     assert max(e["end_position_m"] for e in m["final_error"].values()) > 0.5
-    flown = parse_scenario(_with("windy", options={}))
+    flown = parse_scenario(_with("windy", options={"localisation": "raw"}))
     m = compute_metrics(simulate(flown), flown, wall_s=0.0)
     assert flown.flown and max(e["end_position_m"] for e in m["final_error"].values()) < 0.5
 

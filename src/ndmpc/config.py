@@ -50,6 +50,9 @@ MAX_OBSTACLE_RADIUS_M = 1e4
 OBSTACLE_ID_BASE = 2_000_000
 VehicleId = Annotated[int, Field(ge=1, le=MAX_ID)]
 VIRTUAL_LEADER_ID = 0
+#: how unlikely a run of losses may be that an agent still takes for a loss, not a silence
+#: (:attr:`Scenario.obstacle_silence_samples`)
+LOSS_RUN_PROBABILITY = 1e-6
 
 
 class ConfigError(UserError, ValueError):
@@ -290,11 +293,11 @@ class Options(_Strict):
         le=1e4,
         description="how far behind its leader a detouring vehicle flies [m]; None: 3 x the collision radius",
     )
-    localisation: Literal["raw", "filtered"] = Field(
-        "raw",
-        description="what an agent takes for its own configuration: what it is told (raw, the "
-        "paper's), or the estimate of a filter that also estimates the drift its model does not "
-        "know and cancels it in its plan (filtered; ndmpc.control.estimator)",
+    localisation: Literal["raw", "filtered"] | None = Field(
+        None,
+        description="what an agent plans from as its own configuration: what it is told (raw, the "
+        "paper's), or the estimate of the flown prediction's filter (filtered; ndmpc.control.estimator); "
+        "None: filtered with the flown prediction (SPEC 11), raw with SPEC 1's",
     )
     filter_gains: Annotated[list[Annotated[float, Field(gt=0, lt=1)]], Field(min_length=2, max_length=2)] = Field(
         default_factory=lambda: [0.3, 0.05], description="the filter's (k_q, k_b): k_b < k_q"
@@ -836,6 +839,16 @@ class Scenario(_Strict):
         lag = self.model.velocity_lag_s if self.model.velocity_lag_s is not None else self.plant.velocity_lag_s
         return [0.0] * 4 if lag is None else [float(t) for t in lag]
 
+    @property
+    def localisation(self) -> str:
+        """``options.localisation`` resolved: ``filtered`` with the flown prediction (planning
+        from a noisy measurement through a modelled lag turns the noise into commands twice its
+        size, and a delayed chain passes them on: `-all-tau3` worlds' followers 2.4 m off against
+        0.2 m filtered, docs/DESIGN.md), ``raw`` with SPEC 1's, unless the config says."""
+        if self.options.localisation is not None:
+            return self.options.localisation
+        return "filtered" if self.flown else "raw"
+
     @functools.cached_property
     def velocity_alpha(self) -> np.ndarray:
         """(4,) the agents' model of the velocity loop per body axis: over a sample the flown
@@ -861,6 +874,27 @@ class Scenario(_Strict):
         for o in net.links:
             delays.append((o.tau or net.tau) + o.jitter)
         return max(delays)
+
+    @property
+    def obstacle_silence_samples(self) -> int:
+        """How many samples of silence take a moving obstacle out of an agent's hearing wherever
+        it was last heard, while the agent hears its leader or anyone (SPEC 9): the worst delay and a
+        sample, plus the longest run of losses the network's worst link makes with probability
+        above :data:`LOSS_RUN_PROBABILITY` (``ceil(ln P / ln loss)``, and a burst's
+        ``ceil(ln P / ln (1 - burst_leave))``). An obstacle is measured by the world and never
+        falls silent on its own: a longer silence means it is beyond the listen radius, and its
+        growing deviation bound (:meth:`ndmpc.model.obstacles.MovingObstacle.deviation_m`) no
+        longer stands for it."""
+        net = self.network
+        extra = 0
+        for link in [net, *net.links]:
+            run = 0
+            if link.loss > 0:
+                run += math.ceil(math.log(LOSS_RUN_PROBABILITY) / math.log(link.loss))
+            if link.burst_enter > 0 and link.burst_leave < 1:
+                run += math.ceil(math.log(LOSS_RUN_PROBABILITY) / math.log(1.0 - link.burst_leave))
+            extra = max(extra, run)
+        return self.worst_delay + 1 + extra
 
     @property
     def fault_ages(self) -> tuple[int, int, int]:

@@ -32,7 +32,6 @@ from ndmpc.model import (
     fallback_plan,
     formation_update,
     rotate_body_to_earth,
-    rotate_earth_to_body,
 )
 from ndmpc.model.vehicle import VelocityLoop
 
@@ -53,9 +52,10 @@ class Decision:
     choice : whom the agent followed and in which fault mode (:mod:`ndmpc.control.policy`).
     diagnostics : what the record and the wire keep of it (:class:`~ndmpc.control.diagnostics.Diagnostics`).
     q : (4,) the configuration it decided from and publishes [earth frame]: what it was told,
-        or its filter's estimate (``options.localisation: filtered``).
-    drift : (4,) with the filter, the drift it expects: ``u = plan[0] - drift`` (``plan`` is
-        how it will move, :class:`~ndmpc.formation.information.Broadcast`); None without.
+        or its filter's estimate (:attr:`~ndmpc.config.Scenario.localisation`: filtered).
+    drift : (4,) flown (SPEC 11): how its motion over the sample differs from its command,
+        ``u = plan[0] - drift`` (``plan`` is how it will move,
+        :class:`~ndmpc.formation.information.Broadcast`); None with SPEC 1's model.
     """
 
     u: np.ndarray
@@ -91,12 +91,15 @@ class Motion:
 
     Attributes
     ----------
+    q : (4,) the configuration it plans from: what it was told, or its filter's estimate
+        (:attr:`~ndmpc.config.Scenario.localisation`: filtered) [m, rad; earth frame].
     v_prev : (4,) the velocity flown over k-1, as its model of the loop has it [normalised; body frame].
     drift : (4,) the drift its filter estimates [m per sample; own frame at k, yaw 0].
     tube : (p,) how far the vehicle may be from its predicted path h = 1..p samples ahead [m]
         (:mod:`ndmpc.control.margins`).
     """
 
+    q: np.ndarray
     v_prev: np.ndarray
     drift: np.ndarray
     tube: np.ndarray
@@ -312,6 +315,11 @@ class AgentController:
         self._silent_after = scenario.worst_delay + 1
         self._hearing_bounded = math.isfinite(scenario.listen_radius_m)
         self._beyond_m = scenario.listen_radius_m - 2.0 * scenario.speed_xy
+        self._obstacle_silence = scenario.obstacle_silence_samples
+        self._obstacle_beyond_m = {
+            s: scenario.listen_radius_m - scenario.speed_xy - m.speed
+            for s, m in (self.obstacle_view.moving.items() if self.obstacle_view else ())
+        }
         self._rank = {vid: n for n, vid in enumerate(self.others)}  # the others in the scenario's order
         self._held: set[int] = set()  # the others news has held (it never drops one)
         self._watched: set[int] = set()  # those of them not judged out of hearing (_heard)
@@ -359,6 +367,24 @@ class AgentController:
             return False
         own = self._own_q.get(b.k)
         return own is not None and float(np.hypot(*(own[:2] - b.q[:2]))) >= self._beyond_m
+
+    def _obstacle_gone(self, k: int, b: Broadcast, hearing: bool) -> bool:
+        """Whether moving obstacle ``b.vehicle``, silent since ``b``, is beyond this vehicle's
+        hearing: as a vehicle's silence (:meth:`_out_of_hearing`), its two samples' travel its
+        own top speed and this vehicle's; or, while this vehicle hears its leader or anyone
+        (``hearing``: its own links deliver), silent for longer than a loss explains
+        (:attr:`ndmpc.config.Scenario.obstacle_silence_samples`: an obstacle never falls silent
+        on its own). Without the second, an obstacle last heard
+        deeper inside the radius before a loss stayed with a deviation bound growing without end,
+        and the vehicle fled it at top speed (a crossers world over a 10 % lossy network: 300 m
+        from its place)."""
+        silent = k - b.k
+        if silent <= self._silent_after or not self._hearing_bounded:
+            return False
+        own = self._own_q.get(b.k)
+        if own is not None and float(np.hypot(*(own[:2] - b.q[:2]))) >= self._obstacle_beyond_m[b.vehicle]:
+            return True
+        return hearing and silent > self._obstacle_silence
 
     def parameters(
         self,
@@ -408,7 +434,10 @@ class AgentController:
             )
             root = self._root(k, q_own, news, choice)
             if self.obstacle_view is not None:
-                heard = [news[s] for s in self._obstacle_senders if s in news and not self._out_of_hearing(k, news[s])]
+                # the own links deliver (its leader's news, or anyone's, is fresh): a silence is the sender's
+                hearing = choice.age <= self._silent_after or any(k - b.k <= self._silent_after for b in known)
+                senders = [s for s in self._obstacle_senders if s in news]
+                heard = [news[s] for s in senders if not self._obstacle_gone(k, news[s], hearing)]
                 obstacles = self.obstacle_view.ahead(k, q_own, heard, self.hold_age)
                 self.stats.obstacles_dropped += obstacles.dropped
                 ahead = ahead.with_obstacles(obstacles)
@@ -501,8 +530,8 @@ class AgentController:
         u_applied = np.asarray(u_applied, dtype=float)
         q_own = np.asarray(q_own, dtype=float)
         motion = self._observe(k, q_own, u_applied) if self.flown else None
-        if motion is not None and self.scenario.options.localisation == "filtered":
-            q_own = self.filter.q.copy()
+        if motion is not None:
+            q_own = motion.q
         choice = self._choose(k, news)
         params, ahead = self.parameters(k, q_own, u_applied, news, choice, arrived, motion)
         x0 = self._warm_start(params, choice, motion)
@@ -557,13 +586,11 @@ class AgentController:
         the loop's state, the drift in the own frame and the tube the plan of k uses."""
         self.filter.update(told, u_applied)
         self.tube.observe(k, told, u_applied)
-        start = self.filter.q if self.scenario.options.localisation == "filtered" else told
+        start = self.filter.q.copy() if self.scenario.localisation == "filtered" else told.copy()
         self.tube.start(k, start, self.filter.v, self.filter.drift)
-        drift = np.zeros(4)
-        drift[:3] = self.filter.drift
-        added = float(np.hypot(*drift[:2]) + np.hypot(*(self.filter.v - u_applied)[:2]))
+        added = float(np.hypot(*self.filter.drift[:2]) + np.hypot(*(self.filter.v - u_applied)[:2]))
         self.margin = self.tube.margins(added)
-        return Motion(self.filter.v.copy(), rotate_earth_to_body(start[3], drift), self.margin.copy())
+        return Motion(start, self.filter.v.copy(), self.filter.drift_body(start[3]), self.margin.copy())
 
     def _motion(self, plan: np.ndarray, motion: Motion | None) -> np.ndarray:
         """(p, 4) how the vehicle moves for the commands ``plan`` (p, 4): the commands themselves

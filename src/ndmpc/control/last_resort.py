@@ -92,10 +92,13 @@ def clearance(
         gap = np.where(ob[:, None], ob_gap, gap)
     gap = gap.min(axis=0)
     if lookahead:
-        ahead = lookahead_distance(rel[:, -1], chord[:, -1], lookahead) - others_r[on][:, -1]
-        if obstacles is not None:  # an obstacle's row: the whole segment against each sample ahead
-            ob_ahead = obstacle_lookahead(rel[:, -1], chord[:, -1], e[:, 0], others_r[on][:, -1], obstacles.brake)
-            ahead = np.where(ob, ob_ahead, ahead)
+        start = rel[:, -1] + _segment_t(-rel[:, -1], e[:, 0])[:, None] * e[:, 0]
+        ahead = lookahead_distance(start, chord[:, -1], lookahead) - others_r[on][:, -1]
+        if obstacles is not None:  # an obstacle's: and whether the vehicle can still brake before it
+            own = own_track(plan)
+            step = np.broadcast_to(own[-1] - own[-2], rel[:, -1].shape)
+            braked = obstacle_lookahead(rel[:, -1], step, e[:, 0], others_r[on][:, -1], obstacles.brake)
+            ahead = np.where(ob, np.minimum(ahead, braked), ahead)
         gap[-1] = min(gap[-1], float(ahead.min()))
     return gap
 
@@ -103,13 +106,13 @@ def clearance(
 def obstacle_lookahead(
     start: np.ndarray, step: np.ndarray, e: np.ndarray, r: np.ndarray, brake: tuple[float, float]
 ) -> np.ndarray:
-    """:func:`ndmpc.control.problem.obstacle_lookahead` in numpy, for ``start``, ``step``, ``e``
-    (n, 2) and ``r`` (n,): (n,) the room left once the approach is braked [m] (without its
-    smoothing)."""
+    """:func:`ndmpc.control.problem.obstacle_lookahead` in numpy, for ``start``, ``step`` (the
+    vehicle's own last step), ``e`` (n, 2) and ``r`` (n,): (n,) the room left once the approach
+    is braked [m] (without its smoothing)."""
     du, lag = brake
     near = start + _segment_t(-start, e)[..., None] * e
     d = np.linalg.norm(near, axis=-1)
-    v = np.maximum(0.0, -np.einsum("ij,ij->i", step, near) / np.maximum(d, 1e-12))
+    v = np.maximum(0.0, np.einsum("ij,ij->i", step, near) / np.maximum(d, 1e-12))
     return d - r - v**2 / (2.0 * du) - lag * v
 
 

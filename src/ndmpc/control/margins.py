@@ -14,7 +14,9 @@ the larger of
   each of the last p samples (the configuration it planned from, its loop's state and its
   drift estimate then) with the commands the plant actually applied since, and measures how far
   from what it is told now each replay ended, h = 1..p samples later; ``tube[h]`` is at least
-  the largest such error over the last ``model.margin_window`` samples. The measurement needs
+  the largest such error over the last ``model.margin_window`` samples, or their mean plus
+  three deviations where that is larger (the window's largest under-reads a tail it has seen
+  only a few times). The measurement needs
   no declaration, and is not zero where the world is disturbed: it holds the gusts' changes, the
   loop's mismatch and the localisation noise (twice: at the start and at the end) as the agent
   sees them.
@@ -39,6 +41,19 @@ from ndmpc.model import step
 from ndmpc.model.vehicle import VelocityLoop
 
 MODEL_ERROR = 0.1  #: the tube's floor: this fraction of the motion the model adds to the command, a sample
+TAIL_DEVIATIONS = 3.0  #: the measured tube: at least the window's mean miss plus this many deviations
+
+
+def _tail(errors: deque[float]) -> float:
+    """The measured tube of one step from its window of misses [m]: their largest, or their mean
+    plus :data:`TAIL_DEVIATIONS` deviations where that is larger. A window of 30 samples holds a
+    few gusts of 5 s, and its largest miss under-reads the next one's (seen: a vehicle in a
+    corridor under gusts to 0.66 m/s, its tube from the largest miss, 0.36 m from the wall
+    where 0.375 m is kept)."""
+    if not errors:
+        return 0.0
+    e = np.fromiter(errors, dtype=float, count=len(errors))
+    return float(max(e.max(), e.mean() + TAIL_DEVIATIONS * e.std()))
 
 
 class PredictionTube:
@@ -90,7 +105,7 @@ class PredictionTube:
     def margins(self, unknown_m: float = 0.0) -> np.ndarray:
         """(p,) ``tube[h]``, h = 1..p [m] (module docstring); ``unknown_m`` the horizontal motion
         a sample the model adds to the command now (the drift, the loop's lag) [m]."""
-        measured = np.array([max(e, default=0.0) for e in self.errors])
+        measured = np.array([_tail(e) for e in self.errors])
         floor = MODEL_ERROR * unknown_m * np.arange(1, self.horizon + 1)
         return np.maximum.accumulate(np.maximum(np.maximum(self.declared, measured), floor))
 

@@ -14,9 +14,12 @@ For agent i at sample k:
 3. the radius against each: its own plus ``d_safe`` (a vehicle is a disc of radius
    ``d_safe / 2``: this keeps it that far off the surface, with as much again to spare) plus
    its declared ``uncertainty_m``, and for a moving one what a constant-velocity prediction
-   can miss since its measurement (:meth:`~ndmpc.model.obstacles.MovingObstacle.deviation_m`:
-   each change of velocity its path can still make adds its size a sample, so on an arc it
-   grows with the time since squared; a bound, not capped).
+   can miss since its measurement: it may stop any time, so it is a capsule from where the
+   prediction puts it back along its velocity as far as it could have come since, and each
+   turn its path can still make widens it by its size a sample
+   (:meth:`~ndmpc.model.obstacles.MovingObstacle.turning_m`: on an arc, with the time since
+   squared; a bound, not capped); at rest, it may set off
+   (:meth:`~ndmpc.model.obstacles.MovingObstacle.deviation_m`).
 
 The slots sit after the vehicles' (:func:`ndmpc.control.problem.robust_collision_rows`): each
 step between samples kept clear (by rows of their own), the look-ahead past the horizon, the
@@ -132,13 +135,20 @@ class ObstacleView:
             for b, t in zip(heard, track, strict=True):
                 m = self.moving[b.vehicle]
                 lo, hi = (t[0, 2] + m.lo, t[0, 2] + m.hi) if m.sphere else (m.lo, m.hi)
+                since = (k - b.k) + np.arange(1, p + 1)
+                v = np.asarray(b.plan[0, :2], dtype=float)  # its motion over the sample measured
+                moving = bool(np.any(v))
+                # moving, it may stop any time: it lies on the way back to where it was measured
+                # (a capsule back along its path), and turns widen it; at rest, it may set off
+                back = -v * since[-1] if moving else np.zeros(2)
+                grow = m.turning_m(since) if moving else m.deviation_m(since, moving=False)
                 gap = float(np.hypot(*(t[0, :2] - own)))
-                grow = m.deviation_m((k - b.k) + np.arange(1, p + 1), moving=bool(np.any(b.plan[0, :2])))
-                if gap - grow[-1] >= self.moving_reach[b.vehicle] or not lo - self.z_margin <= z <= hi + self.z_margin:
+                reach = self.moving_reach[b.vehicle] + float(np.hypot(*back)) + grow[-1]
+                if gap >= reach or not lo - self.z_margin <= z <= hi + self.z_margin:
                     continue
                 gaps.append(gap - m.radius_m)
                 paths.append(t[:, :2])
-                exts.append(np.zeros(2))
+                exts.append(back)
                 radii.append(m.radius_m + self.d_safe + m.uncertainty_m + grow)
         pos = np.full((slots, p + 1, 2), 1e6)  # empty slots: far away (and inactive)
         ext = np.zeros((slots, 2))

@@ -24,7 +24,8 @@ them (``2 p + 1`` with obstacles: the vehicles' rows' slacks, the obstacles', th
 look-ahead's); ``t_h >= 0``
 relaxes the contraction row h by an exact penalty (``W_CONTRACTION t_h`` in the cost, zero
 whenever (25d) can be met), ``sigma_h >= 0`` every collision row of step h (``W_SEPARATION
-sigma_h``: the recovery stage restores separation as fast as the limits allow).
+sigma_h``, an obstacle's a hundred times that: the recovery stage restores separation as fast as
+the limits allow, and gives up a vehicle's before an obstacle's).
 The parameters replace ``others_d``/``others_u`` by the others' predicted path and margins:
 
 ===============  ============  ==================================================================
@@ -89,6 +90,11 @@ _NORM_EPS = 1e-12
 S_REGULARISATION = 1e-3
 W_CONTRACTION = 100.0  # exact penalty of t: far above (25d)'s multipliers (order 1 here)
 W_SEPARATION = 1e4  # exact penalty of sigma: above what any formation term pays per metre
+# an obstacle gives way to no one: its rows' slacks cost a hundred times a vehicle's (seen: a
+# vehicle in a corridor, its conflict with a neighbour relaxed at the same price, relaxed the
+# wall's row instead and came within 0.03 m of it), its look-ahead's ten times
+W_OBSTACLE = 1e6
+W_OBSTACLE_LOOKAHEAD = 1e5
 # each slack also costs its square: a penalty that is only linear leaves the QP's Hessian
 # singular in it, and DAQP then returns the slack a little below its bound (seen: -1.8e-7,
 # failing the primal test); at a slack of 0 the square adds nothing, so exactness is kept
@@ -288,7 +294,7 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
         f += par("root_on") * scenario.options.root_weight * tracking_cost(scenario, root_d, par("root_des"), angles)
         g_coll = robust_collision_rows(scenario, shape, motion, par, sigma) if n_others + shape.n_obstacles else []
         if sigma is not None:
-            f += W_SEPARATION * ca.sum1(sigma) + W_SLACK_CURVATURE * ca.sumsqr(sigma)
+            f += recovery_penalty(shape, sigma) + W_SLACK_CURVATURE * ca.sumsqr(sigma)
     else:
         g_coll = collision_rows(scenario, shape, U, par) if n_others else []
     g = ca.vertcat(*g_rate, *g_contr, *g_coll)
@@ -297,6 +303,20 @@ def build_problem(scenario: Scenario, n_others: int, *, stage: str = "nominal", 
     lbg = np.concatenate([np.tile(-du_max, p_h), np.full(p_h, -np.inf), np.zeros(len(g_coll))])
     ubg = np.concatenate([np.tile(du_max, p_h), np.zeros(p_h), np.full(len(g_coll), np.inf)])
     return LocalProblem(scenario, shape, lbx, ubx, lbg, ubg, expressions_digest(f, g), x=x, p=P, f=f, g=g)
+
+
+def recovery_penalty(shape: ProblemShape, sigma: ca.SX) -> ca.SX:
+    """The recovery stage's exact penalty of its slacks: ``W_SEPARATION`` a metre for the
+    vehicles' rows, ``W_OBSTACLE`` for the obstacles' and ``W_OBSTACLE_LOOKAHEAD`` for
+    their look-ahead (layout: :attr:`ndmpc.control.layout.ProblemShape.n_sigma`)."""
+    p_h = shape.horizon
+    if not shape.n_obstacles:
+        return W_SEPARATION * ca.sum1(sigma)
+    return (
+        W_SEPARATION * ca.sum1(sigma[:p_h])
+        + W_OBSTACLE * ca.sum1(sigma[p_h : 2 * p_h])
+        + W_OBSTACLE_LOOKAHEAD * sigma[2 * p_h]
+    )
 
 
 def _variable_bounds(scenario: Scenario, shape: ProblemShape) -> tuple[np.ndarray, np.ndarray]:
@@ -374,8 +394,9 @@ def robust_collision_rows(
     vehicle pressed against a wall by a place behind it could then slide along the wall only
     where the pull along it exceeds half the push into it (seen: stuck at a slanted wall's end);
     this bound costs a sliding vehicle about ``(L + delta)^2 / 8r`` of room, not ``L/2``. Its
-    look-ahead row asks that the vehicle can still brake before the whole segment
-    (:func:`obstacle_lookahead`)."""
+    look-ahead has two rows: the segment's point nearest the horizon's end kept clear of the
+    straight relative path (exact for a disc, moving or not), and the vehicle able to brake
+    before the whole segment (:func:`obstacle_lookahead`; a wall met at a slant)."""
     n, p_h = shape.n_others, shape.horizon
     slots = n + shape.n_obstacles
     pos = ca.reshape(par("others_pos"), 2 * (p_h + 1), slots)  # column l: x0, y0, x1, y1, ...
@@ -409,13 +430,14 @@ def robust_collision_rows(
                 )
                 rows.append(active[l] * (row if sigma is None else row + sigma[p_h + h - 1]))
         if lookahead:
-            if e is None:  # a vehicle: the exact distance to the straight relative path
-                row = lookahead_distance(rel[p_h], rel[p_h] - rel[p_h - 1], lookahead) - radius[p_h - 1, l]
-            else:  # an obstacle: the whole segment (a wall) against every sample of that path
-                row = obstacle_lookahead(rel[p_h], rel[p_h] - rel[p_h - 1], e, radius[p_h - 1, l], brake)
-            if sigma is not None:  # a vehicle's shares its last step's slack; an obstacle's has its own
-                row = row + (sigma[p_h - 1] if e is None else sigma[2 * p_h])
-            rows.append(active[l] * row)
+            start = rel[p_h] if e is None else rel[p_h] + _segment_t(-rel[p_h], e) * e
+            ahead = [lookahead_distance(start, rel[p_h] - rel[p_h - 1], lookahead) - radius[p_h - 1, l]]
+            if e is not None:  # an obstacle: and whether the vehicle can still brake before it
+                ahead.append(obstacle_lookahead(rel[p_h], own[p_h] - own[p_h - 1], e, radius[p_h - 1, l], brake))
+            for row in ahead:  # a vehicle's shares its last step's slack; an obstacle's have their own
+                if sigma is not None:
+                    row = row + (sigma[p_h - 1] if e is None else sigma[2 * p_h])
+                rows.append(active[l] * row)
     return rows
 
 
@@ -426,12 +448,11 @@ def _segment_t(w: ca.SX, e: ca.SX) -> ca.SX:
 
 
 def obstacle_lookahead(start: ca.SX, step: ca.SX, e: ca.SX, r: ca.SX, brake: tuple[float, float]) -> ca.SX:
-    """The look-ahead row of an obstacle slot (``>= 0``: clear): whether the vehicle, at the
-    horizon's end, can still brake before the obstacle. With ``c`` the obstacle's nearest point
-    to the vehicle there (its whole segment, from ``start`` (2,), the point of its path at the
-    horizon's end seen from the vehicle, along ``e`` (2,)), ``d`` its distance and ``v`` the
-    vehicle's speed towards it (``step`` (2,) is the obstacle's relative step: its own motion
-    less the vehicle's), the row is
+    """The braking row of an obstacle slot's look-ahead (``>= 0``: clear): whether the vehicle,
+    at the horizon's end, can still brake before the obstacle. With ``c`` the obstacle's nearest
+    point to the vehicle there (its whole segment, from ``start`` (2,), the point of its path at
+    the horizon's end seen from the vehicle, along ``e`` (2,)), ``d`` its distance and ``v`` the
+    vehicle's own speed towards it (``step`` (2,), its last step in its frame at k), the row is
 
         d - r - v+^2 / (2 du) - lag v+         (v+ = max(0, v), smoothed)
 
@@ -440,11 +461,12 @@ def obstacle_lookahead(start: ca.SX, step: ca.SX, e: ca.SX, r: ca.SX, brake: tup
     distance and shrinks with the approach speed, so no relaxed solve gains by speeding up (a
     row on points sampled along the straight path did: their spacing grew with the speed, and a
     recovery solve flew through a wall faster to spread them). A vehicle sliding along a wall
-    approaches it at 0."""
+    approaches it at 0. The obstacle's own motion is the other look-ahead row's
+    (:func:`robust_collision_rows`): braking does not stop what comes at the vehicle."""
     du, lag = brake
     near = start + _segment_t(-start, e) * e  # the obstacle's nearest point, from the vehicle
     d = ca.sqrt(ca.sumsqr(near) + _DIST_EPS)
-    v = -ca.dot(step, near) / d  # the vehicle's speed towards it
+    v = ca.dot(step, near) / d  # the vehicle's speed towards it
     approach = 0.5 * (v + ca.sqrt(v**2 + _DIST_EPS))
     return d - r - approach**2 / (2.0 * du) - lag * approach
 

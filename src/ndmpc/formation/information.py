@@ -27,9 +27,9 @@ class Broadcast:
     k : the sample the content belongs to.
     q : (4,) [m, m, m, rad; earth frame] configuration at k.
     plan : (p, 4) [normalised; sender's body frame] ``u[k..k+p-1|k]``: how it will move.
-    drift : (4,) [normalised; sender's body frame] what it expects the world to add to its
-        command (its filter's estimate, :mod:`ndmpc.control.estimator`): its command is
-        ``plan[0] - drift``; None: nothing (the paper's model).
+    drift : (4,) [normalised; sender's body frame] how its motion over sample k differs from
+        its command (its velocity loop's lag and the world's drift, SPEC 11): its command is
+        ``plan[0] - drift``; None: nothing (the paper's model, the plan is the commands).
     """
 
     vehicle: int

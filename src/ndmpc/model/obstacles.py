@@ -144,10 +144,18 @@ class MovingObstacle:
         ``turn_m`` every ``every`` samples, so on an arc the error grows with ``since`` squared
         (its corners passed one after another); never more than twice its top speed a sample."""
         n = np.asarray(since, dtype=float)
-        corners = np.ceil(n / self.every)  # inner corners passed, the first at once
-        turns = self.turn_m * (corners * n - self.every * corners * (corners - 1) / 2)
         ends = (self.stop_m if moving else self.start_m) * n
-        return np.minimum(turns + ends, 2.0 * self.speed * n)
+        return np.minimum(self._turns(n) + ends, 2.0 * self.speed * n)
+
+    def turning_m(self, since: np.ndarray) -> np.ndarray:
+        """:meth:`deviation_m`'s part that its turns make (not setting off or stopping: an agent
+        takes a stop as a capsule back along the velocity instead, :mod:`ndmpc.control.obstacles`)."""
+        n = np.asarray(since, dtype=float)
+        return np.minimum(self._turns(n), 2.0 * self.speed * n)
+
+    def _turns(self, n: np.ndarray) -> np.ndarray:
+        corners = np.ceil(n / self.every)  # inner corners passed, the first at once
+        return self.turn_m * (corners * n - self.every * corners * (corners - 1) / 2)
 
 
 def moving_obstacles(scenario: Scenario) -> list[MovingObstacle]:

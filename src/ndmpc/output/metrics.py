@@ -21,6 +21,9 @@ FINAL_WINDOW = 100  # samples over which final errors are taken (the paper's fig
 END_WINDOW = 10  #: samples that make "the end of the flight": a vehicle in place there is settled
 IN_PLACE_POSITION_M = 0.5  #: a follower this close to its place (and IN_PLACE_YAW_RAD) is in place
 IN_PLACE_YAW_RAD = 0.3  #: the heading error below which (and IN_PLACE_POSITION_M) a follower is in place [rad]
+#: deviations of the gusts' change a follower in gusts may be from its place at the end (in_place_band):
+#: four, for a Rayleigh tail of exp(-8) a sample; two called a buffeted but kept V1 lost
+GUST_DEVIATIONS = 4.0
 VIOLATION_TOL = 1e-9
 
 
@@ -48,15 +51,18 @@ def in_place_band(scenario: Scenario) -> tuple[float, float]:
 
     - gusts (``plant.wind.gust_mps`` = g): each sample the wind changes by ``g sqrt(1 - phi^2)``
       per axis, seen by a vehicle a sample late and by its followers as its leader's motion the
-      worst delay later, and answered through the loop's lag and the rate limit, so two
-      deviations of it (horizontally, ``2 sqrt 2``) times the time to answer one, ``(1 +
-      worst delay) Ts + T_xy + g / a_max`` (``T_xy`` the plant's larger horizontal lag);
+      worst delay later, and answered through the loop's lag and the rate limit, so
+      :data:`GUST_DEVIATIONS` deviations of it (horizontally, times ``sqrt 2``) times the time
+      to answer one, ``(1 + worst delay) Ts + T_xy + g / a_max`` (``T_xy`` the plant's larger
+      horizontal lag): the end window's largest error is a tail, not a typical one;
     - localisation noise (``plant.noise``): two deviations of it (the vehicle goes where it is
       told it is), ``2 sqrt 2 s`` and ``2 s_yaw``.
 
     A mean wind, a bias and a lag add nothing: they can be estimated and cancelled (the flown
     prediction, SPEC 11, does). Measured: 0.3 m/s gusts of 5 s keep V1 0.5-1.7 m from the
-    wind-free V0 (benchmarks/README.md), where 0.5 m would call it lost."""
+    wind-free V0 (benchmarks/README.md), where 0.5 m would call it lost; 0.2 m/s gusts in a
+    corridor, V1 0.2-1.5 m (0.81 m rms) while V2-V5 keep 0.03 m from their places, where two
+    deviations (1.41 m) called it lost at the end of one perturbed flight."""
     pm, ts = scenario.plant, scenario.sample_time_s
     position, yaw = IN_PLACE_POSITION_M, IN_PLACE_YAW_RAD
     if pm.wind is not None and pm.wind.gust_mps > 0:
@@ -64,7 +70,7 @@ def in_place_band(scenario: Scenario) -> tuple[float, float]:
         change = g * math.sqrt(1.0 - math.exp(-2.0 * ts / pm.wind.gust_time_s))
         lag = 0.0 if pm.velocity_lag_s is None else max(pm.velocity_lag_s[:2])
         seen = (1 + scenario.worst_delay) * ts
-        position += 2.0 * math.sqrt(2.0) * change * (seen + lag + g / min(scenario.limits.a_max[:2]))
+        position += GUST_DEVIATIONS * math.sqrt(2.0) * change * (seen + lag + g / min(scenario.limits.a_max[:2]))
     if pm.noise is not None:
         position += 2.0 * math.sqrt(2.0) * pm.noise.position_m
         yaw += 2.0 * pm.noise.yaw_rad

@@ -3,9 +3,10 @@
 When sample k ends, each vehicle (V0 included) either has a state of k, its plan, or not:
 
 - one with a state applies its plan's first input (less the drift it states, where its agent
-  filters its localisation), clipped to what the vehicle can do (its box
-  and rate limits; a clip above :data:`CLIP_TOL` is counted against its agent: a well-behaved
-  agent's plans are within the limits already, so a clip means it sent what no vehicle can do);
+  predicts what the vehicle flies: its plan is motions, SPEC 11), clipped to what the vehicle
+  can do (its box and rate limits; a clip above :data:`CLIP_TOL` is counted against its agent:
+  a well-behaved agent's plans are within the limits already, so a clip means it sent what no
+  vehicle can do);
 - one without (no agent: dead, or its process gone; or its state missed the deadline) flies the
   next element of its last plan, a hover beyond it (SPEC 3's fallback), recorded as lost or as
   a deadline miss;

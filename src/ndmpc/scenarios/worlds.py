@@ -21,6 +21,7 @@ lossy network), which :func:`world_family` crosses with every obstacle world of 
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 from typing import Any
 
@@ -188,6 +189,9 @@ def with_wall_gap(
     return {**data, "obstacles": [*data.get("obstacles", []), *walls]}
 
 
+CORRIDOR_PIECE_M = 10.0  #: the length of each of a corridor's walls [m] (it follows V0's path piece by piece)
+
+
 def with_corridor(
     data: dict[str, Any],
     *,
@@ -198,12 +202,23 @@ def with_corridor(
     z_m: tuple[float, float] = (0.0, 30.0),
 ) -> dict[str, Any]:
     """``data`` with :func:`with_wall_gap`'s wall (its gap ``width_m``) and the gap continued
-    along V0's heading there for ``length_m`` by two walls: a corridor the formation must enter
-    in a column (V0's path must run straight through it)."""
-    centre, ahead, left, _ = _across(data, at)
+    along V0's path for ``length_m`` by walls ``width_m / 2`` to each side of it, in pieces of
+    :data:`CORRIDOR_PIECE_M` (where V0 turns, the corridor turns with it): a corridor the
+    formation must enter in a column."""
+    path = leader_path(data)
     out = with_wall_gap(data, at=at, gap_m=width_m, thickness_m=thickness_m, z_m=z_m)
+    k0 = int(np.clip(round(at * (len(path) - 1)), 1, len(path) - 1))
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path[k0:, :2], axis=0).T))])
+    marks = np.arange(0.0, min(length_m, float(along[-1])) + 1e-9, CORRIDOR_PIECE_M)
+    points = np.stack([np.interp(marks, along, path[k0:, c]) for c in range(2)], axis=1)
+    psi = np.interp(marks, along, path[k0:, 2])
+    left = np.stack([-np.sin(psi), np.cos(psi)], axis=1)
     g = 0.5 * width_m
-    sides = [_wall(centre + s * g * left, centre + s * g * left + length_m * ahead, thickness_m, z_m) for s in (-1, 1)]
+    sides = []
+    for s in (-1, 1):
+        line = points + s * g * left
+        cuts = [0] + [n for n in range(1, len(line) - 1) if abs(psi[n + 1] - psi[n - 1]) > 1e-9] + [len(line) - 1]
+        sides += [_wall(line[a], line[b], thickness_m, z_m) for a, b in itertools.pairwise(cuts)]  # straight: one
     return {**out, "obstacles": [*out["obstacles"], *sides]}
 
 
@@ -217,17 +232,20 @@ def with_crossers(
     radius_m: tuple[float, float] = (1.0, 2.0),
 ) -> dict[str, Any]:
     """``data`` with ``count`` moving obstacles, each reaching V0's path where V0 is at a sample
-    drawn within the fractions ``within`` of the flight: in turn crossing it square, head-on
-    (coming down the path), at a slant, and on an arc (a quarter turn in eight straight pieces),
-    spheres and cylinders alternately, radii and speeds drawn from the ranges (the fastest faster
-    than the vehicles' 2.5 m/s when the range allows). Each starts and ends 60 m from the path."""
+    drawn within its own part of the fractions ``within`` of the flight (one after another: a
+    crosser each, not all at once): in turn crossing it square, head-on (coming down the path),
+    at a slant, and on an arc (a quarter turn in eight straight pieces), spheres and cylinders
+    alternately, radii and speeds drawn from the ranges (the fastest faster than the vehicles'
+    2.5 m/s when the range allows). Each starts and ends 60 m from the path."""
     rng = np.random.default_rng(seed)
     path = leader_path(data)
     z = float(data["leader"]["start"][2])
     kinds = ("square", "head-on", "slant", "arc")
+    lo, hi = within[0] * (len(path) - 1), within[1] * (len(path) - 1)
     out = []
     for j in range(count):
-        k = int(rng.integers(int(within[0] * (len(path) - 1)), int(within[1] * (len(path) - 1))))
+        part = (lo + (hi - lo) * j / count, lo + (hi - lo) * (j + 1) / count)
+        k = int(rng.integers(int(part[0]), max(int(part[0]) + 1, int(part[1]))))
         x, y, psi = path[k]
         speed = float(rng.uniform(*speed_mps))
         r = round(float(rng.uniform(*radius_m)), 3)
@@ -275,10 +293,27 @@ DISTURBANCES: dict[str, dict[str, Any]] = {
 NETWORKS: dict[str, dict[str, Any]] = {"tau2-loss10": {"tau": 2, "loss": 0.1}, "tau3": {"tau": 3}}
 
 
+#: samples a disturbed world flies beyond its base: a formation thrown apart by an obstacle
+#: re-forms more slowly through a lagging loop, gusts and a delay (measured: `crossing_obstacle`
+#: with every disturbance over tau 3 re-formed 150 to 250 samples after the crossing)
+DISTURBED_EXTRA_STEPS = 150
+
+
+def lengthened(data: dict[str, Any], extra_steps: int) -> dict[str, Any]:
+    """A copy of ``data`` flown ``extra_steps`` samples longer, V0's last reference segment held
+    on (what lies along its path stays where it was laid)."""
+    out = copy.deepcopy(data)
+    out["steps"] = data["steps"] + extra_steps
+    last = out["leader"]["reference"][-1]
+    last["until_step"] = max(last["until_step"], out["steps"])
+    return out
+
+
 def disturbed(data: dict[str, Any], kind: str, network: str | None = None) -> dict[str, Any]:
     """``data`` in the world :data:`DISTURBANCES` ``[kind]`` (over :data:`NETWORKS` ``[network]``),
-    named ``<name>-<kind>[-<network>]``."""
-    out = copy.deepcopy(data)
+    named ``<name>-<kind>[-<network>]``, :data:`DISTURBED_EXTRA_STEPS` samples longer (V0's last
+    reference segment held on)."""
+    out = lengthened(data, DISTURBED_EXTRA_STEPS)
     out["plant"] = copy.deepcopy(DISTURBANCES[kind])
     out["name"] = f"{data['name']}-{kind}"
     if network is not None:
@@ -322,7 +357,9 @@ def obstacle_worlds() -> dict[str, dict[str, Any]]:
     )
     out["forest"] = with_forest(_v_world("forest", steps=360, seed=0), 40, seed=11, spacing_m=8.0)
     out["corridor"] = with_corridor(_v_world("corridor", steps=420, seed=0), at=0.25, length_m=60.0, width_m=10.0)
-    out["crossers"] = with_crossers(_v_world("crossers", steps=300, seed=0), 4, seed=3)
+    # laid over 300 samples, flown 150 longer: the SPEC 1 agents' headings, turned by the last
+    # crossing, settle over more than a hundred samples (V5 5.6 m off at 300)
+    out["crossers"] = lengthened(with_crossers(_v_world("crossers", steps=300, seed=0), 4, seed=3), 150)
     for data in out.values():
         checked(data)
     return out
