@@ -142,8 +142,9 @@ def test_named_messages_are_heard_fetched_or_really_lost() -> None:
 
 
 def test_states_not_kept_are_counted(monkeypatch) -> None:
-    """What the data plane does not keep of authentic states is counted by why: beyond
-    MAX_COPIES different states of one sender and sample, a state older than what it holds,
+    """What the data plane does not keep of authentic states is counted by why: a state of a
+    sample beyond CLOCK_LEAD of the newest tick, beyond MAX_COPIES different states of one
+    sender and sample, a state older than what it holds,
     and a subscription found full (a flood between two looks; the ring here made small)."""
     import ndmpc.bus.dataplane as dataplane
 
@@ -158,11 +159,20 @@ def test_states_not_kept_are_counted(monkeypatch) -> None:
             p2 = DataPlane(s2, run="t-rl", vid=2, hearing=Hearing.of(sc, 2), auth=TEST_KEYS, stats=EndpointStats())
             p1.follow(0, here, here)
             time.sleep(0.5)  # the subscriptions reach the router
+            # a state of sample 3 before any tick: ahead of the clock (no genuine one exists yet)
+            ahead = here + [5.0, -1.0, 0.0, 0.0]
+            p2.publish(3, ahead, _state(sc, 2, 3, ahead)[0])
+            assert wait_for(lambda: (p1.drain() or stats1.states_dropped.get("ahead of the clock", 0)) >= 1, 5)
+            p1.saw_tick(1)  # tick 1 arrived: sample 3 is within CLOCK_LEAD of it
             # six different states of V2 at sample 3 (an insider's): four kept, two not
             for j in range(6):
                 p2.publish(3, here + [5.0, 0.1 * j, 0.0, 0.0], _state(sc, 2, 3, here + [5.0, 0.1 * j, 0.0, 0.0])[0])
             assert wait_for(lambda: (p1.drain() or stats1.states_dropped.get("too many copies", 0)) >= 2, 5)
-            assert stats1.states_dropped == {"too many copies": 2}
+            assert stats1.states_dropped == {"ahead of the clock": 1, "too many copies": 2}
+            # the one a tick names was crowded out (the last, which V2's history holds): fetched
+            last = here + [5.0, 0.5, 0.0, 0.0]
+            got = p1.named(4, [(2, 3, _state(sc, 2, 3, last)[1])], wait_s=2.0)
+            assert [b.q.tolist() for b in got] == [last.tolist()] and stats1.fetched == 1 and stats1.real_losses == 0
             p1.named(100, [], wait_s=0.0)  # now it holds samples from 36 on
             p2.publish(5, here, _state(sc, 2, 5, here)[0])
             assert wait_for(lambda: (p1.drain() or stats1.states_dropped.get("too old", 0)) >= 1, 5)

@@ -85,7 +85,8 @@ def test_agent_killed_and_restarted_rejoins(tmp_path: Path) -> None:
         wait_for_line(log, "sample 150/", proc=h["supervisor"])
         procs.spawn("agent3b", "agent", "--config", cfg, "--id", "3", *common_flags(ep, run))
         wait_for_line(log, "agent 3 rejoined at sample", proc=h["supervisor"])
-        assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
+        # finished, but a vehicle flew without its agent: exit 7, named in the verdict
+        assert procs.wait("supervisor", 120) == 7, procs.log("supervisor")[-3000:]
         assert procs.wait("agent3b", 30) == 0
     m = json.loads((out / "metrics.json").read_text())
     rec = FlightRecord.load(out / "trajectories.npz")
@@ -106,6 +107,8 @@ def test_agent_killed_and_restarted_rejoins(tmp_path: Path) -> None:
     assert rec.followed[-1, 3] == 3 and rec.mode[-1, 3] == NOMINAL  # V4 follows V3 again
     assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
     assert m["distributed"]["stop_reason"] == "done"
+    verdict = m["distributed"]["verdict"]
+    assert verdict["worst"] == "lost" and verdict["findings"]["lost"] == int(lost.sum()), verdict
 
 
 def test_virtual_leader_lost_formation_holds(tmp_path: Path) -> None:
@@ -116,7 +119,7 @@ def test_virtual_leader_lost_formation_holds(tmp_path: Path) -> None:
         h = spawn_flight(procs, ep, run, cfg, out, [1, 2, 3, 4, 5], pace_ms=10)
         wait_for_line(tmp_path / "supervisor.log", "sample 150/", proc=h["supervisor"])
         os.killpg(h["leader"].pid, signal.SIGKILL)
-        assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
+        assert procs.wait("supervisor", 120) == 7, procs.log("supervisor")[-3000:]
     m = json.loads((out / "metrics.json").read_text())
     rec = FlightRecord.load(out / "trajectories.npz")
     assert m["distributed"]["leader_lost_samples"] >= 100

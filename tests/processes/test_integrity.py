@@ -96,10 +96,10 @@ def test_intruders_without_the_key_change_nothing_and_are_counted(tmp_path: Path
         logs = {n: json.loads(procs.log(n).strip().splitlines()[-1]) for n in ("agent1", "agent2", "leader")}
     m = json.loads((out / "metrics.json").read_text())
     assert m["distributed"]["stop_reason"] == "done"
-    assert m["distributed"]["bad_reasons"] == {"state: not authenticated": 50}, m["distributed"]["bad_reasons"]
+    assert m["distributed"]["bad_reasons"] == {"state: not a member": 50}, m["distributed"]["bad_reasons"]
     for name in ("agent1", "agent2", "leader"):
-        assert logs[name]["samples"] == 200 and logs[name]["bad_reasons"]["stop: not authenticated"] == 100, logs[name]
-    assert logs["agent1"]["bad_reasons"]["tick: not authenticated"] == 50
+        assert logs[name]["samples"] == 200 and logs[name]["bad_reasons"]["stop: not a member"] == 100, logs[name]
+    assert logs["agent1"]["bad_reasons"]["tick: not a member"] == 50
     assert m["plant"]["clipped_inputs"] == 0 and m["solver"]["deadline_misses"] == 0
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
 
@@ -123,7 +123,7 @@ def test_a_far_future_tick_of_the_supervisors_is_refused(tmp_path: Path) -> None
                 time.sleep(0.05)
         assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
         agent1 = json.loads(procs.log("agent1").strip().splitlines()[-1])
-    assert agent1["bad_reasons"] == {"tick: far ahead of the supervisor's clock": 3}, agent1
+    assert agent1["bad_reasons"] == {"tick: ahead of the clock": 3}, agent1
     assert agent1["samples"] == 120 and agent1["stale_ticks"] == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["solver"]["deadline_misses"] == 0
@@ -188,7 +188,7 @@ def test_a_lost_router_pauses_the_clock_and_its_return_resumes_the_flight(tmp_pa
         wait_for_line(tmp_path / "supervisor.log", "router lost at sample", proc=sup)
         time.sleep(2.0)  # the flight waits, its clock stopped
         spawn_router(procs, "router2", port)
-        assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
+        rc = procs.wait("supervisor", 120)
         for name in ("agent1", "agent2", "leader"):
             assert procs.wait(name, 30) == 0
             last = json.loads(procs.log(name).strip().splitlines()[-1])
@@ -197,6 +197,11 @@ def test_a_lost_router_pauses_the_clock_and_its_return_resumes_the_flight(tmp_pa
     events = [e["event"] for e in m["distributed"]["peer_events"]]
     assert "paused" in events and "resumed" in events, events
     assert m["distributed"]["stop_reason"] == "done" and m["distributed"]["samples_flown"] == 300
+    # the clock stood still while the router was away: at most the samples it died in were flown
+    # without agents (lost, or missed the deadline), and the exit code says which (7, 6; else 0)
+    verdict = m["distributed"]["verdict"]
+    assert rc == verdict["exit_code"] and rc in (0, 6, 7), (rc, verdict, procs.log("supervisor")[-3000:])
+    assert verdict["findings"]["forged"] == 0 and verdict["findings"]["lost"] + verdict["findings"]["deadline"] <= 6
     assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
 
 

@@ -247,7 +247,8 @@ def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
         sh("ip", "-n", net["router"][0], "link", "set", link, "down")
         time.sleep(2.0)  # about 20 samples of 0.1 s
         sh("ip", "-n", net["router"][0], "link", "set", link, "up")
-        assert procs.wait("supervisor", 300) == 0, procs.log("supervisor")[-3000:]
+        # finished, but agent 3's states missed their deadline while cut off: exit 6, named
+        assert procs.wait("supervisor", 300) == 6, procs.log("supervisor")[-3000:]
         assert procs.wait("agent3", 30) == 0
         agent3 = json.loads(procs.log("agent3").strip().splitlines()[-1])
     m = json.loads((out / "metrics.json").read_text())
@@ -262,6 +263,8 @@ def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
     assert agent3["rescue_preloaded"], agent3  # deadline_ms 100: its rescue built before the flight
     assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
     assert m["distributed"]["stop_reason"] == "done"
+    assert m["distributed"]["verdict"]["worst"] == "deadline", m["distributed"]["verdict"]
+    assert m["distributed"]["verdict"]["findings"]["deadline"] == int(misses.sum())
 
 
 @pytest.mark.slow
@@ -305,8 +308,12 @@ def test_real_network_over_lossy_delaying_links_stays_safe_and_converges(tmp_pat
         rtt = re.search(r"rtt min/avg/max/mdev = [\d.]+/[\d.]+/([\d.]+)/", probe.stdout)
         assert rtt and float(rtt.group(1)) >= 20.0, probe.stdout
         spawn_namespaced_flight(procs, net, run, str(cfg), out, sc.ids, "--pace-ms", "150", "--no-rerun")
-        assert procs.wait("supervisor", 400) == 0, procs.log("supervisor")[-3000:]
+        rc = procs.wait("supervisor", 400)
     m = json.loads((out / "metrics.json").read_text())
+    # links this slow may make a state miss its 0.4 s deadline: then exit 6, and the verdict says so
+    misses = m["solver"]["deadline_misses"]
+    assert rc == (6 if misses else 0), (rc, misses, procs.log("supervisor")[-3000:])
+    assert m["distributed"]["verdict"]["findings"]["deadline"] == misses
     assert m["network"]["mode"] == "real" and m["network"]["sent"] == 0  # nothing emulated
     ages = m["network"]["leader_age"]
     assert ages["max"] >= 1 and sum(ages["samples_by_age"].values()) > 0, ages

@@ -117,7 +117,8 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
             wait_for_line(tmp_path / "supervisor.log", conflict, timeout=30, proc=spawned["supervisor"])
             second.undeclare()
             hello.undeclare()
-        assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")[-3000:]
+        # a second process with agent 1's own key: a conflict, which ends the flight with exit 8
+        assert procs.wait("supervisor", 120) == 8, procs.log("supervisor")[-3000:]
         for name in ("agent1", "agent2", "leader"):
             assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
         agent2 = json.loads(procs.log("agent2").strip().splitlines()[-1])
@@ -126,8 +127,8 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
     # the second session's states reached the supervisor (agent 1 may publish its own key) and
     # were refused for their session; the conflict of two sessions for agent 1 is reported
     reasons = m["distributed"]["bad_reasons"]
-    assert reasons.get("state: not the session holding the vehicle's token", 0) >= 1, reasons
-    assert set(reasons) == {"state: not the session holding the vehicle's token"}, reasons
+    assert reasons.get("state: not pinned", 0) >= 1, reasons
+    assert set(reasons) == {"state: not pinned"}, reasons
     events = m["distributed"]["peer_events"]
     assert any(e["event"] == "conflict" and e["who"] == "agent 1" for e in events), events
     assert m["plant"]["clipped_inputs"] == 0

@@ -1,6 +1,7 @@
 """Trust (role keys, proven tokens): no stranger can stall or deny a flight, and no member can
 speak for another, with real processes on a real router. Each attacked flight must equal the
-clean single-process one to 1e-9 and exit 0, and what the attack sent must be counted."""
+clean single-process one to 1e-9, and what the attack sent must be counted: a stranger's attack
+leaves it exiting 0, a member's ends it with exit 8 (``distributed.verdict``: forged)."""
 
 from __future__ import annotations
 
@@ -112,8 +113,8 @@ def test_squatted_tokens_for_every_role_before_the_start_change_nothing(tmp_path
     assert d["stop_reason"] == "done" and d["samples_flown"] == 60
     assert d["unproven_tokens"] == 9, d  # three squatters, three vehicles' tokens each
     assert not [e for e in d["peer_events"] if e["event"] == "conflict"], d["peer_events"]
-    assert set(d["bad_reasons"]) == {"hello: not authenticated"}, d["bad_reasons"]
-    assert d["bad_reasons"].get("hello: not authenticated", 0) >= 2, d["bad_reasons"]
+    assert set(d["bad_reasons"]) == {"hello: not a member"}, d["bad_reasons"]
+    assert d["bad_reasons"].get("hello: not a member", 0) >= 2, d["bad_reasons"]
     for name, r in reports.items():
         assert r["samples"] == 60 and r["unproven_tokens"] == 3 and r["stale_ticks"] == 0, (name, r)
     assert m["solver"]["deadline_misses"] == 0
@@ -226,7 +227,7 @@ def test_an_insider_cannot_speak_for_another_vehicle_nor_for_the_supervisor(tmp_
     vehicle 1's state (well-formed, for the sample just begun, sealed with its own key), sends a
     stop to every process, ratchets agent 1's ticks 20 samples ahead, and claims agent 1's role
     with a token and an answer to its challenge. Nothing of it is believed: the flight equals
-    ``simulate`` and exits 0, each attempt counted by its reason."""
+    ``simulate``, each attempt is counted as forged, and the supervisor exits 8 naming it."""
     cfg = pair_config(tmp_path, 120, solver={"deadline_ms": 2000})
     run, out = f"t-insider-{os.getpid()}", tmp_path / "out"
     insider_keys = role_keys("agent2")
@@ -273,7 +274,8 @@ def test_an_insider_cannot_speak_for_another_vehicle_nor_for_the_supervisor(tmp_
                     sent["ticks"] += 1
 
             sub = s.declare_subscriber(keys.tick(run, 1), on_tick)
-            assert procs.wait("supervisor", 180) == 0, procs.log("supervisor")[-3000:]
+            # the flight flies on unharmed, and ends naming what a member did (exit 8)
+            assert procs.wait("supervisor", 180) == 8, procs.log("supervisor")[-3000:]
             for h in (sub, hello, claim):
                 h.undeclare()
         for name in ("leader", "agent1", "agent2"):
@@ -282,14 +284,77 @@ def test_an_insider_cannot_speak_for_another_vehicle_nor_for_the_supervisor(tmp_
     m = json.loads((out / "metrics.json").read_text())
     d = m["distributed"]
     assert d["stop_reason"] == "done" and d["samples_flown"] == 120
+    assert d["verdict"]["worst"] == "forged" and d["verdict"]["exit_code"] == 8, d["verdict"]
+    assert d["verdict"]["findings"]["lost"] == 0 and d["verdict"]["findings"]["deadline"] == 0, d["verdict"]
+    assert "flight is done but not clean" in procs.log("supervisor")
     assert sent["states"] >= 100 and sent["ticks"] >= 80, sent
-    assert d["bad_reasons"].get("state: not authenticated", 0) >= 100, d["bad_reasons"]
-    assert d["bad_reasons"].get("hello: not authenticated", 0) >= 1, d["bad_reasons"]
+    assert d["bad_reasons"].get("state: forged", 0) >= 100, d["bad_reasons"]
+    assert d["bad_reasons"].get("hello: forged", 0) >= 1, d["bad_reasons"]
     assert not [e for e in d["peer_events"] if e["event"] == "conflict"], d["peer_events"]
-    assert reports["agent1"]["bad_reasons"].get("tick: not authenticated", 0) >= 80, reports["agent1"]
+    assert reports["agent1"]["bad_reasons"].get("tick: forged", 0) >= 80, reports["agent1"]
     for name in ("leader", "agent1"):
         r = reports[name]
-        assert r["bad_reasons"].get("stop: not authenticated", 0) >= 100, (name, r)
+        assert r["bad_reasons"].get("stop: forged", 0) >= 100, (name, r)
     assert all(r["samples"] == 120 for r in reports.values()), reports
+    assert m["solver"]["deadline_misses"] == 0 and m["plant"]["clipped_inputs"] == 0
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
+
+
+def test_distinct_keys_and_a_members_future_forgeries_hold_nothing_and_cost_nothing(tmp_path: Path) -> None:
+    """A stranger puts 5,000 states under 5,000 distinct vehicle ids that are no vehicle of the
+    flight, each once (every one delivered); a member with agent 2's key puts, at every tick of
+    agent 1, five different V0 states for each of the next twelve samples (what a receiver
+    without the leader's key cannot tell from V0's own, and once crowded out V0's genuine one:
+    every sample then waited for a fetch). The flight equals ``simulate`` with no deadline miss;
+    the agents hold none of the forgeries ahead of the supervisor's clock; the refusals are
+    counted under a few names (``metrics.json`` stays small); the member's forgeries reached the
+    supervisor, which ends the flight with exit 8 naming them."""
+    cfg = pair_config(tmp_path, 80)
+    run, out = f"t-bounded-{os.getpid()}", tmp_path / "out"
+    insider_keys = role_keys("agent2")
+    f64 = lambda a: np.asarray(a, dtype="<f8").tobytes()  # noqa: E731
+    strangers, forged = 5_000, {"states": 0}
+    with router() as ep, processes(tmp_path) as procs:
+        spawn_pair_flight(procs, ep, run, cfg, out, "--pace-ms", "30")
+        wait_for_line(tmp_path / "supervisor.log", "flying")
+        with open_session(session_options(ep)) as s:
+            leader_sid = token_session(s, run, "leader", 0)
+
+            def on_tick(sample: zenoh.Sample) -> None:
+                k = msgpack.unpackb(sample.payload.to_bytes()[: -insider_keys.tag_bytes])["k"]
+                for ahead in range(1, 13):
+                    for copy in range(5):
+                        body = {"v": SCHEMA, "t": "state", "run": run, "id": 0, "k": k + ahead, "sid": leader_sid}
+                        body |= {"q": f64([copy, 0, 10, 0]), "plan": f64(np.full((3, 4), 0.5)), "diag": [0] * 40}
+                        body["rx"] = [0, 0, 0]
+                        s.put(keys.state(run, 0, (0, 0)), insider_keys.seal(msgpack.packb(body)))
+                        forged["states"] += 1
+
+            sub = s.declare_subscriber(keys.tick(run, 1), on_tick)
+            for n in range(strangers):
+                s.put(
+                    keys.state(run, 10_000 + n, (n, -n)),
+                    os.urandom(80),
+                    congestion_control=zenoh.CongestionControl.BLOCK,
+                )
+            rc = procs.wait("supervisor", 180)
+            sub.undeclare()
+        for name in ("leader", "agent1", "agent2"):
+            assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+        lines = {name: procs.log(name).strip().splitlines()[-1] for name in ("agent1", "agent2")}
+    assert rc == 8, procs.log("supervisor")[-3000:]
+    reports = {name: json.loads(line) for name, line in lines.items()}
+    d = json.loads((out / "metrics.json").read_text())["distributed"]
+    m = json.loads((out / "metrics.json").read_text())
+    assert (out / "metrics.json").stat().st_size < 200_000
+    assert d["stop_reason"] == "done" and d["verdict"]["worst"] == "forged", d["verdict"]
+    # (the router forwards best-effort: a burst may lose some on the way to the supervisor)
+    assert strangers // 2 <= d["bad_reasons"]["state: unknown sender"] <= strangers, d["bad_reasons"]
+    assert d["bad_reasons"].get("state: forged", 0) >= 100 and len(d["bad_reasons"]) <= 4, d["bad_reasons"]
+    assert forged["states"] >= 60 * 60, forged
+    for name, r in reports.items():
+        assert len(lines[name]) < 20_000, (name, len(lines[name]))
+        assert r["states_dropped"].get("ahead of the clock", 0) >= 1000, (name, r["states_dropped"])
+        assert r["samples"] == 80 and r["real_losses"] == 0, (name, r)
     assert m["solver"]["deadline_misses"] == 0 and m["plant"]["clipped_inputs"] == 0
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))

@@ -51,7 +51,13 @@ MEMBERS = "members"
 
 
 class NotAuthentic(ValueError):
-    """A message whose tag or signature does not verify; the text says which check failed."""
+    """A message whose tag or signature does not verify; ``why`` names the check that failed
+    (``not a member``, ``forged``: a member's tag over another role's, ``bad signature``,
+    ``no key``: :data:`ndmpc.bus.refusals.WHY`), the text says more."""
+
+    def __init__(self, why: str, detail: str) -> None:
+        super().__init__(detail)
+        self.why = why
 
 
 def new_session_id() -> str:
@@ -173,31 +179,33 @@ class Keys:
         tag alone otherwise: what such a message says is believed only as a tick names it)."""
         n = self.tag_bytes
         if len(payload) <= n:
-            raise NotAuthentic("too short to carry a tag")
+            raise NotAuthentic("not a member", "too short to carry a tag")
         if self.scheme == "roles":
             sealed, members = payload[:-HMAC_TAG], payload[-HMAC_TAG:]
             if not hmac.compare_digest(members, hmac.digest(self.shared, sealed, hashlib.sha256)):
-                raise NotAuthentic("members' tag does not verify (not a member of this flight, or altered)")
+                raise NotAuthentic(
+                    "not a member", "members' tag does not verify (not a member of this flight, or altered)"
+                )
             body, tag = sealed[:-HMAC_TAG], sealed[-HMAC_TAG:]
             role = party or sender
             key = self.key_of(role)
             if key is not None and not hmac.compare_digest(tag, hmac.digest(key, body, hashlib.sha256)):
-                raise NotAuthentic(f"role tag does not verify as {role}'s")
+                raise NotAuthentic("forged", f"role tag does not verify as {role}'s")
             return body
         body, tag = payload[:-n], payload[-n:]
         if self.scheme == "hmac":
             if not hmac.compare_digest(tag, hmac.digest(self.shared, body, hashlib.sha256)):
-                raise NotAuthentic("tag does not verify (no flight key, or altered)")
+                raise NotAuthentic("not a member", "tag does not verify (no flight key, or altered)")
             return body
         verifier = self._verifiers.get(sender)
         if verifier is None:
-            raise NotAuthentic(f"no public key for {sender}")
+            raise NotAuthentic("no key", f"no public key for {sender}")
         from cryptography.exceptions import InvalidSignature
 
         try:
             verifier.verify(tag, body)
         except InvalidSignature:
-            raise NotAuthentic(f"signature does not verify as {sender}'s") from None
+            raise NotAuthentic("bad signature", f"signature does not verify as {sender}'s") from None
         return body
 
 

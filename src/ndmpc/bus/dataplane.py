@@ -42,7 +42,7 @@ from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys
 from ndmpc.bus.messages import BadMessage, Named, Received, decode_broadcast
 from ndmpc.bus.session import ask_everyone, publisher
-from ndmpc.config import Scenario
+from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, Scenario
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.neighbourhood import cell_of, cell_size_m, cells_meeting_disc
 from ndmpc.formation.topology import ancestors
@@ -52,6 +52,11 @@ HISTORY_SAMPLES = 256  # own broadcasts kept for receivers that missed them (a r
 HELD_SAMPLES = 64  # received broadcasts kept this many samples behind the newest tick
 FETCH_TIMEOUT_S = 0.25  # how long a missing broadcast is asked of its sender
 MAX_COPIES = 4  # different states held for one (sender, sample): the genuine one and a few forgeries
+#: how far beyond the newest authentic tick a state's sample may be and still be held: a state of
+#: sample k is sent once its sender has tick k, which reaches this process at about the same time
+#: (one sample for a tick overtaken by a state, one of margin); what is further ahead cannot be
+#: genuine yet (a member's forgery, to crowd out the genuine one): not kept, as ``ahead of the clock``
+CLOCK_LEAD = 2
 RING = 8192  #: states a subscription keeps until they are taken (emptied every 0.1 s while waiting, and at
 # each tick: a flood of more than this in between would push out the oldest, a genuine one then fetched)
 POLL_S = 0.0005  # while a named broadcast is missing, how often the subscriptions are looked at again
@@ -70,6 +75,8 @@ class Hearing:
     steps : the flight's samples (to refuse a sample outside it).
     start : (4,) where the vehicle starts [m, rad; earth frame]: it listens there before its
         first tick.
+    senders : the ids that may send a state in this flight (its vehicles, V0, its moving
+        obstacles); a state under any other id is refused before it is decoded. None: any.
     """
 
     ancestors: tuple[int, ...]
@@ -78,6 +85,7 @@ class Hearing:
     horizon: int
     steps: int | None
     start: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+    senders: frozenset[int] | None = None
 
     @classmethod
     def of(cls, scenario: Scenario, vid: int) -> Hearing:
@@ -85,9 +93,17 @@ class Hearing:
         radius = scenario.listen_radius_m
         cell = cell_size_m(radius) if math.isfinite(radius) else math.inf
         if vid == 0:
-            return cls((), 0.0, cell, scenario.horizon, scenario.steps)
+            return cls((), 0.0, cell, scenario.horizon, scenario.steps, senders=senders_of(scenario))
         start = tuple(float(x) for x in scenario.vehicle(vid).start)
-        return cls(tuple(ancestors(scenario, vid)), radius, cell, scenario.horizon, scenario.steps, start)
+        return cls(
+            tuple(ancestors(scenario, vid)),
+            radius,
+            cell,
+            scenario.horizon,
+            scenario.steps,
+            start,
+            senders_of(scenario),
+        )
 
     @classmethod
     def publisher(cls, scenario: Scenario) -> Hearing:
@@ -95,11 +111,17 @@ class Hearing:
         and its cells are the agents'."""
         radius = scenario.listen_radius_m
         cell = cell_size_m(radius) if math.isfinite(radius) else math.inf
-        return cls((), 0.0, cell, scenario.horizon, scenario.steps)
+        return cls((), 0.0, cell, scenario.horizon, scenario.steps, senders=senders_of(scenario))
 
     @property
     def everyone(self) -> bool:
         return math.isinf(self.radius_m)
+
+
+def senders_of(scenario: Scenario) -> frozenset[int]:
+    """Every id that sends a state in ``scenario``: V0, its vehicles, its moving obstacles."""
+    obstacles = (OBSTACLE_ID_BASE + j for j in range(len(scenario.moving_obstacles)))
+    return frozenset([VIRTUAL_LEADER_ID, *scenario.ids, *obstacles])
 
 
 class DataPlane:
@@ -115,6 +137,8 @@ class DataPlane:
         self._held: dict[tuple[int, int], dict[bytes, Broadcast]] = {}  # (sender, sample) -> digest -> it
         self._newest: dict[int, int] = {}  # sender -> newest sample held
         self._floor = 0  # broadcasts older than this are not kept
+        self._clock = -1  # the newest sample of an authentic tick (zenoh's thread writes it)
+        self._contested: set[tuple[int, int]] = set()  # (sender, sample) that met more than MAX_COPIES
         self._subs: dict[str, zenoh.Subscriber] = {}
         self._cells: dict[str, int] = {}  # cell key -> last sample it was needed
         self._history: OrderedDict[int, bytes] = OrderedDict()
@@ -187,16 +211,24 @@ class DataPlane:
             raw, run=self.run, horizon=self.hearing.horizon, keys=self.auth, sender=sender, steps=self.hearing.steps
         )
 
+    def saw_tick(self, k: int) -> None:
+        """An authentic tick of sample ``k`` arrived: states up to ``k +`` :data:`CLOCK_LEAD`
+        are held from now on."""
+        if k > self._clock:
+            self._clock = k
+
     def _on_state(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
         sender = keys.parse_state_key(str(sample.key_expr))
+        senders = self.hearing.senders
         try:
-            if sender is None:
-                raise BadMessage(f"key {sample.key_expr} is no vehicle's state")
+            if sender is None or (senders is not None and sender not in senders):
+                # before any decoding: an id that is no vehicle of this flight costs the receive only
+                raise BadMessage("unknown sender", "its key names no vehicle of this flight")
             b, digest = self._decode(raw, sender)
         except BadMessage as err:
             self.stats.received(len(raw))
-            self.stats.bad(f"state: {err}")
+            self.stats.bad("state", err)
             return
         if self._hold(b, digest):
             # counted once: a state that matches two of its subscriptions (an ancestor's, in a
@@ -207,15 +239,20 @@ class DataPlane:
         """Keep ``b`` by (sender, sample, digest); returns whether it was new. Beyond
         :data:`MAX_COPIES` different states of one sender and sample only a ``named`` one
         (fetched for a tick) is kept: forgeries cannot crowd out the genuine one. What is not
-        kept, but for a second copy of one held, is counted (``too old``, ``too many copies``)."""
+        kept, but for a second copy of one held, is counted (``too old``, ``ahead of the clock``,
+        ``too many copies``)."""
         if b.k < self._floor:
             self.stats.dropped("too old")
+            return False
+        if b.k > self._clock + CLOCK_LEAD and not named:
+            self.stats.dropped("ahead of the clock")  # (a new process before its first tick: fetched if named)
             return False
         copies = self._held.setdefault((b.vehicle, b.k), {})
         if digest in copies:
             return False
         if len(copies) >= MAX_COPIES and not named:
             self.stats.dropped("too many copies")
+            self._contested.add((b.vehicle, b.k))
             return False
         copies[digest] = b
         if b.k > self._newest.get(b.vehicle, -1):
@@ -232,14 +269,22 @@ class DataPlane:
             self._floor = floor
             for key in [key for key in self._held if key[1] < floor]:
                 del self._held[key]
+            self._contested = {key for key in self._contested if key[1] >= floor}
 
     def named(self, k: int, names: list[Named], wait_s: float) -> list[Broadcast]:
         """The broadcasts ``names`` of tick k, in order: waited for up to ``wait_s``, then asked
-        of their senders; those still missing are real losses (counted, left out)."""
+        of their senders (at once where more copies came than are held: a member's forgeries
+        crowded it out, it will not arrive); those still missing are real losses (counted, left
+        out)."""
         deadline = time.monotonic() + wait_s
+        self.saw_tick(k)
         self._forget_before(k)
         self.drain()
-        while not all(self._find(n) is not None for n in names) and time.monotonic() < deadline:
+
+        def awaited() -> bool:
+            return any(self._find(n) is None and n[:2] not in self._contested for n in names)
+
+        while awaited() and time.monotonic() < deadline:
             time.sleep(POLL_S)
             self.drain()
         missing = [n for n in names if self._find(n) is None]
@@ -256,6 +301,7 @@ class DataPlane:
     def freshest(self, k: int) -> list[Broadcast]:
         """With a real network: the freshest broadcast of each sender that has arrived by
         tick k (stamped k at the latest; of two different ones, the first that arrived)."""
+        self.saw_tick(k)
         self._forget_before(k)
         self.drain()
         out = []
@@ -279,7 +325,7 @@ class DataPlane:
                 try:
                     b, got = self._decode(raw, sender)
                 except BadMessage as err:
-                    self.stats.bad(f"history: {err}")
+                    self.stats.bad("history", err)
                     continue
                 if b.k == stamp and got == digest:
                     return b

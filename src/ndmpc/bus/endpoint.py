@@ -41,6 +41,7 @@ from ndmpc.bus.messages import (
     encode_hello,
     encode_state,
 )
+from ndmpc.bus.refusals import Refusals
 from ndmpc.defaults import RECONNECT_TIMEOUT_S
 from ndmpc.formation.information import Broadcast
 from ndmpc.model import step as kinematics_step
@@ -61,8 +62,7 @@ CPU_PARTS = ("tick", "states", "step", "send")
 @dataclass
 class EndpointStats:
     samples: int = 0
-    bad_messages: int = 0
-    bad_reasons: dict[str, int] = field(default_factory=dict)
+    refusals: Refusals = field(default_factory=Refusals)  # messages refused, by where and why
     bytes_out: int = 0
     bytes_in: int = 0
     stop_reason: str = ""
@@ -91,13 +91,24 @@ class EndpointStats:
         """Count an authentic state that was not kept, by why."""
         self.states_dropped[why] = self.states_dropped.get(why, 0) + 1
 
-    def bad(self, reason: str) -> None:
-        """Count a dropped message under the first part of its reason (``tick: q``...); called
+    def bad(self, where: str, err: BadMessage | str, detail: str = "") -> None:
+        """Count a refused message that came on a ``where`` key (:data:`ndmpc.bus.refusals.WHERE`),
+        under its :class:`~ndmpc.bus.messages.BadMessage`'s ``why`` or the ``why`` given; called
         from zenoh's threads too."""
-        key = ":".join(reason.split(":")[:2]).strip()
-        with self._lock:
-            self.bad_messages += 1
-            self.bad_reasons[key] = self.bad_reasons.get(key, 0) + 1
+        if isinstance(err, BadMessage):
+            self.refusals.count(where, err.why, str(err))
+        else:
+            self.refusals.count(where, err, detail)
+
+    @property
+    def bad_messages(self) -> int:
+        """How many messages were refused."""
+        return self.refusals.total
+
+    @property
+    def bad_reasons(self) -> dict[str, int]:
+        """The refused messages by ``<where>: <why>``."""
+        return self.refusals.counts()
 
 
 Step = Callable[[int, np.ndarray, np.ndarray, list[Broadcast]], StateMessage]
@@ -156,7 +167,10 @@ class _Events:
         steps: int | None,
         auth: Keys,
         stats: EndpointStats,
+        clock: Callable[[int], None] = lambda k: None,
     ) -> None:
+        """``clock`` is told the sample of every authentic tick as it arrives (on zenoh's
+        thread): the data plane holds no state of a sample the supervisor has not reached."""
         self.stats = stats
         # SimpleQueue: in C, and reentrant (the signal handler puts into it on the main thread)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -172,19 +186,20 @@ class _Events:
             try:
                 tick = decode_tick(raw, run=run, vid=vid, keys=auth, steps=steps, session=sid)
             except BadMessage as err:
-                stats.bad(f"tick: {err}")
+                stats.bad("tick", err)
                 tick = None
             # counted before it is handed over (only this thread adds to it): the main thread
             # that takes the first tick opens the span the parts are counted over
             stats.cpu_s_parts["tick"] += time.thread_time() - t0
             if tick is not None:
+                clock(tick.k)
                 self.queue.put(EndpointEvent(EventKind.TICK, tick=tick, sid=tick.sid))
 
         def on_stop(sample: zenoh.Sample) -> None:
             try:
                 reason, sender = decode_stop(sample.payload.to_bytes(), run=run, vid=vid, keys=auth, session=sid)
             except BadMessage as err:
-                stats.bad(f"stop: {err}")
+                stats.bad("stop", err)
                 return
             self.queue.put(EndpointEvent(EventKind.STOP, reason=f"supervisor stop ({reason})", sid=sender))
 
@@ -213,7 +228,7 @@ class _Events:
         if self.supervisor is None:
             self.supervisor = sid
         if sid != self.supervisor:
-            self.stats.bad(f"{what}: not the session holding the supervisor's token")
+            self.stats.bad(what, "not pinned", "not the session holding the supervisor's token")
             return False
         return True
 
@@ -274,7 +289,7 @@ class _Events:
         time, so a tick more than :data:`MAX_TICK_JUMP` ahead of the newest one believed is
         refused (it would make every real tick below it look already flown)."""
         if self.newest is not None and k > self.newest + MAX_TICK_JUMP:
-            self.stats.bad("tick: far ahead of the supervisor's clock")
+            self.stats.bad("tick", "ahead of the clock", "far ahead of the supervisor's clock")
             return False
         self.newest = k if self.newest is None else max(self.newest, k)
         return True
@@ -316,7 +331,9 @@ def serve(
     stats = EndpointStats()
     sid = new_session_id()
     plane = DataPlane(session, run=run, vid=vid, hearing=hearing, auth=auth, stats=stats)
-    events = _Events(session, run=run, vid=vid, sid=sid, steps=hearing.steps, auth=auth, stats=stats)
+    events = _Events(
+        session, run=run, vid=vid, sid=sid, steps=hearing.steps, auth=auth, stats=stats, clock=plane.saw_tick
+    )
 
     def on_challenge(query: zenoh.Query) -> None:
         try:

@@ -36,7 +36,13 @@ NONCE_BYTES = 16  # of the supervisor's challenge to a session that claims a rol
 
 
 class BadMessage(ValueError):
-    """A message that must not be used; the text says why."""
+    """A message that must not be used: ``why``, the check it failed (one of
+    :data:`ndmpc.bus.refusals.WHY`, what it is counted under), and the text, which says more
+    (and may quote the sender: never a counter's name)."""
+
+    def __init__(self, why: str, detail: str) -> None:
+        super().__init__(detail)
+        self.why = why
 
 
 def _f64(a: np.ndarray) -> bytes:
@@ -45,22 +51,23 @@ def _f64(a: np.ndarray) -> bytes:
 
 def _array(raw: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     if not isinstance(raw, bytes | bytearray):
-        raise BadMessage(f"{name}: expected float64 bytes")
+        raise BadMessage("malformed", f"{name}: expected float64 bytes")
     n = math.prod(shape)
     if len(raw) != 8 * n:
-        raise BadMessage(f"{name}: {len(raw)} bytes, expected {8 * n} for shape {shape}")
+        raise BadMessage("malformed", f"{name}: {len(raw)} bytes, expected {8 * n} for shape {shape}")
     a = np.frombuffer(raw, dtype="<f8").reshape(shape).astype(float)
     if not (np.abs(a) <= MAX_ABS).all():  # one pass; NaN fails the comparison too
         if not np.isfinite(a).all():
-            raise BadMessage(f"{name}: NaN or infinite values")
-        raise BadMessage(f"{name}: absurd magnitude (> {MAX_ABS:g})")
+            raise BadMessage("malformed", f"{name}: NaN or infinite values")
+        raise BadMessage("malformed", f"{name}: absurd magnitude (> {MAX_ABS:g})")
     return a
 
 
 def _sample(k: int, steps: int | None) -> int:
     """A sample index of this flight: 0 <= k < steps (a wild k would evict the real ones)."""
     if k < 0 or (steps is not None and k >= steps):
-        raise BadMessage(f"k: sample {k} outside the flight (0..{'' if steps is None else steps - 1})")
+        last = "" if steps is None else steps - 1
+        raise BadMessage("outside the flight", f"k: sample {k} outside the flight (0..{last})")
     return k
 
 
@@ -74,24 +81,24 @@ def _opened(keys: Keys, payload: bytes, sender: str, party: str | None = None) -
     try:
         body = keys.open(payload, sender, party)
     except NotAuthentic as err:
-        raise BadMessage(f"not authenticated: {err}") from None
+        raise BadMessage(err.why, f"not authenticated: {err}") from None
     return _unpack(body)
 
 
 def _header(data: Any, run: str, kind: str) -> dict:
     if not isinstance(data, dict):
-        raise BadMessage("not a msgpack map")
+        raise BadMessage("malformed", "not a msgpack map")
     if data.get("v") != SCHEMA:
-        raise BadMessage(f"schema version {data.get('v')!r}, expected {SCHEMA}")
+        raise BadMessage("other schema", f"schema version {data.get('v')!r}, expected {SCHEMA}")
     if data.get("t") != kind:
-        raise BadMessage(f"message type {data.get('t')!r}, expected {kind!r}")
+        raise BadMessage("wrong type", f"message type {data.get('t')!r}, expected {kind!r}")
     if data.get("run") != run:
-        raise BadMessage(f"run id {data.get('run')!r}, expected {run!r}")
+        raise BadMessage("other run", f"run id {data.get('run')!r}, expected {run!r}")
     for name in ("id", "k"):
         if not isinstance(data.get(name), int) or isinstance(data.get(name), bool):
-            raise BadMessage(f"{name}: expected an integer")
+            raise BadMessage("malformed", f"{name}: expected an integer")
     if not isinstance(data.get("sid"), str):
-        raise BadMessage("sid: expected the sender's session id")
+        raise BadMessage("malformed", "sid: expected the sender's session id")
     return data
 
 
@@ -108,7 +115,7 @@ def _unpack(payload: bytes) -> Any:
     try:
         return msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as err:  # msgpack raises several types for garbage
-        raise BadMessage(f"not msgpack ({type(err).__name__})") from None
+        raise BadMessage("malformed", f"not msgpack ({type(err).__name__})") from None
 
 
 @dataclass(frozen=True)
@@ -190,7 +197,7 @@ def _state_body(
     the broadcast (what every receiver needs)."""
     d = _header(_opened(keys, payload, sender_role(sender)), run, "state")
     if d["id"] != sender:
-        raise BadMessage(f"sender id {d['id']} does not match the key's vehicle {sender}")
+        raise BadMessage("wrong vehicle", f"sender id {d['id']} does not match the key's vehicle {sender}")
     k = _sample(d["k"], steps)
     q = _array(d.get("q"), (4,), "q")
     plan = _array(d.get("plan"), (horizon, 4), "plan")
@@ -217,17 +224,17 @@ def decode_state(
     diag = d.get("diag")
     names = (*diagnostics.FIELDS, "step_ms")
     if not isinstance(diag, list) or len(diag) != len(names):
-        raise BadMessage(f"diagnostics: expected a list of {len(names)} ({', '.join(names)})")
+        raise BadMessage("malformed", f"diagnostics: expected a list of {len(names)} ({', '.join(names)})")
     for name, value in zip(names, diag, strict=True):
         kind = diagnostics.TYPES.get(name, float)
         if not _typed(kind, value):
-            raise BadMessage(f"diagnostics: {name} is not a {kind.__name__}")
+            raise BadMessage("malformed", f"diagnostics: {name} is not a {kind.__name__}")
     values = dict(zip(diagnostics.FIELDS, diag, strict=False))
     if not 0 <= values["mode"] < len(MODES):
-        raise BadMessage(f"diagnostics: fault mode {values['mode']} unknown")
+        raise BadMessage("malformed", f"diagnostics: fault mode {values['mode']} unknown")
     rx = d.get("rx")
     if not (isinstance(rx, list) and len(rx) == 3 and all(_typed(int, x) and 0 <= x < 2**62 for x in rx)):
-        raise BadMessage("rx: expected [real_losses, fetched, bytes_in], counts")
+        raise BadMessage("malformed", "rx: expected [real_losses, fetched, bytes_in], counts")
     return StateMessage(
         b, Diagnostics(**values), step_ms=diag[-1], sid=d["sid"], received=Received(*rx), digest=state_digest(payload)
     )
@@ -295,7 +302,7 @@ def encode_tick(
 
 def _addressed(d: dict, session: str | None) -> None:
     if session is not None and d.get("to") != session:
-        raise BadMessage("addressed to another session (one of an earlier flight: a replay)")
+        raise BadMessage("replay", "addressed to another session (one of an earlier flight: a replay)")
 
 
 def decode_tick(
@@ -305,7 +312,7 @@ def decode_tick(
     and, unless ``session`` is None, addressed to that session: the receiver's own)."""
     d = _header(_opened(keys, payload, "supervisor", sender_role(vid)), run, "tick")
     if d["id"] != vid:
-        raise BadMessage(f"tick for vehicle {d['id']}, expected {vid}")
+        raise BadMessage("wrong vehicle", f"tick for vehicle {d['id']}, expected {vid}")
     k = _sample(d["k"], steps)
     q, u = _array(d.get("q"), (4,), "q"), _array(d.get("u"), (4,), "u")
     flat = d.get("named", ())
@@ -318,13 +325,13 @@ def decode_tick(
         and all(_typed(int, x) for x in flat[0::3] + flat[1::3])
         and all(isinstance(x, bytes) and len(x) == DIGEST_BYTES for x in flat[2::3])
     ):
-        raise BadMessage("named: expected a flat list of (sender, sample, digest)")
+        raise BadMessage("malformed", "named: expected a flat list of (sender, sample, digest)")
     named = list(zip(flat[0::3], flat[1::3], flat[2::3], strict=True))
     for sender, stamp, _ in named:
         if not (0 <= sender <= MAX_ID or OBSTACLE_ID_BASE <= sender < OBSTACLE_ID_BASE + MAX_OBSTACLES) or not (
             0 <= stamp < k
         ):
-            raise BadMessage(f"named: broadcast ({sender}, {stamp}) cannot be delivered at sample {k}")
+            raise BadMessage("malformed", f"named: broadcast ({sender}, {stamp}) cannot be delivered at sample {k}")
     _addressed(d, session)  # last: a well-formed tick of another session is a replay, named so
     return Tick(k, q, u, named, sid=d["sid"])
 
@@ -341,10 +348,10 @@ def decode_stop(payload: bytes, *, run: str, vid: int, keys: Keys, session: str 
     (addressed to ``session``, unless it is None)."""
     d = _header(_opened(keys, payload, "supervisor", sender_role(vid)), run, "stop")
     if d["id"] != vid:
-        raise BadMessage(f"stop for vehicle {d['id']}, expected {vid}")
+        raise BadMessage("wrong vehicle", f"stop for vehicle {d['id']}, expected {vid}")
     _addressed(d, session)
     if not isinstance(d.get("reason"), str):
-        raise BadMessage("reason: expected a text")
+        raise BadMessage("malformed", "reason: expected a text")
     return d["reason"], d["sid"]
 
 
@@ -360,7 +367,7 @@ def decode_hello(payload: bytes, *, run: str, vid: int, nonce: bytes, keys: Keys
     challenge (a recorded answer to another one proves nothing)."""
     d = _header(_opened(keys, payload, sender_role(vid)), run, "hello")
     if d["id"] != vid:
-        raise BadMessage(f"hello from vehicle {d['id']}, expected {vid}")
+        raise BadMessage("wrong vehicle", f"hello from vehicle {d['id']}, expected {vid}")
     if d.get("nonce") != nonce:
-        raise BadMessage("hello: not an answer to this challenge")
+        raise BadMessage("wrong answer", "hello: not an answer to this challenge")
     return d["sid"]

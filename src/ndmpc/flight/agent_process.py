@@ -81,6 +81,7 @@ def agent_report(agent: Agent, stats: EndpointStats, cpu_s: float) -> dict:
         "solver_statuses": c.statuses,
         "bad_messages": stats.bad_messages,
         "bad_reasons": stats.bad_reasons,
+        "bad_examples": stats.refusals.examples(),
         "modes": c.modes,
         "switches": c.switches,
         "unheard": c.unheard,

@@ -58,6 +58,7 @@ from ndmpc.bus.messages import (
     encode_tick,
     state_digest,
 )
+from ndmpc.bus.refusals import Refusals
 from ndmpc.bus.session import alive_tokens, ask_everyone, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S
@@ -78,9 +79,9 @@ class SupervisorStats:
 
     Attributes
     ----------
-    bad_messages : messages dropped (unauthentic, malformed, from a session not pinned, conflicts,
-        wrong answers to a challenge).
-    bad_reasons : the same by ``<key kind>: <reason>``.
+    refusals : messages refused (unauthentic, malformed, from a session not pinned, ahead of the
+        clock, conflicts, wrong answers to a challenge), by ``<where>: <why>``
+        (:class:`~ndmpc.bus.refusals.Refusals`: a fixed vocabulary, whatever was sent).
     late_messages : states of a sample already closed.
     conflicting_states : second, different states of one vehicle and sample.
     bytes_in : bytes of every state received [B] (the zenoh callback thread adds to it).
@@ -92,8 +93,7 @@ class SupervisorStats:
     first_tick_unix : wall-clock time of sample 0's ticks [s since the epoch].
     """
 
-    bad_messages: int = 0
-    bad_reasons: dict[str, int] = field(default_factory=dict)
+    refusals: Refusals = field(default_factory=Refusals)
     late_messages: int = 0
     conflicting_states: int = 0
     bytes_in: int = 0
@@ -104,11 +104,18 @@ class SupervisorStats:
     startup_s: float = float("nan")
     first_tick_unix: float = float("nan")
 
-    def bad(self, key: str, reason: str) -> None:
-        """Count a dropped message by its key's kind and the first part of its reason."""
-        self.bad_messages += 1
-        label = f"{key}: {reason.split(':')[0]}"
-        self.bad_reasons[label] = self.bad_reasons.get(label, 0) + 1
+    def bad(self, where: str, err: BadMessage) -> None:
+        """Count a refused message that came on a ``where`` key, under its ``why``."""
+        self.refusals.count(where, err.why, str(err))
+
+    @property
+    def bad_messages(self) -> int:
+        return self.refusals.total
+
+    @property
+    def bad_reasons(self) -> dict[str, int]:
+        """A copy of the refusals by ``<where>: <why>`` (zenoh's thread may count meanwhile)."""
+        return self.refusals.counts()
 
 
 class StartupError(RuntimeError):
@@ -246,15 +253,17 @@ class Supervisor:
         sender = keys.parse_state_key(str(sample.key_expr))
         try:
             if sender is None or sender not in self.world.row:
-                raise BadMessage(f"key {sample.key_expr} is no vehicle of this run")
+                raise BadMessage("unknown sender", "its key names no vehicle of this run")
             msg = decode_state(
                 raw, run=self.run, horizon=self.sc.horizon, keys=self.auth, sender=sender, steps=self.sc.steps
             )
             if not self.peers.believes(sender, msg.sid):
-                raise BadMessage("not the session holding the vehicle's token")
+                raise BadMessage("not pinned", "not the session holding the vehicle's token")
+            if msg.broadcast.k > self.k + 1:  # a state answers a tick: none of a sample not begun
+                raise BadMessage("ahead of the clock", f"sample {msg.broadcast.k} while the clock is at {self.k}")
             self.inbox.put(msg)
         except BadMessage as err:
-            self.stats.bad("state", str(err))
+            self.stats.bad("state", err)
 
     def open(self, startup_timeout_s: float) -> None:
         t0 = time.monotonic()
@@ -341,7 +350,7 @@ class Supervisor:
         try:
             sid = decode_hello(payload, run=self.run, vid=vid, nonce=nonce, keys=self.auth)
         except BadMessage as err:
-            self.stats.bad("hello", str(err))
+            self.stats.bad("hello", err)
             return
         self._peer_changed("leader" if vid == VIRTUAL_LEADER_ID else "agent", vid, self.peers.proven(vid, sid))
 
@@ -554,7 +563,7 @@ class Supervisor:
             and np.array_equal(first.broadcast.plan, msg.broadcast.plan)
         ):
             self.stats.conflicting_states += 1
-            self.stats.bad("state", "conflict: a second, different state of this vehicle and sample")
+            self.stats.bad("state", BadMessage("conflict", "a second, different state of this vehicle and sample"))
 
     def _apply(self, k: int, got: dict[int, StateMessage]) -> None:
         """Close sample k with the states that arrived (:meth:`ndmpc.plant.sample.Plant.close`:

@@ -137,6 +137,7 @@ def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions,
             reason = reason or sup.stop_reason or (signalled[0] if signalled else "")
             reason = reason or ("done" if flown == scenario.steps else "aborted")
             metrics = _write_outputs(sup, recorder, out, flown, fly_s, reason, wall_s=time.monotonic() - t0)
+            harm = metrics["distributed"]["verdict"]
         finally:
             journal.close()
             recorder.finish()  # no-op when already finished
@@ -145,7 +146,9 @@ def run(scenario: Scenario, session: SessionOptions, options: SupervisorOptions,
             except Exception as err:  # the record is safe already; say why the goodbye failed
                 print(f"ndmpc supervisor: could not announce the end: {err!r}", file=sys.stderr)
     print(summary(metrics, out))
-    return exit_code(reason)
+    if harm["worst"] is not None and reason == "done":
+        print(f"ndmpc supervisor: the flight is done but not clean: {harm['says']} (exit {harm['exit_code']})")
+    return harm["exit_code"]
 
 
 def _start_and_fly(sup: Supervisor, options: SupervisorOptions, stop: threading.Event) -> tuple[int, float, str | None]:
@@ -221,9 +224,55 @@ def network_metrics(sup: Supervisor) -> dict:
     }
 
 
+#: what harms a finished flight, worst first: its name in ``distributed.verdict``, the exit code
+#: it ends ``ndmpc supervisor`` (and ``fly``) with, and what it means
+HARMS = (
+    ("forged", 8, "a member forged or contradicted another process's messages"),
+    ("lost", 7, "a vehicle flew samples without its agent (its process gone)"),
+    ("deadline", 6, "an agent's state missed the deadline: its vehicle flew its last plan"),
+)
+
+
+def verdict(sup: Supervisor, rec: FlightRecord, flown: int, reason: str) -> dict:
+    """``distributed.verdict``: what harmed the flight, by :data:`HARMS` (``forged``: states and
+    hellos whose members' tag verified and role tag did not, second different states of one
+    vehicle and sample, second proven sessions of one vehicle; ``lost``: samples flown without
+    an agent or V0, agents declared dead in ``faults.dead_agents`` excepted; ``deadline``: states
+    that missed it), the worst of them, and the exit code: a stop's own (:func:`exit_code`) when
+    the flight did not finish, else the worst harm's, 0 when clean. What strangers sent and
+    was refused (``not a member``, ``malformed``...) harms nothing and is in ``bad_reasons``."""
+    refusals = sup.stats.refusals
+    alive = [n for n, vid in enumerate(rec.ids[1:]) if int(vid) not in sup.dead]
+    found = {
+        "forged": refusals.of("forged")
+        + refusals.of("conflict")
+        + sum(1 for e in sup.events if e["event"] == "conflict"),
+        "lost": int(rec.lost[:flown][:, alive].sum()) + int(sup.plant.leader_lost_samples),
+        "deadline": int(rec.deadline_miss[:flown].sum()),
+    }
+    return judge(found, reason) | {"replays": refusals.of("replay")}
+
+
+def judge(found: dict[str, int], reason: str) -> dict:
+    """The verdict of a flight that stopped for ``reason`` and met ``found`` (a count for each
+    name of :data:`HARMS`): ``clean``, ``worst`` (the first harm of :data:`HARMS` found, or
+    None), ``exit_code`` and ``says`` (each harm found, in words)."""
+    worst = next((h for h in HARMS if found.get(h[0], 0) > 0), None)
+    code = exit_code(reason) if reason != "done" else (worst[1] if worst else 0)
+    says = "; ".join(f"{found[name]} x {what}" for name, _, what in HARMS if found.get(name, 0))
+    return {
+        "clean": worst is None,
+        "worst": None if worst is None else worst[0],
+        "exit_code": code,
+        "findings": {name: int(found.get(name, 0)) for name, _, _ in HARMS},
+        "says": says or "clean",
+    }
+
+
 def exit_code(reason: str) -> int:
-    """0 for a finished flight, 130 when stopped by a signal, 4 when a peer left, 5 when the
-    router (or every peer) was lost for good, 1 on error."""
+    """The exit code of a stop reason: 0 for a finished flight (:func:`verdict` says what harmed
+    it), 130 when stopped by a signal, 4 when a peer left, 5 when the router (or every peer) was
+    lost for good, 1 on error."""
     if reason == "done":
         return 0
     if reason in ("SIGTERM", "SIGINT"):
@@ -281,8 +330,10 @@ def distributed_metrics(
         # messages and the synchronisation cost
         "messaging_ms_per_sample_p50": float(np.median(wait - compute) * 1e3) if flown else float("nan"),
         "compute_ms_per_sample_p50": float(np.median(compute) * 1e3) if flown else float("nan"),
+        "verdict": verdict(sup, rec, flown, reason),
         "bad_messages": sup.stats.bad_messages,
         "bad_reasons": sup.stats.bad_reasons,
+        "bad_examples": sup.stats.refusals.examples(),
         "conflicting_states": sup.stats.conflicting_states,
         "unproven_tokens": sup.peers.unproven(),
         "late_messages": sup.stats.late_messages,
