@@ -441,6 +441,13 @@ def add_key_args(parser: argparse.ArgumentParser) -> None:
         "secure-config's); env NDMPC_KEY_FILE; or the master key in hex in NDMPC_FLIGHT_KEY (a trusted host)",
     )
     g.add_argument(
+        "--key-fd",
+        type=int,
+        default=None,
+        help="read this process's keys from an inherited file descriptor, then close it (how ndmpc fly hands "
+        "each process its own: no key on disk or in any environment); before --key-file",
+    )
+    g.add_argument(
         "--reconnect-timeout",
         type=non_negative,
         default=float(env.text("RECONNECT_TIMEOUT", str(RECONNECT_TIMEOUT_S))),
@@ -451,9 +458,12 @@ def add_key_args(parser: argparse.ArgumentParser) -> None:
 
 def flight_keys(args: argparse.Namespace, role: str):
     """Process ``role``'s keys (:func:`ndmpc.bus.auth.load_keys`): its key file (or its
-    ``<role>.key`` in a folder of them), else NDMPC_FLIGHT_KEY."""
-    from ndmpc.bus.auth import load_keys
+    ``<role>.key`` in a folder of them), else NDMPC_FLIGHT_KEY; what ``--key-fd`` hands over
+    before either (:func:`ndmpc.bus.auth.read_key_fd`)."""
+    from ndmpc.bus.auth import load_keys, read_key_fd
 
+    if args.key_fd is not None:
+        return read_key_fd(args.key_fd, role=role)
     return load_keys(args.key_file, role=role, shared_hex=env.text("FLIGHT_KEY"))
 
 

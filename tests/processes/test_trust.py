@@ -5,11 +5,13 @@ leaves it exiting 0, a member's ends it with exit 8 (``distributed.verdict``: fo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -29,6 +31,7 @@ from ndmpc.output.record import FlightRecord
 
 from ..helpers import assert_same_flight
 from .procs import (
+    leftover,
     pair_config,
     processes,
     role_keys,
@@ -358,3 +361,45 @@ def test_distinct_keys_and_a_members_future_forgeries_hold_nothing_and_cost_noth
         assert r["samples"] == 80 and r["real_losses"] == 0, (name, r)
     assert m["solver"]["deadline_misses"] == 0 and m["plant"]["clipped_inputs"] == 0
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
+
+
+def test_fly_hands_each_process_its_own_key_on_no_disk_and_in_no_environment(tmp_path: Path) -> None:
+    """``ndmpc fly``'s processes get their keys on an inherited pipe (``--key-fd``), read and
+    closed at start: while they fly, none names a key file or holds a key variable, none keeps
+    the pipe open, and no key file exists anywhere the launcher could have put one; after
+    ``fly`` itself is SIGKILLed, none is left behind either."""
+    cfg = pair_config(tmp_path, 400)
+    run, out = f"t-keyfd-{os.getpid()}", tmp_path / "out"
+    tmp = Path(tempfile.gettempdir())
+    before = {p.name for p in tmp.iterdir()}
+    log = (tmp_path / "fly.log").open("wb")
+    launcher = subprocess.Popen(
+        [sys.executable, "-m", "ndmpc", "fly", cfg, "--out", str(out), "--pace-ms", "50", "--run-id", run],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        start_new_session=True,
+    )
+    try:
+        wait_for_line(tmp_path / "fly.log", "sample 50/", proc=launcher)  # (fly prints every 50th)
+        flying = [line.split(" ", 1) for line in leftover(f"--run-id {run}") if " fly " not in line]
+        roles = sorted(next(r for r in ("supervisor", "leader", "agent") if f" {r} " in args) for _, args in flying)
+        assert roles == ["agent", "agent", "leader", "supervisor"], flying
+        for pid, args in flying:
+            assert "--key-fd" in args and "--key-file" not in args, args
+            environ = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+            assert not [v for v in environ if v.startswith((b"NDMPC_FLIGHT_KEY=", b"NDMPC_KEY_FILE="))], pid
+            fds = Path(f"/proc/{pid}/fd")
+            pipes = [fd.name for fd in fds.iterdir() if int(fd.name) > 2 and os.readlink(fd).startswith("pipe:")]
+            assert pipes == [], (args, pipes)  # the key's pipe was read and closed
+        os.killpg(launcher.pid, signal.SIGKILL)  # fly, not its flight: its processes are orphaned
+        launcher.wait(timeout=10)
+    finally:
+        for pid, _ in [line.split(" ", 1) for line in leftover(f"--run-id {run}")]:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(int(pid), signal.SIGKILL)
+        if launcher.poll() is None:
+            os.killpg(launcher.pid, signal.SIGKILL)
+        log.close()
+    created = {p.name for p in tmp.iterdir()} - before
+    assert not [name for name in created if "key" in name], created
+    assert not list(out.rglob("*.key")) and not list(tmp_path.rglob("*.key"))

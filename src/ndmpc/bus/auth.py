@@ -31,6 +31,7 @@ the supervisor's session only from its first authentic tick or stop.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import hmac
 import json
@@ -218,8 +219,8 @@ def make_shared_key() -> bytes:
     return secrets.token_bytes(KEY_BYTES)
 
 
-def write_key_file(path: Path, keys: Keys) -> Path:
-    """Write ``keys`` as a key file (JSON, hex), readable by its owner only."""
+def key_text(keys: Keys) -> str:
+    """``keys`` as the text of a key file (JSON, hex)."""
     data: dict = {"scheme": keys.scheme}
     if keys.scheme == "roles":
         data["role"] = keys.role
@@ -233,11 +234,52 @@ def write_key_file(path: Path, keys: Keys) -> Path:
     else:
         data["private"] = keys.private.hex()
         data["public"] = {role: k.hex() for role, k in keys.public.items()}
+    return json.dumps(data, indent=2) + "\n"
+
+
+def write_key_file(path: Path, keys: Keys) -> Path:
+    """Write ``keys`` as a key file (:func:`key_text`), readable by its owner only."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
-        f.write(json.dumps(data, indent=2) + "\n")
+        f.write(key_text(keys))
     return path
+
+
+def hand_over(keys: Keys) -> int:
+    """A pipe holding ``keys`` (:func:`key_text`) for a child process: returns its read end, to
+    pass to the child (``pass_fds``, ``--key-fd``) and close here after it started; the write
+    end is written and closed at once, before any child reads (so the text must fit the pipe's
+    buffer, 64 KiB on Linux: role keys take 0.2 kB, Ed25519 keys 0.1 kB more per process).
+    Nothing touches the disk, nothing lands in an environment."""
+    data = key_text(keys).encode()
+    if len(data) > 65_536:
+        raise UserError(f"a key file of {len(data)} bytes does not fit a pipe: give the processes --key-file")
+    read, write = os.pipe()
+    try:
+        os.write(write, data)
+    finally:
+        os.close(write)
+    return read
+
+
+def read_key_fd(fd: int, *, role: str | None = None) -> Keys:
+    """The keys a parent handed over on descriptor ``fd`` (:func:`hand_over`), read to its end and
+    closed: it is gone from this process's descriptors once read."""
+    chunks = []
+    try:
+        while chunk := os.read(fd, 65_536):
+            chunks.append(chunk)
+    except OSError as err:
+        raise UserError(f"--key-fd {fd}: cannot read ({err.strerror}): give it only as ndmpc fly does") from None
+    finally:
+        with contextlib.suppress(OSError):  # already closed: nothing more to give back
+            os.close(fd)
+    try:
+        keys = _parse_key_file(json.loads(b"".join(chunks)))
+    except (ValueError, KeyError, TypeError) as err:
+        raise UserError(f"--key-fd {fd}: not a flight key ({err})") from None
+    return _for_role(keys, role, f"--key-fd {fd}")
 
 
 def write_flight_keys(folder: Path, master: Keys, roles: list[str], *, split: bool = False) -> Path:
@@ -301,8 +343,14 @@ def load_keys(path: str | Path | None = None, *, role: str | None = None, shared
         raise UserError(f"--key-file {path}: cannot read ({err.strerror})") from None
     except (ValueError, KeyError, TypeError) as err:
         raise UserError(f"--key-file {path}: not a flight key file ({err})") from None
+    return _for_role(keys, role, f"--key-file {path}")
+
+
+def _for_role(keys: Keys, role: str | None, source: str) -> Keys:
+    """``keys`` as process ``role``'s: its own, or derived from a master; refused by name when
+    they are another role's."""
     if keys.scheme != "roles" or role is None or role == keys.role:
         return keys
     if keys.master:
         return keys.for_role(role)
-    raise UserError(f"--key-file {path}: {keys.role}'s keys, not {role}'s (each process needs its own)")
+    raise UserError(f"{source}: {keys.role}'s keys, not {role}'s (each process needs its own)")

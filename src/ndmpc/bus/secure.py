@@ -213,6 +213,12 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
 def signing_keys(out: Path, users: list[str]) -> list[Path]:
     """An Ed25519 key pair per process; each one's key file holds its private key and every
     process's public key (:func:`ndmpc.bus.auth.write_key_file`)."""
+    return [write_key_file(out / f"{u}.key", keys) for u, keys in signing_key_set(users).items()]
+
+
+def signing_key_set(users: list[str]) -> dict[str, Keys]:
+    """An Ed25519 key pair per process, in memory, by role name: each one's keys hold its private
+    key and every process's public key."""
     try:
         from cryptography.hazmat.primitives import serialization
         from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -221,17 +227,14 @@ def signing_keys(out: Path, users: list[str]) -> list[Path]:
     raw = serialization.Encoding.Raw
     private = {u: Ed25519PrivateKey.generate() for u in users}
     public = {u: k.public_key().public_bytes(raw, serialization.PublicFormat.Raw) for u, k in private.items()}
-    return [
-        write_key_file(
-            out / f"{u}.key",
-            Keys(
-                "ed25519",
-                private=k.private_bytes(raw, serialization.PrivateFormat.Raw, serialization.NoEncryption()),
-                public=public,
-            ),
+    return {
+        u: Keys(
+            "ed25519",
+            private=k.private_bytes(raw, serialization.PrivateFormat.Raw, serialization.NoEncryption()),
+            public=public,
         )
         for u, k in private.items()
-    ]
+    }
 
 
 def _listen_address(router_host: str, listen_host: str | None) -> str:

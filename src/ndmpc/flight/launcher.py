@@ -13,18 +13,16 @@ from __future__ import annotations
 import json
 import os
 import secrets
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from ndmpc.bus.auth import Keys, write_flight_keys
+from ndmpc.bus.auth import Keys, hand_over
 from ndmpc.bus.router import READY
 from ndmpc.config import Scenario
 from ndmpc.control.controller import prepare_solvers
@@ -64,16 +62,24 @@ class FlyOptions:
     reconnect_s: float = RECONNECT_TIMEOUT_S
 
 
-def _spawn(argv: list[str], log: Path, *, pipe: bool = False) -> subprocess.Popen:
+def _spawn(argv: list[str], log: Path, *, pipe: bool = False, keys: Keys | None = None) -> subprocess.Popen:
     """``ndmpc ARGV`` in its own process group (stopped as a whole), output to ``log`` (or to
-    a pipe, read by this process)."""
-    with open(log, "wb") as sink:
-        return subprocess.Popen(
-            [sys.executable, "-m", "ndmpc", *argv],
-            stdout=subprocess.PIPE if pipe else sink,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
+    a pipe, read by this process); ``keys``, its own keys, handed over on an inherited pipe
+    (``--key-fd``, :func:`~ndmpc.bus.auth.hand_over`): on no disk, in no environment, in no
+    other process's descriptors."""
+    fds = () if keys is None else (hand_over(keys),)
+    try:
+        with open(log, "wb") as sink:
+            return subprocess.Popen(
+                [sys.executable, "-m", "ndmpc", *argv, *(("--key-fd", str(fds[0])) if fds else ())],
+                stdout=subprocess.PIPE if pipe else sink,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+                pass_fds=fds,
+            )
+    finally:
+        for fd in fds:
+            os.close(fd)
 
 
 def _drain(pipe: IO[bytes], log: Path) -> None:
@@ -190,23 +196,23 @@ def _add_launch_figures(out: Path, t_launch: float, processes: int) -> None:
         write_metrics(m, metrics_path)
 
 
-def write_keys(scenario: Scenario, key_dir: Path) -> str:
-    """One key file per process of the flight in ``key_dir`` (``<role>.key``); returns the
-    scheme. Role keys (the master in the supervisor's file only) where the ticks name every
-    state the agents believe; per-process Ed25519 signatures with a real network, where nothing
-    names them (:mod:`ndmpc.bus.auth`), when the ``cryptography`` package is there (said
-    otherwise: then a member could speak for another vehicle to its neighbours)."""
+def flight_keys(scenario: Scenario) -> tuple[str, dict[str, Keys]]:
+    """Every process's keys of a new flight, in memory, by role name (``supervisor``,
+    ``leader``, ``agent3``), and their scheme. Role keys (the master the supervisor's only)
+    where the ticks name every state the agents believe; per-process Ed25519 signatures with a
+    real network, where nothing names them (:mod:`ndmpc.bus.auth`), when the ``cryptography``
+    package is there (said otherwise: then a member could speak for another vehicle to its
+    neighbours)."""
     roles = ["leader", *(f"agent{vid}" for vid in scenario.ids if vid not in scenario.faults.dead_agents)]
     if scenario.network.mode == "real":
         try:
-            from ndmpc.bus.secure import signing_keys
+            from ndmpc.bus.secure import signing_key_set
 
-            signing_keys(key_dir, ["supervisor", *roles])
-            return "ed25519"
+            return "ed25519", signing_key_set(["supervisor", *roles])
         except UserError as err:
             print(f"ndmpc fly: role keys, not per-process signatures, with a real network ({err})", file=sys.stderr)
-    write_flight_keys(key_dir, Keys.new_flight(), roles)
-    return "roles"
+    master = Keys.new_flight()
+    return "roles", {role: master.for_role(role) for role in ["supervisor", *roles]}
 
 
 def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOptions()) -> int:
@@ -216,9 +222,8 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     run = options.run_id or f"{scenario.name}-{secrets.token_hex(4)}"
-    # the flight's own keys, one file per process, readable by this user only, gone with the flight
-    key_dir = Path(tempfile.mkdtemp(prefix="ndmpc-key-"))
-    scheme = write_keys(scenario, key_dir)
+    # the flight's own keys, each handed to its own process only (an inherited pipe), never on disk
+    scheme, keys = flight_keys(scenario)
     t_launch = time.time()
     procs: list[subprocess.Popen] = []
     stopping = {"sig": None}
@@ -257,14 +262,11 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
         ]
         cfg = str(config)
 
-        def own_key(role: str) -> list[str]:
-            return ["--key-file", str(key_dir / f"{role}.key")]
-
-        procs.append(_spawn(["leader", "--config", cfg, *common, *own_key("leader")], logs / "leader.log"))
+        procs.append(_spawn(["leader", "--config", cfg, *common], logs / "leader.log", keys=keys.pop("leader")))
         for vid in scenario.ids:
             if vid not in scenario.faults.dead_agents:
-                argv = ["agent", "--config", cfg, "--id", str(vid), *common, *own_key(f"agent{vid}")]
-                procs.append(_spawn(argv, logs / f"agent_{vid}.log"))
+                argv = ["agent", "--config", cfg, "--id", str(vid), *common]
+                procs.append(_spawn(argv, logs / f"agent_{vid}.log", keys=keys.pop(f"agent{vid}")))
         # a progress line every sample: fly draws its own bar or lines from them
         sup = SupervisorOptions(
             out=out,
@@ -277,8 +279,8 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
             progress_every=1,
             reconnect_s=options.reconnect_s,
         )
-        argv = ["supervisor", "--config", cfg, *common, *own_key("supervisor"), *sup.argv()]
-        supervisor = _spawn(argv, logs / "supervisor.log", pipe=True)
+        argv = ["supervisor", "--config", cfg, *common, *sup.argv()]
+        supervisor = _spawn(argv, logs / "supervisor.log", pipe=True, keys=keys.pop("supervisor"))
         procs.append(supervisor)
         bar = sys.stderr.isatty() if options.bar is None else options.bar
         progress = _Progress(
@@ -299,7 +301,6 @@ def fly(scenario: Scenario, config: Path, out: Path, options: FlyOptions = FlyOp
             _stop(p)
         if progress is not None:
             progress.close()
-        shutil.rmtree(key_dir, ignore_errors=True)
     _add_launch_figures(out, t_launch, len(procs))
     if stopping["sig"] is not None and rc <= 0:  # a clean stop, or killed before it could handle the signal
         return 130
