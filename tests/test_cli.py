@@ -183,3 +183,11 @@ def test_a_bundled_scenario_by_name_and_no_warning(tmp_path: Path) -> None:
 def test_check_finds_bundled_scenarios(name: str) -> None:
     res = ndmpc("check", name)
     assert res.returncode == 0 and "valid scenario 'paper'" in res.stdout
+
+
+def test_a_suite_of_one_vehicle_prints_its_table(tmp_path: Path, capsys) -> None:
+    """A lone vehicle has no separation (None in its row): the suite prints ``none`` and exits 0
+    (it flew every variant, then died formatting None as a float: exit 1)."""
+    assert main(["suite", str(CONFIGS / "solo.yaml"), "--out", str(tmp_path / "suite"), "--perturb", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "min sep    none m" in out and "1 of 1 passed" in out, out

@@ -148,19 +148,30 @@ def _run_suite(jobs: list, args: argparse.Namespace) -> int:
             bar.close()
     summary = result.summary
     for row in result.rows:
-        flag = "ok  " if row["passed"] else "FAIL"
-        reform = "never" if row["reform_s"] is None else f"{row['reform_s']:.0f} s"
-        print(
-            f"{flag} {row['scenario']:24s} N={row['N']:<4d} min sep {row['min_separation_m']:7.2f} m, at the end "
-            f"{row['worst_end_position_m']:.3f} m / {row['worst_end_yaw_rad']:.3f} rad, re-formed {reform}, "
-            f"last resorts {row['last_resorts']}, recoveries {row['recoveries']}, lost {row['lost_vehicles']}"
-        )
+        print(suite_line(row))
     print(
         f"ndmpc suite: {summary['passed']} of {summary['scenarios']} passed "
         f"({summary['flights_passed']} of {summary['flights']} flights, {args.perturb} perturbed variants "
         f"each); report in {out}/"
     )
     return 0 if not summary["failed"] else 1
+
+
+def suite_line(row: dict) -> str:
+    """One suite row as ``ndmpc suite`` prints it; a figure that does not exist (a lone vehicle
+    has no separation: None in the row) prints as ``none``."""
+
+    def figure(value: float | None, spec: str) -> str:
+        return "none".rjust(len(format(0.0, spec))) if value is None else format(value, spec)
+
+    flag = "ok  " if row["passed"] else "FAIL"
+    reform = "never" if row["reform_s"] is None else f"{row['reform_s']:.0f} s"
+    return (
+        f"{flag} {row['scenario']:24s} N={row['N']:<4d} min sep {figure(row['min_separation_m'], '7.2f')} m, at the "
+        f"end {figure(row['worst_end_position_m'], '.3f')} m / {figure(row['worst_end_yaw_rad'], '.3f')} rad, "
+        f"re-formed {reform}, last resorts {row['last_resorts']}, recoveries {row['recoveries']}, "
+        f"lost {row['lost_vehicles']}"
+    )
 
 
 def cmd_make_suite(args: argparse.Namespace) -> int:

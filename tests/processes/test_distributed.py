@@ -261,8 +261,10 @@ def test_agent_leaving_ends_the_flight_cleanly(tmp_path: Path) -> None:
 
 def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
     """An agent frozen (SIGSTOP) for 1.5 s misses its deadlines: the supervisor applies
-    the next element of its last plan, counts every miss, and the flight goes on within the
-    limits once the agent is back (SIGCONT) and has skipped the ticks it slept through."""
+    the next element of its last plan and counts every miss; silent for longer than
+    SILENCE_S (0.5 s: no beat, no state), it is lost, and rejoins when it speaks again
+    (SIGCONT), having skipped the ticks it slept through; the flight goes on within the limits
+    and ends with exit 7 (a vehicle flown without its agent, the worst of what it met)."""
     cfg = pair_config(tmp_path, 300, solver={"deadline_ms": 250})
     run = f"t-miss-{os.getpid()}"
     out = tmp_path / "out"
@@ -274,17 +276,23 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
             1.5
         )  # the fault being injected: 1.5 s without agent 2 (deadlines of 0.25 s: slack for a loaded machine)
         os.killpg(agent2.pid, signal.SIGCONT)
-        assert procs.wait("supervisor", 120) == 0, procs.log("supervisor")
+        assert procs.wait("supervisor", 120) == 7, procs.log("supervisor")
         assert procs.wait("agent2", 30) == 0
         agent2_log = json.loads(procs.log("agent2").strip().splitlines()[-1])
     m = json.loads((out / "metrics.json").read_text())
     rec = FlightRecord.load(out / "trajectories.npz")
     misses = rec.deadline_miss[:, 1]
-    assert misses.sum() >= 3 and not rec.deadline_miss[:, 0].any()
+    assert misses.sum() >= 1 and not rec.deadline_miss[:, 0].any()
+    lost = rec.lost[:, 1]
+    assert lost.any() and int(np.argmax(misses)) < int(np.argmax(lost)), "missed deadlines first, then lost"
+    events = [(e["event"], e.get("detail", "")) for e in m["distributed"]["peer_events"]]
+    assert [e for e, _ in events] == ["lost", "rejoined"] and "silent" in events[0][1], events
+    found = m["distributed"]["verdict"]["findings"]
+    assert found == {"forged": 0, "lost": int(lost.sum()), "deadline": int(misses.sum())}, found
     assert m["solver"]["deadline_misses"] == int(misses.sum())
     assert np.all(rec.fallback[misses, 1])
-    # back from the freeze, the agent solves only the newest waiting sample (no late states)
-    assert agent2_log["skipped_ticks"] >= 1, agent2_log
+    # back from the freeze, what it was sent before it was lost arrives late or is skipped
+    assert agent2_log["skipped_ticks"] + m["distributed"]["late_messages"] >= 1, agent2_log
     assert m["violations"] == {"box": 0, "rate": 0} and m["min_separation_m"] >= 0.75
     assert m["distributed"]["samples_flown"] == 300
 

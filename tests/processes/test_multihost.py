@@ -247,15 +247,19 @@ def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
         sh("ip", "-n", net["router"][0], "link", "set", link, "down")
         time.sleep(2.0)  # about 20 samples of 0.1 s
         sh("ip", "-n", net["router"][0], "link", "set", link, "up")
-        # finished, but agent 3's states missed their deadline while cut off: exit 6, named
-        assert procs.wait("supervisor", 300) == 6, procs.log("supervisor")[-3000:]
+        # finished, but agent 3 was silent longer than SILENCE_S while cut off: lost, exit 7
+        assert procs.wait("supervisor", 300) == 7, procs.log("supervisor")[-3000:]
         assert procs.wait("agent3", 30) == 0
         agent3 = json.loads(procs.log("agent3").strip().splitlines()[-1])
     m = json.loads((out / "metrics.json").read_text())
     rec = FlightRecord.load(out / "trajectories.npz")
-    misses = rec.deadline_miss[:, 2]
-    assert misses.sum() >= 15 and not rec.deadline_miss[:, [0, 1, 3, 4]].any()
-    assert m["faults"]["lost_samples"] == 0  # shorter than the zenoh lease: never lost
+    misses, lost = rec.deadline_miss[:, 2], rec.lost[:, 2]
+    assert not rec.deadline_miss[:, [0, 1, 3, 4]].any() and not rec.lost[:, [0, 1, 3, 4]].any()
+    # its deadlines missed for the first 0.5 s of silence (0.1 s each), then lost (its token,
+    # whose zenoh lease is 10 s, still up: it is the silence that tells), and back when the link is
+    assert misses.sum() >= 2 and lost.sum() >= 5 and int(np.argmax(misses)) < int(np.argmax(lost))
+    events = [e for e in m["distributed"]["peer_events"] if e["who"] == "agent 3"]
+    assert [e["event"] for e in events] == ["lost", "rejoined"] and "silent" in events[0]["detail"], events
     v4 = m["faults"]["agents"]["4"]
     assert v4["switches"] >= 2 and v4["samples_in_mode"]["reparent"] > 0 and 2 in v4["followed"], v4
     assert rec.mode[-1].tolist() == [0] * 5 and rec.followed[-1, 3] == 3
@@ -263,7 +267,7 @@ def test_agent_host_cut_off_for_twenty_samples(tmp_path: Path) -> None:
     assert agent3["rescue_preloaded"], agent3  # deadline_ms 100: its rescue built before the flight
     assert m["min_separation_m"] >= 0.75 and m["violations"] == {"box": 0, "rate": 0}
     assert m["distributed"]["stop_reason"] == "done"
-    assert m["distributed"]["verdict"]["worst"] == "deadline", m["distributed"]["verdict"]
+    assert m["distributed"]["verdict"]["worst"] == "lost", m["distributed"]["verdict"]
     assert m["distributed"]["verdict"]["findings"]["deadline"] == int(misses.sum())
 
 
@@ -311,9 +315,11 @@ def test_real_network_over_lossy_delaying_links_stays_safe_and_converges(tmp_pat
         rc = procs.wait("supervisor", 400)
     m = json.loads((out / "metrics.json").read_text())
     # links this slow may make a state miss its 0.4 s deadline: then exit 6, and the verdict says so
-    misses = m["solver"]["deadline_misses"]
-    assert rc == (6 if misses else 0), (rc, misses, procs.log("supervisor")[-3000:])
-    assert m["distributed"]["verdict"]["findings"]["deadline"] == misses
+    # links this slow and lossy may make a state miss its 0.4 s deadline (exit 6), or silence a
+    # process beyond 0.5 s (lost, exit 7): the exit code is the verdict's, which says which
+    verdict = m["distributed"]["verdict"]
+    assert rc == verdict["exit_code"] and rc in (0, 6, 7), (rc, verdict, procs.log("supervisor")[-3000:])
+    assert verdict["findings"]["deadline"] == m["solver"]["deadline_misses"] and verdict["findings"]["forged"] == 0
     assert m["network"]["mode"] == "real" and m["network"]["sent"] == 0  # nothing emulated
     ages = m["network"]["leader_age"]
     assert ages["max"] >= 1 and sum(ages["samples_by_age"].values()) > 0, ages

@@ -15,7 +15,7 @@ import zenoh
 
 from ndmpc.bus import keys
 from ndmpc.bus.auth import load_keys
-from ndmpc.bus.messages import SCHEMA, StateMessage, encode_hello, encode_state, encode_stop
+from ndmpc.bus.messages import SCHEMA, StateMessage, decode_challenge, encode_hello, encode_state, encode_stop
 from ndmpc.bus.router import READY
 from ndmpc.bus.session import free_tcp_port
 from ndmpc.config import load_scenario
@@ -93,7 +93,7 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
             second = insider.liveliness().declare_token(keys.alive(run, "agent", 1, "e" * 32))
 
             def prove(query: zenoh.Query) -> None:  # it holds agent 1's key: its session is proven
-                nonce = bytes.fromhex(query.parameters.get("n") or "")
+                nonce = decode_challenge(query.payload.to_bytes(), run=run, vid=1, keys=agent1_keys)
                 query.reply(keys.hello(run, 1), encode_hello(run, 1, nonce, keys=agent1_keys, sid="e" * 32))
 
             hello = insider.declare_queryable(keys.hello(run, 1), prove)

@@ -24,13 +24,14 @@ import zenoh
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.messages import SCHEMA, encode_hello, encode_stop, encode_tick
-from ndmpc.bus.session import ask_everyone, open_session
+from ndmpc.bus.session import ask_everyone, open_session, wait_for
 from ndmpc.config import parse_scenario
 from ndmpc.flight.local import simulate
 from ndmpc.output.record import FlightRecord
 
 from ..helpers import assert_same_flight
 from .procs import (
+    common_flags,
     leftover,
     pair_config,
     processes,
@@ -245,7 +246,8 @@ def test_an_insider_cannot_speak_for_another_vehicle_nor_for_the_supervisor(tmp_
             claim = s.liveliness().declare_token(keys.alive(run, "agent", 1, fake))
 
             def prove(query: zenoh.Query) -> None:  # with agent 2's key: not agent 1's
-                nonce = bytes.fromhex(query.parameters.get("n") or "")
+                # (the challenge is sealed for agent 1, not secret: a member reads its nonce)
+                nonce = msgpack.unpackb(query.payload.to_bytes()[: -insider_keys.tag_bytes])["nonce"]
                 query.reply(keys.hello(run, 1), encode_hello(run, 2, nonce, keys=insider_keys, sid=fake))
 
             hello = s.declare_queryable(keys.hello(run, 1), prove)
@@ -403,3 +405,109 @@ def test_fly_hands_each_process_its_own_key_on_no_disk_and_in_no_environment(tmp
     created = {p.name for p in tmp.iterdir()} - before
     assert not [name for name in created if "key" in name], created
     assert not list(out.rglob("*.key")) and not list(tmp_path.rglob("*.key"))
+
+
+def test_no_hello_nor_history_answers_a_stranger(tmp_path: Path) -> None:
+    """A stranger on the flight's router asks agent 1's hello and history queryables, with no
+    payload, with garbage, and with the supervisor's own challenges to agent 1 (which it hears:
+    it claims agent 1 with a token and answers nothing, so the supervisor keeps challenging),
+    replayed. It gets no answer at all (no oracle sealing its nonces, no broadcast read back);
+    each ask is counted by agent 1 by why; the flight equals ``simulate`` and exits 0."""
+    cfg = pair_config(tmp_path, 500)
+    run, out = f"t-oracle-{os.getpid()}", tmp_path / "out"
+    captured: list[bytes] = []
+    answers: list[bytes] = []
+    with router() as ep, processes(tmp_path) as procs:
+        spawn_pair_flight(procs, ep, run, cfg, out, "--pace-ms", "30")
+        wait_for_line(tmp_path / "supervisor.log", "flying")
+        with open_session(session_options(ep)) as s:
+            claim = s.liveliness().declare_token(keys.alive(run, "agent", 1, new_session_id()))
+
+            def capture(query: zenoh.Query) -> None:  # the supervisor's challenge, heard, never answered
+                if query.payload is not None:
+                    captured.append(query.payload.to_bytes())
+
+            spy = s.declare_queryable(keys.hello(run, 1), capture)
+            assert wait_for(lambda: len(captured) >= 3, 20), "the supervisor never challenged the claim"
+            asks = [None, os.urandom(40), os.urandom(200), *captured[:3]]
+            for payload in asks:
+                for selector in (keys.hello(run, 1), f"{keys.history(run, 1)}?by=2", f"{keys.history(run, 1)}?k=3"):
+                    for reply in ask_everyone(s, selector, 1.0, payload):
+                        if reply.ok is not None and reply.ok.payload.to_bytes() not in captured:
+                            answers.append(reply.ok.payload.to_bytes())
+            spy.undeclare()
+            claim.undeclare()
+        assert procs.wait("supervisor", 180) == 0, procs.log("supervisor")[-3000:]
+        for name in ("leader", "agent1", "agent2"):
+            assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+        agent1 = last_json(procs, "agent1")
+    assert answers == [], answers
+    reasons = agent1["bad_reasons"]
+    assert reasons.get("challenge: replay", 0) == 3, reasons  # agent 1 had answered each already
+    assert reasons.get("challenge: not a member", 0) == 3, reasons  # none, and two of garbage
+    # as asks: none and garbage are no member's, a challenge is no ask, a query naming no asker
+    assert reasons.get("ask: not a member", 0) == 3 and reasons.get("ask: wrong type", 0) == 3, reasons
+    assert reasons.get("ask: unknown sender", 0) == 6, reasons
+    assert agent1["samples"] == 500
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
+
+
+def copy_every_token(session: zenoh.Session, run: str) -> list:
+    """A stranger's copies of every liveliness token of the run (same keys, its own session):
+    while one lives, zenoh sends no DELETE when the genuine one goes."""
+    copies: dict[str, object] = {}
+
+    def on_token(sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        if sample.kind == zenoh.SampleKind.PUT and key not in copies:
+            copies[key] = session.liveliness().declare_token(key)
+
+    sub = session.liveliness().declare_subscriber(f"{keys.PREFIX}/{run}/alive/**", on_token, history=True)
+    return [sub, copies]
+
+
+def test_a_crash_under_copied_tokens_is_lost_as_a_plain_crash_is(tmp_path: Path) -> None:
+    """A stranger copies every liveliness token, then agent 1 is SIGKILLed: its copy lives on,
+    but the agent's beats stop, so it is lost within a sample of its last state, as a plain
+    crash is (tests/processes/test_faults.py), not waited for at every deadline (before: 35
+    deadline misses, no loss ever). Then the supervisor is SIGKILLed, its token copied too:
+    the leader and agent 2 end within the reconnect timeout, naming the silence."""
+    cfg = pair_config(tmp_path, 2000)
+    run, out = f"t-copies-{os.getpid()}", tmp_path / "out"
+    log = tmp_path / "supervisor.log"
+    with router() as ep, processes(tmp_path) as procs:
+        flags = [*common_flags(ep, run), "--reconnect-timeout", "4"]
+        procs.spawn("leader", "leader", "--config", cfg, *flags)
+        agent1 = procs.spawn("agent1", "agent", "--config", cfg, "--id", "1", *flags)
+        procs.spawn("agent2", "agent", "--config", cfg, "--id", "2", *flags)
+        sup = procs.spawn("supervisor", "supervisor", "--config", cfg, "--out", str(out), *flags, "--pace-ms", "20")
+        wait_for_line(log, "sample 50/", proc=sup)
+        with open_session(session_options(ep)) as s:
+            held = copy_every_token(s, run)
+            assert wait_for(lambda: len(held[1]) >= 4, 10), held[1]  # supervisor, leader, agents 1 and 2
+            wait_for_line(log, "sample 100/", proc=sup)
+            os.killpg(agent1.pid, signal.SIGKILL)
+            wait_for_line(log, "agent 1 lost at sample", proc=sup, timeout=30)
+            wait_for_line(log, "sample 200/", proc=sup)
+            os.killpg(sup.pid, signal.SIGKILL)
+            t_kill = time.monotonic()
+            for name in ("leader", "agent2"):
+                assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+            ended_s = time.monotonic() - t_kill
+            reports = {name: last_json(procs, name) for name in ("leader", "agent2")}
+            for h in [held[0], *held[1].values()]:
+                h.undeclare()
+    # the record up to the supervisor's kill, rebuilt from its journal
+    rebuilt = subprocess.run([sys.executable, "-m", "ndmpc", "recover", str(out)], capture_output=True, text=True)
+    assert rebuilt.returncode == 0, rebuilt.stdout + rebuilt.stderr
+    rec = FlightRecord.load(out / "trajectories.npz")
+    text = procs.log("supervisor")
+    lost_at = int(text.split("agent 1 lost at sample ")[1].split()[0])
+    k_lost = int(np.argmax(rec.lost[:, 0]))
+    assert "silent for 0.5 s" in text, text[-3000:]
+    assert rec.lost[:, 0].any() and k_lost >= 100 and lost_at - k_lost <= 1, (k_lost, lost_at)
+    assert not rec.deadline_miss[:, 0].any()  # lost in the sample it died in: never waited for a deadline
+    assert rec.lost[k_lost:, 0].all()  # and never back: its copied token proves nothing
+    for name, r in reports.items():
+        assert r["stop_reason"] == "supervisor silent for 4 s", (name, r["stop_reason"])
+    assert ended_s < 4 + 10, ended_s

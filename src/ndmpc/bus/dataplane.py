@@ -30,6 +30,7 @@ registry of who is where.
 from __future__ import annotations
 
 import math
+import secrets
 import threading
 import time
 from collections import OrderedDict
@@ -40,7 +41,8 @@ import zenoh
 
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys
-from ndmpc.bus.messages import BadMessage, Named, Received, decode_broadcast
+from ndmpc.bus.messages import NONCE_BYTES, BadMessage, Named, Received, decode_ask, decode_broadcast, encode_ask
+from ndmpc.bus.refusals import Rate, Seen
 from ndmpc.bus.session import ask_everyone, publisher
 from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, Scenario
 from ndmpc.formation.information import Broadcast
@@ -60,6 +62,10 @@ CLOCK_LEAD = 2
 RING = 8192  #: states a subscription keeps until they are taken (emptied every 0.1 s while waiting, and at
 # each tick: a flood of more than this in between would push out the oldest, a genuine one then fetched)
 POLL_S = 0.0005  # while a named broadcast is missing, how often the subscriptions are looked at again
+# a history is asked for what a receiver missed (a real loss; a rejoin's catch-up: one ask per
+# vehicle it hears): 200 asks a second, 400 at once, is far beyond what members need
+HISTORY_RATE_PER_S, HISTORY_BURST = 200.0, 400
+SEEN_ASKS = 1024  # asks remembered: one met again is a replay
 
 
 @dataclass(frozen=True)
@@ -144,6 +150,7 @@ class DataPlane:
         self._history: OrderedDict[int, bytes] = OrderedDict()
         self._history_lock = threading.Lock()
         self._pubs: dict[str, tuple[zenoh.Publisher, int]] = {}  # cell key -> (publisher, last sample used)
+        self._answers, self._asks_seen = Rate(HISTORY_RATE_PER_S, HISTORY_BURST), Seen(SEEN_ASKS)
         self._queryable = session.declare_queryable(keys.history(run, vid), self._on_query)
         if hearing.everyone:
             self._subscribe(keys.state(run, "*", "*"))
@@ -314,10 +321,12 @@ class DataPlane:
         return out
 
     def _fetch(self, name: Named) -> Broadcast | None:
-        """Ask the sender's history for the named broadcast."""
+        """Ask the sender's history for the named broadcast (a sealed ask: a member's)."""
         sender, stamp, digest = name
+        ask = encode_ask(self.run, self.vid, sender, stamp, secrets.token_bytes(NONCE_BYTES), keys=self.auth, sid="")
+        selector = f"{keys.history(self.run, sender)}?by={self.vid}"
         try:
-            for reply in ask_everyone(self.session, f"{keys.history(self.run, sender)}?k={stamp}", FETCH_TIMEOUT_S):
+            for reply in ask_everyone(self.session, selector, FETCH_TIMEOUT_S, ask):
                 if reply.ok is None:
                     continue
                 raw = reply.ok.payload.to_bytes()
@@ -361,9 +370,22 @@ class DataPlane:
                 del self._pubs[old]
 
     def _on_query(self, query: zenoh.Query) -> None:
+        """Answer a member's sealed ask for one of this process's broadcasts, each ask once, at a
+        bounded rate (no stranger reads the history, nor makes this process send without end)."""
+        raw = b"" if query.payload is None else query.payload.to_bytes()
+        by = query.parameters.get("by") or ""
         try:
-            stamp = int(query.parameters.get("k") or "")
-        except ValueError:
+            if not (by.isdigit() and int(by) in (self.hearing.senders or {int(by)})):
+                raise BadMessage("unknown sender", "its query names no vehicle of this flight")
+            stamp, nonce = decode_ask(
+                raw, run=self.run, asker=int(by), sender=self.vid, keys=self.auth, steps=self.hearing.steps
+            )
+            if not self._asks_seen.first(nonce):
+                raise BadMessage("replay", "an ask answered before")
+            if not self._answers.allow():
+                raise BadMessage("rate limited", f"more than {HISTORY_RATE_PER_S:g} asks a second")
+        except BadMessage as err:
+            self.stats.bad("ask", err)
             return
         with self._history_lock:
             payload = self._history.get(stamp)

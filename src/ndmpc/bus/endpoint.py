@@ -32,16 +32,19 @@ from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.dataplane import DataPlane, Hearing
 from ndmpc.bus.messages import (
-    NONCE_BYTES,
     BadMessage,
     StateMessage,
     Tick,
+    decode_beat,
+    decode_challenge,
     decode_stop,
     decode_tick,
+    encode_beat,
     encode_hello,
     encode_state,
 )
-from ndmpc.bus.refusals import Refusals
+from ndmpc.bus.refusals import Rate, Refusals, Seen
+from ndmpc.bus.session import Beater, beat_publisher
 from ndmpc.defaults import RECONNECT_TIMEOUT_S
 from ndmpc.formation.information import Broadcast
 from ndmpc.model import step as kinematics_step
@@ -50,6 +53,13 @@ from ndmpc.model import step as kinematics_step
 # that a flood cannot fill their ring buffers, seldom enough that 100 waiting agents cost nothing
 IDLE_POLL_S = 0.1
 ARRIVAL_WAIT_S = 0.2  # how long a named broadcast that has not arrived is waited for, before it is asked for
+# the supervisor challenges a claimed session every 0.1 s while none is proven, every 1 s after:
+# a few answers a second, so 20 a second (40 at once) never refuses its own
+HELLO_RATE_PER_S, HELLO_BURST = 20.0, 40
+SEEN_NONCES = 256  # challenges remembered: one met again is a replay
+#: how often a vehicle's process beats (the supervisor takes it as lost after
+#: :data:`ndmpc.flight.supervisor.SILENCE_S` without a beat or a state) [s]
+BEAT_S = 0.1
 
 
 #: the parts of a flying process's CPU that :class:`EndpointStats` counts: its ticks decoded and
@@ -131,6 +141,7 @@ class EventKind(Enum):
     STOP = "stop"  # the supervisor's stop message, or a signal
     UP = "up"  # a supervisor's liveliness token appeared (believed only for the pinned session)
     DOWN = "down"  # a supervisor's liveliness token went
+    BEAT = "beat"  # the supervisor's beat, authentic (it is alive, whatever the tokens say)
 
 
 @dataclass(frozen=True)
@@ -142,14 +153,18 @@ class EndpointEvent:
     kind : which event (:class:`EventKind`).
     tick : the tick (``TICK`` only).
     reason : why the flight ends (``STOP`` only: the supervisor's reason, or the signal's name).
-    sid : the supervisor session it came from (``UP``, ``DOWN``, a supervisor's ``STOP``); None
-        for a signal.
+    sid : the supervisor session it came from (``UP``, ``DOWN``, ``BEAT``, a supervisor's
+        ``STOP``); None for a signal.
+    n : the beat's number (``BEAT`` only).
+    k : the sample the supervisor's clock is at (``BEAT`` only).
     """
 
     kind: EventKind
     tick: Tick | None = None
     reason: str = ""
     sid: str | None = None
+    n: int = -1
+    k: int = -1
 
 
 class _Events:
@@ -178,6 +193,8 @@ class _Events:
         self.token_sids: set[str] = set()  # every session whose supervisor token was seen
         self.absent_since: float | None = None
         self.newest: int | None = None  # the newest tick believed since the supervisor's token came
+        self.heard_at: float | None = None  # when the pinned supervisor last spoke (a tick, a beat)
+        self.beat_n = -1  # the pinned supervisor's newest beat: an older one again is a replay
 
         def on_tick(sample: zenoh.Sample) -> None:
             t0 = time.thread_time()
@@ -203,6 +220,15 @@ class _Events:
                 return
             self.queue.put(EndpointEvent(EventKind.STOP, reason=f"supervisor stop ({reason})", sid=sender))
 
+        def on_beat(sample: zenoh.Sample) -> None:
+            try:
+                sender, n, k = decode_beat(sample.payload.to_bytes(), run=run, vid=vid, keys=auth, supervisor=True)
+            except BadMessage as err:
+                stats.bad("beat", err)
+                return
+            clock(k)  # the supervisor's clock, as a tick would say it (only it seals for this process)
+            self.queue.put(EndpointEvent(EventKind.BEAT, sid=sender, n=n, k=k))
+
         def on_supervisor(sample: zenoh.Sample) -> None:
             parsed = keys.parse_alive_key(str(sample.key_expr))
             if parsed is not None:
@@ -212,6 +238,7 @@ class _Events:
         self._subs = [
             session.declare_subscriber(keys.tick(run, vid), on_tick),
             session.declare_subscriber(keys.stop(run, vid), on_stop),
+            session.declare_subscriber(keys.supervisor_beat(run, vid), on_beat),
             session.liveliness().declare_subscriber(keys.alive(run, "supervisor", 0), on_supervisor, history=True),
         ]
         self._old_handlers = {}
@@ -249,18 +276,24 @@ class _Events:
     ) -> list[Tick]:
         """Every tick waiting (at least one: waits up to ``idle_s``, calling ``while_waiting``
         every :data:`IDLE_POLL_S` meanwhile), oldest first; raises :class:`_Stop` on an
-        authentic stop, a signal, a silence of ``idle_s``, or a supervisor gone for longer
-        than ``reconnect_s``."""
+        authentic stop, a signal, a silence of ``idle_s``, a supervisor gone (its token) for
+        longer than ``reconnect_s``, or, once it has spoken, silent (no tick, no beat: its
+        token may be a stranger's copy) for longer than ``reconnect_s``."""
         ticks: list[Tick] = []
         while not ticks:
+            now = time.monotonic()
             timeout = idle_s
             if self.absent_since is not None:
-                timeout = min(idle_s, max(0.0, self.absent_since + reconnect_s - time.monotonic()))
+                timeout = min(timeout, max(0.0, self.absent_since + reconnect_s - now))
+            if self.heard_at is not None:
+                timeout = min(timeout, max(0.0, self.heard_at + reconnect_s - now))
             try:
                 events = [self._next_event(timeout, while_waiting)]
             except queue.Empty:
                 if self.absent_since is not None:
                     raise _Stop(f"supervisor gone for {reconnect_s:.0f} s") from None
+                if self.heard_at is not None and time.monotonic() - self.heard_at >= reconnect_s:
+                    raise _Stop(f"supervisor silent for {reconnect_s:.0f} s") from None
                 raise _Stop(f"idle for {idle_s:.0f} s") from None
             while True:
                 try:
@@ -280,7 +313,16 @@ class _Events:
                     self.absent_since = None
                 elif kind is EventKind.DOWN and ev.sid == self.supervisor:
                     self.absent_since = time.monotonic()
+                elif kind is EventKind.BEAT and self.supervisor is not None and ev.sid == self.supervisor:
+                    if ev.n > self.beat_n:
+                        self.beat_n, self.heard_at = ev.n, time.monotonic()
+                        # its clock moved on while this process was silent to it (lost, then back):
+                        # the next tick is not a jump
+                        self.newest = ev.k if self.newest is None else max(self.newest, ev.k)
+                    else:
+                        self.stats.bad("beat", "replay", f"beat {ev.n} after {self.beat_n}")
                 elif kind is EventKind.TICK and self._from_supervisor(ev.sid, "tick") and self._on_clock(ev.tick.k):
+                    self.heard_at = time.monotonic()
                     ticks.append(ev.tick)
         return ticks
 
@@ -335,16 +377,27 @@ def serve(
         session, run=run, vid=vid, sid=sid, steps=hearing.steps, auth=auth, stats=stats, clock=plane.saw_tick
     )
 
+    answers, seen = Rate(HELLO_RATE_PER_S, HELLO_BURST), Seen(SEEN_NONCES)
+
     def on_challenge(query: zenoh.Query) -> None:
+        # only the supervisor's sealed challenge is answered, each nonce once, at a bounded rate:
+        # no stranger makes this process seal what it chose, nor spend its CPU sealing
+        raw = b"" if query.payload is None else query.payload.to_bytes()
         try:
-            nonce = bytes.fromhex(query.parameters.get("n") or "")
-        except ValueError:
+            nonce = decode_challenge(raw, run=run, vid=vid, keys=auth)
+            if not seen.first(nonce):
+                raise BadMessage("replay", "a challenge answered before")
+            if not answers.allow():
+                raise BadMessage("rate limited", f"more than {HELLO_RATE_PER_S:g} challenges a second")
+        except BadMessage as err:
+            stats.bad("challenge", err)
             return
-        if len(nonce) == NONCE_BYTES:
-            query.reply(keys.hello(run, vid), encode_hello(run, vid, nonce, keys=auth, sid=sid))
-            stats.challenges += 1
+        query.reply(keys.hello(run, vid), encode_hello(run, vid, nonce, keys=auth, sid=sid))
+        stats.challenges += 1
 
     hello = session.declare_queryable(keys.hello(run, vid), on_challenge)
+    beats = beat_publisher(session, keys.beat(run, vid))
+    beater = Beater(lambda n: beats.put(encode_beat(run, vid, n, keys=auth, sid=sid)), BEAT_S, f"beat-{vid}")
     token = session.liveliness().declare_token(keys.alive(run, role, vid, sid))  # last: we are ready
     done = -1  # the last sample flown
     cpu_first_tick: float | None = None
@@ -398,6 +451,8 @@ def serve(
             stats.cpu_s_main = time.thread_time() - main_first_tick
             for name, before in parts_before.items():
                 stats.cpu_s_parts[name] -= before
+        beater.close()
+        beats.undeclare()
         token.undeclare()
         hello.undeclare()
         plane.close()

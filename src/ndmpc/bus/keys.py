@@ -10,18 +10,24 @@ key                                               content (msgpack, see :mod:`.m
                                                   :mod:`ndmpc.formation.neighbourhood`): the
                                                   agents near it and its followers subscribe
                                                   to it, and the supervisor
-``ndmpc/<run>/vehicle/<id>/history``              a queryable: ``?k=<n>`` answers that
-                                                  vehicle's broadcast of sample n, while it
-                                                  holds it (a receiver's catch-up)
+``ndmpc/<run>/vehicle/<id>/history``              a queryable: ``?by=<asker>`` with a
+                                                  member's sealed ask as the query's payload
+                                                  answers that vehicle's broadcast of the
+                                                  sample asked, while it holds it (a
+                                                  receiver's catch-up)
 ``ndmpc/<run>/supervisor/tick/<id>``              sample k begins: vehicle id's measured
                                                   configuration, the input applied at k-1 and
                                                   which (sender, sample) its links deliver at k
 ``ndmpc/<run>/supervisor/stop/<id>``              the flight is over (or aborted), for
                                                   vehicle id's process
-``ndmpc/<run>/hello/<id>``                        a queryable of vehicle id's process:
-                                                  ``?n=<nonce>`` answers the supervisor's
-                                                  challenge, sealed with the role's key (a
-                                                  token's session proven)
+``ndmpc/<run>/hello/<id>``                        a queryable of vehicle id's process: the
+                                                  supervisor's sealed challenge as the
+                                                  query's payload is answered, sealed with
+                                                  the role's key (a token's session proven)
+``ndmpc/<run>/beat/<id>``                         vehicle id's process is alive: a sealed
+                                                  beat every 0.1 s, from its session
+``ndmpc/<run>/supervisor/beat/<id>``              the supervisor is alive, to vehicle id's
+                                                  process: a beat sealed for it
 ``ndmpc/<run>/alive/<role>/<id>/<session>``       liveliness tokens (role: agent, leader,
                                                   supervisor; session: the process's random
                                                   session id, :mod:`.auth`)
@@ -67,6 +73,24 @@ def stop(run: str, vid: int | str) -> str:
 
 def hello(run: str, vid: int | str) -> str:
     return f"{PREFIX}/{run}/hello/{vid}"
+
+
+def beat(run: str, vid: int | str) -> str:
+    """Vehicle ``vid``'s beat key (``"*"``: every vehicle's)."""
+    return f"{PREFIX}/{run}/beat/{vid}"
+
+
+def supervisor_beat(run: str, vid: int | str) -> str:
+    """The supervisor's beat key to vehicle ``vid``'s process."""
+    return f"{PREFIX}/{run}/supervisor/beat/{vid}"
+
+
+def parse_beat_key(key: str) -> int | None:
+    """The vehicle id of a ``.../beat/<id>`` key, or None if it is not one."""
+    parts = key.split("/")
+    if len(parts) == 4 and parts[2] == "beat" and parts[3].isdigit():
+        return int(parts[3])
+    return None
 
 
 def alive(run: str, role: str, vid: int | str = 0, session: str = "*") -> str:

@@ -23,12 +23,14 @@ from ndmpc.control.diagnostics import Diagnostics
 from ndmpc.control.policy import MODES
 from ndmpc.formation.information import Broadcast
 
-# 8: the flown prediction's diagnostics (the tube, the obstacles dropped; SPEC 11); 7: role keys
-# (two tags), ticks name a state by the SHA-256 of its bytes, per-vehicle stops, the hello; 6:
-# the obstacle diagnostics, moving obstacles' states (SPEC 9); 5: ticks name what the links
-# deliver, states carry what their agent received; 4: authenticated, with the sender's session;
-# 3: the robust diagnostics; 2: one tick per vehicle
-SCHEMA = 8
+# 9: a sealed beat from every vehicle's process (alive while it speaks), the supervisor's challenge
+# sealed (no hello answers anyone else's), a history query a member's sealed ask; 8: the flown
+# prediction's diagnostics (the tube, the obstacles dropped; SPEC 11); 7: role keys (two tags),
+# ticks name a state by the SHA-256 of its bytes, per-vehicle stops, the hello; 6: the obstacle
+# diagnostics, moving obstacles' states (SPEC 9); 5: ticks name what the links deliver, states
+# carry what their agent received; 4: authenticated, with the sender's session; 3: the robust
+# diagnostics; 2: one tick per vehicle
+SCHEMA = 9
 MAX_ABS = 1e7  # no configuration or input in a flight comes near this [m, rad]
 #: bytes of a state's SHA-256 that the ticks delivering it name
 DIGEST_BYTES = 16
@@ -353,6 +355,73 @@ def decode_stop(payload: bytes, *, run: str, vid: int, keys: Keys, session: str 
     if not isinstance(d.get("reason"), str):
         raise BadMessage("malformed", "reason: expected a text")
     return d["reason"], d["sid"]
+
+
+def encode_beat(run: str, vid: int, n: int, *, keys: Keys, sid: str, clock: int | None = None) -> bytes:
+    """A process is alive (what a copied liveliness token cannot fake): vehicle ``vid``'s
+    process's ``n``-th beat, sealed as its own (as its states are), or, with ``clock`` (the
+    sample the supervisor's clock is at), the supervisor's ``n``-th beat to that process,
+    sealed for it (as its ticks are); from session ``sid``. ``n`` grows: a beat recorded and
+    sent again is a replay."""
+    supervisor = clock is not None
+    body = {"v": SCHEMA, "t": "pulse" if supervisor else "beat", "run": run, "id": int(vid), "sid": sid}
+    body |= {"k": int(clock or 0), "n": int(n)}
+    return _sealed(keys, body, sender_role(vid))
+
+
+def decode_beat(payload: bytes, *, run: str, vid: int, keys: Keys, supervisor: bool = False) -> tuple[str, int, int]:
+    """``(session, n, clock)`` of an authentic beat of vehicle ``vid``'s process (clock 0), or
+    with ``supervisor`` of the supervisor's to that process (:func:`encode_beat`)."""
+    sender = "supervisor" if supervisor else sender_role(vid)
+    d = _header(_opened(keys, payload, sender, sender_role(vid)), run, "pulse" if supervisor else "beat")
+    if d["id"] != vid:
+        raise BadMessage("wrong vehicle", f"beat for vehicle {d['id']}, expected {vid}")
+    n = d.get("n")
+    if not _typed(int, n) or n < 0:
+        raise BadMessage("malformed", "n: expected a count")
+    return d["sid"], n, d["k"]
+
+
+def encode_challenge(run: str, vid: int, nonce: bytes, *, keys: Keys, sid: str) -> bytes:
+    """The supervisor's challenge ``nonce`` to vehicle ``vid``'s process, sealed for it (with
+    role keys, its key: only the supervisor makes one that process answers; no hello is an
+    oracle sealing whatever a stranger sends)."""
+    body = {"v": SCHEMA, "t": "challenge", "run": run, "id": int(vid), "k": 0, "sid": sid, "nonce": bytes(nonce)}
+    return _sealed(keys, body, sender_role(vid))
+
+
+def decode_challenge(payload: bytes, *, run: str, vid: int, keys: Keys) -> bytes:
+    """The nonce of an authentic challenge of the supervisor's to vehicle ``vid``'s process."""
+    d = _header(_opened(keys, payload, "supervisor", sender_role(vid)), run, "challenge")
+    if d["id"] != vid:
+        raise BadMessage("wrong vehicle", f"challenge for vehicle {d['id']}, expected {vid}")
+    nonce = d.get("nonce")
+    if not (isinstance(nonce, bytes) and len(nonce) == NONCE_BYTES):
+        raise BadMessage("malformed", f"nonce: expected {NONCE_BYTES} bytes")
+    return nonce
+
+
+def encode_ask(run: str, asker: int, sender: int, k: int, nonce: bytes, *, keys: Keys, sid: str) -> bytes:
+    """Process ``asker``'s (a vehicle id; the supervisor's planes ask nothing) request for
+    vehicle ``sender``'s broadcast of sample ``k``, sealed as its own (a member's: history
+    answers no stranger), ``nonce`` making each ask one of a kind (a copy is a replay)."""
+    body = {"v": SCHEMA, "t": "ask", "run": run, "id": int(asker), "k": int(k), "sid": sid}
+    body |= {"of": int(sender), "nonce": bytes(nonce)}
+    return _sealed(keys, body, sender_role(asker))
+
+
+def decode_ask(
+    payload: bytes, *, run: str, asker: int, sender: int, keys: Keys, steps: int | None
+) -> tuple[int, bytes]:
+    """``(sample, nonce)`` of a member's authentic ask for vehicle ``sender``'s broadcast,
+    from the process of vehicle ``asker`` (the id its query names: whose signature to check)."""
+    d = _header(_opened(keys, payload, sender_role(asker)), run, "ask")
+    if d["id"] != asker or d.get("of") != sender:
+        raise BadMessage("wrong vehicle", f"an ask of {d['id']} for {d.get('of')!r}, expected {asker} for {sender}")
+    nonce = d.get("nonce")
+    if not (isinstance(nonce, bytes) and len(nonce) == NONCE_BYTES):
+        raise BadMessage("malformed", f"nonce: expected {NONCE_BYTES} bytes")
+    return _sample(d["k"], steps), nonce
 
 
 def encode_hello(run: str, vid: int, nonce: bytes, *, keys: Keys, sid: str) -> bytes:

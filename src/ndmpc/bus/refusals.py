@@ -6,14 +6,19 @@ it came on) and ``why`` one of :data:`WHY` (the check it failed): whatever a str
 process holds at most ``len(WHERE) * len(WHY)`` counters, and ``metrics.json`` and an agent's
 last log line stay small. The text of the first message refused under each name, cut to
 :data:`DETAIL_CHARS`, is kept beside it for a person to read (it may quote the sender).
+
+What a queryable answers is bounded too: a :class:`Rate` of answers, and the nonces it has
+:class:`Seen` (a challenge or an ask met again is a replay, answered no more).
 """
 
 from __future__ import annotations
 
+import collections
 import threading
+import time
 
 #: the keys a refused message can come on
-WHERE = ("state", "tick", "stop", "hello", "history")
+WHERE = ("state", "tick", "stop", "hello", "challenge", "history", "ask", "beat")
 
 #: why a message is refused, and what each means
 WHY = {
@@ -29,10 +34,11 @@ WHY = {
     "wrong vehicle": "the vehicle inside does not match its key or its receiver",
     "outside the flight": "a sample outside 0..steps-1",
     "ahead of the clock": "a sample the supervisor's clock has not reached",
-    "replay": "addressed to another session (an earlier flight's message, sent again)",
+    "replay": "addressed to another session (an earlier flight's), a challenge or ask seen before, an old beat",
     "wrong answer": "a hello that does not answer this challenge",
     "not pinned": "authentic, but from a session not believed for its role",
     "conflict": "a second, different state of one vehicle and sample",
+    "rate limited": "authentic, but more than its queryable answers a second",
 }
 
 #: the characters of a refused message's text kept under its name
@@ -80,3 +86,45 @@ class Refusals:
         """How many were refused because of ``why``, wherever they came."""
         with self._lock:
             return sum(n for name, n in self._counts.items() if name.split(": ", 1)[1] == why)
+
+
+class Rate:
+    """At most ``per_s`` events a second on average and ``burst`` at once (a token bucket): what
+    a queryable answers, so that no sender makes a process seal or send without bound."""
+
+    def __init__(self, per_s: float, burst: int) -> None:
+        self.per_s, self.burst = per_s, burst
+        self._tokens, self._at = float(burst), time.monotonic()
+        self._lock = threading.Lock()
+
+    def allow(self) -> bool:
+        """Whether one more event is allowed now (taking it)."""
+        with self._lock:
+            now = time.monotonic()
+            self._tokens = min(float(self.burst), self._tokens + (now - self._at) * self.per_s)
+            self._at = now
+            if self._tokens < 1.0:
+                return False
+            self._tokens -= 1.0
+            return True
+
+
+class Seen:
+    """The last ``size`` nonces met (a bounded memory): one met again is a replay."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._order: collections.deque[bytes] = collections.deque()
+        self._set: set[bytes] = set()
+        self._lock = threading.Lock()
+
+    def first(self, nonce: bytes) -> bool:
+        """Whether ``nonce`` is new (it is remembered from now on)."""
+        with self._lock:
+            if nonce in self._set:
+                return False
+            self._order.append(nonce)
+            self._set.add(nonce)
+            if len(self._order) > self.size:
+                self._set.discard(self._order.popleft())
+            return True

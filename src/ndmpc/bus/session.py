@@ -8,9 +8,11 @@ reads argparse or the environment.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import socket
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -110,14 +112,55 @@ def publisher(session: zenoh.Session, key: str, *, express: bool = True) -> zeno
     )
 
 
-def ask_everyone(session: zenoh.Session, selector: str, timeout: float) -> zenoh.handlers.Handler[zenoh.Reply]:
-    """Every answer to a query, from every queryable that matches it.
+def beat_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for beats (a process is alive): the highest priority, so that no flood queued
+    on the same link delays them, and dropped rather than blocking under congestion (a late beat
+    is worth nothing; the next one follows within a beat period)."""
+    return session.declare_publisher(
+        key, express=True, priority=zenoh.Priority.REAL_TIME, congestion_control=zenoh.CongestionControl.DROP
+    )
+
+
+class Beater:
+    """A thread that calls ``beat(n)`` (n = 0, 1, ...) every ``every_s`` seconds until closed:
+    what proves a process alive while it flies, independent of its main thread (which may be
+    in a long solve: the compiled solvers and CasADi free the GIL meanwhile)."""
+
+    def __init__(self, beat: Callable[[int], None], every_s: float, name: str) -> None:
+        self._beat, self._every = beat, every_s
+        self._closing = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        n = 0
+        while True:
+            with contextlib.suppress(zenoh.ZError):  # a session closing under it: the next one tries again
+                self._beat(n)
+            n += 1
+            if self._closing.wait(self._every):
+                return
+
+    def close(self) -> None:
+        self._closing.set()
+        self._thread.join(timeout=2.0)
+
+
+def ask_everyone(
+    session: zenoh.Session, selector: str, timeout: float, payload: bytes | None = None
+) -> zenoh.handlers.Handler[zenoh.Reply]:
+    """Every answer to a query (with ``payload``: a sealed challenge or ask), from every
+    queryable that matches it.
 
     zenoh's defaults (target ``BEST_MATCHING``, consolidation ``AUTO``) keep one reply per key:
     a stranger's queryable answering on the same key would mask the genuine answer at random, so
     a challenge or a history fetch asks all and reads every reply (each is authenticated)."""
     return session.get(
-        selector, target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout
+        selector,
+        target=zenoh.QueryTarget.ALL,
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=timeout,
+        payload=payload,
     )
 
 

@@ -45,21 +45,24 @@ import zenoh
 from ndmpc.bus import keys
 from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.dataplane import DataPlane, Hearing
-from ndmpc.bus.endpoint import EndpointStats
+from ndmpc.bus.endpoint import BEAT_S, EndpointStats
 from ndmpc.bus.messages import (
     NONCE_BYTES,
     BadMessage,
     Received,
     StateMessage,
+    decode_beat,
     decode_hello,
     decode_state,
+    encode_beat,
+    encode_challenge,
     encode_state,
     encode_stop,
     encode_tick,
     state_digest,
 )
 from ndmpc.bus.refusals import Refusals
-from ndmpc.bus.session import alive_tokens, ask_everyone, publisher, wait_for
+from ndmpc.bus.session import Beater, alive_tokens, ask_everyone, beat_publisher, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S
 from ndmpc.plant.sample import Plant
@@ -70,6 +73,11 @@ from ndmpc.plant.sample import Plant
 CHALLENGE_RETRY_S = 0.1
 CHALLENGE_RECHECK_S = 1.0
 CHALLENGE_TIMEOUT_S = 0.5
+#: a pinned session that has neither beaten nor sent a state for this long is lost [s] (its token
+#: may be up still: a stranger's copy keeps it after the process died); five beat periods
+#: (:data:`ndmpc.bus.endpoint.BEAT_S`), under the default deadline, so that a dead process is
+#: lost within the sample it died in, as when its token goes
+SILENCE_S = 0.5
 PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndmpc fly parses it)
 
 
@@ -91,6 +99,8 @@ class SupervisorStats:
     cpu_s : CPU time of this process over the flight [s].
     startup_s : from opening to every peer up and subscribed [s].
     first_tick_unix : wall-clock time of sample 0's ticks [s since the epoch].
+    silence_max_s : per vehicle, the longest it was silent (between two beats or states of its
+        pinned session, as they arrived) [s]: how close it came to :data:`SILENCE_S`.
     """
 
     refusals: Refusals = field(default_factory=Refusals)
@@ -103,6 +113,7 @@ class SupervisorStats:
     cpu_s: float = 0.0
     startup_s: float = float("nan")
     first_tick_unix: float = float("nan")
+    silence_max_s: dict[int, float] = field(default_factory=dict)
 
     def bad(self, where: str, err: BadMessage) -> None:
         """Count a refused message that came on a ``where`` key, under its ``why``."""
@@ -197,6 +208,22 @@ class Peers:
         with self._lock:
             return self.pinned.get(vid) == sid
 
+    def silence(self, vid: int) -> PeerEvent | None:
+        """Vehicle ``vid``'s pinned session has been silent too long (its token may be a
+        stranger's copy): unpinned, LOST; it pins again when it speaks (:meth:`spoke`)."""
+        with self._lock:
+            if self.pinned.pop(vid, None) is None:
+                return None
+            return PeerEvent.LOST
+
+    def spoke(self, vid: int, sid: str) -> PeerEvent | None:
+        """Session ``sid`` spoke authentically for vehicle ``vid``: pins it again (JOINED) if it
+        is proven, its token up, and no other session holds the vehicle."""
+        with self._lock:
+            if vid in self.pinned or (vid, sid) not in self._proofs or sid not in self._claims.get(vid, ()):
+                return None
+            return self._pin(vid, sid)
+
 
 class Supervisor:
     """One flight's supervisor over an open zenoh session, authenticating with ``auth``."""
@@ -245,6 +272,8 @@ class Supervisor:
         self._digest_window = int((self.net.tau + 2 * self.net.jitter).max(initial=1)) + 12
         self.received: dict[int, Received] = {}  # what each agent says it received, the latest
         self._rejoining: set[int] = set()
+        self._heard: dict[int, float] = {}  # when each pinned vehicle last spoke (a beat, a state) [monotonic s]
+        self._beat_n: dict[tuple[int, str], int] = {}  # each session's newest beat (an older one: a replay)
 
     # -- bus --------------------------------------------------------------------------------
     def _on_state(self, sample: zenoh.Sample) -> None:
@@ -261,9 +290,31 @@ class Supervisor:
                 raise BadMessage("not pinned", "not the session holding the vehicle's token")
             if msg.broadcast.k > self.k + 1:  # a state answers a tick: none of a sample not begun
                 raise BadMessage("ahead of the clock", f"sample {msg.broadcast.k} while the clock is at {self.k}")
+            self._heard[sender] = time.monotonic()
             self.inbox.put(msg)
         except BadMessage as err:
             self.stats.bad("state", err)
+
+    def _on_beat(self, sample: zenoh.Sample) -> None:
+        """A vehicle's process beats: its pinned session is alive (or, silenced before, pins again)."""
+        vid = keys.parse_beat_key(str(sample.key_expr))
+        try:
+            if vid is None or vid not in self.world.row:
+                raise BadMessage("unknown sender", "its key names no vehicle of this run")
+            sid, n, _ = decode_beat(sample.payload.to_bytes(), run=self.run, vid=vid, keys=self.auth)
+            if n <= self._beat_n.get((vid, sid), -1):
+                raise BadMessage("replay", f"beat {n} after {self._beat_n[(vid, sid)]}")
+        except BadMessage as err:
+            self.stats.bad("beat", err)
+            return
+        self._beat_n[(vid, sid)] = n
+        if self.peers.believes(vid, sid):
+            now = time.monotonic()
+            gap = now - self._heard.get(vid, now)
+            self.stats.silence_max_s[vid] = max(gap, self.stats.silence_max_s.get(vid, 0.0))
+            self._heard[vid] = now
+        elif vid not in self.dead:
+            self._peer_changed("leader" if vid == VIRTUAL_LEADER_ID else "agent", vid, self.peers.spoke(vid, sid))
 
     def open(self, startup_timeout_s: float) -> None:
         t0 = time.monotonic()
@@ -283,6 +334,9 @@ class Supervisor:
         self._closing = threading.Event()
         self._challenger = threading.Thread(target=self._challenge, name="challenger", daemon=True)
         self._challenger.start()
+        self._beat_sub = s.declare_subscriber(keys.beat(self.run, "*"), self._on_beat)
+        self._beats = {vid: beat_publisher(s, keys.supervisor_beat(self.run, vid)) for vid in self._ticks}
+        self._beater = Beater(self._beat, BEAT_S, "supervisor-beat")
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0, self.sid))
         # every token from now on: joins, losses, rejoins and second sessions (history: the
         # tokens already up are reported too)
@@ -314,6 +368,11 @@ class Supervisor:
         self._flying = True  # from now on a peer that leaves is lost, or ends the flight
         self.stats.startup_s = time.monotonic() - t0
 
+    def _beat(self, n: int) -> None:
+        """The supervisor's ``n``-th beat, to every vehicle's process (sealed for each)."""
+        for vid, pub in self._beats.items():
+            pub.put(encode_beat(self.run, vid, n, keys=self.auth, sid=self.sid, clock=self.k))
+
     def _on_peer(self, sample: zenoh.Sample) -> None:
         parsed = keys.parse_alive_key(str(sample.key_expr))
         if parsed is None:
@@ -334,9 +393,10 @@ class Supervisor:
                 if vid not in self.dead and now - last.get(vid, -1e9) >= every:
                     last[vid] = now
                     nonce = secrets.token_bytes(NONCE_BYTES)
-                    key = f"{keys.hello(self.run, vid)}?n={nonce.hex()}"
+                    sealed = encode_challenge(self.run, vid, nonce, keys=self.auth, sid=self.sid)
                     try:
-                        asked.append((vid, nonce, ask_everyone(self.session, key, CHALLENGE_TIMEOUT_S)))
+                        replies = ask_everyone(self.session, keys.hello(self.run, vid), CHALLENGE_TIMEOUT_S, sealed)
+                        asked.append((vid, nonce, replies))
                     except zenoh.ZError:
                         continue
             for vid, nonce, replies in asked:
@@ -359,8 +419,10 @@ class Supervisor:
             return  # its agent is not part of this flight, whoever runs it
         self._peer_changed(role, vid, self.peers.token(vid, sid, present))
 
-    def _peer_changed(self, role: str, vid: int, what: PeerEvent | None) -> None:
+    def _peer_changed(self, role: str, vid: int, what: PeerEvent | None, *, silent: bool = False) -> None:
         who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
+        if what is PeerEvent.JOINED:
+            self._heard[vid] = time.monotonic()
         if what is PeerEvent.CONFLICT:
             self._event(
                 "conflict",
@@ -378,7 +440,7 @@ class Supervisor:
                     self.stop_requested.set()
                 return
             self.gone.add(vid)  # at once: the clock stops waiting for it within this sample
-            self.membership.put(("lost", vid))
+            self.membership.put(("silent" if silent else "lost", vid))
         else:
             self.membership.put(("back", vid))
 
@@ -396,8 +458,11 @@ class Supervisor:
             if hasattr(self, "_challenger"):
                 self._closing.set()
                 self._challenger.join(timeout=2 * CHALLENGE_TIMEOUT_S + 1)
+            if hasattr(self, "_beater"):
+                self._beater.close()
             peers = [self._peers] if hasattr(self, "_peers") else []
-            for h in (*peers, self._token, self._sub, *self._stops.values(), *self._ticks.values()):
+            beats = [self._beat_sub, *self._beats.values()] if hasattr(self, "_beats") else []
+            for h in (*peers, *beats, self._token, self._sub, *self._stops.values(), *self._ticks.values()):
                 h.undeclare()
             for plane in getattr(self, "_obstacle_planes", ()):
                 plane.close()
@@ -413,6 +478,9 @@ class Supervisor:
             who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
             if what == "lost":
                 self._event("lost", who, k, f"{who} lost at sample {k}; its vehicle hovers")
+            elif what == "silent":
+                detail = f"silent for {SILENCE_S:g} s (no beat, no state) while its token is up"
+                self._event("lost", who, k, f"{who} lost at sample {k} ({detail}); its vehicle hovers", detail=detail)
             elif vid in self.gone:
                 self.gone.discard(vid)
                 rejoining.add(vid)
@@ -531,11 +599,13 @@ class Supervisor:
             try:
                 msg = self.inbox.get(timeout=min(left, 0.01))
             except queue.Empty:
+                self._silenced(expected - self.gone - got.keys())
                 continue
             if msg.broadcast.k != k:
                 self.stats.late_messages += 1
                 continue
             self._take(got, msg)
+            self._silenced(expected - self.gone - got.keys())
         while True:  # what is already waiting: a conflicting twin is counted now, not next sample
             try:
                 msg = self.inbox.get_nowait()
@@ -550,6 +620,15 @@ class Supervisor:
         steps = [m.step_ms for m in got.values() if np.isfinite(m.step_ms)]
         self.stats.compute_s.append(max(steps, default=0.0) / 1e3)
         return got
+
+    def _silenced(self, waiting: set[int]) -> None:
+        """Those of ``waiting`` silent for longer than :data:`SILENCE_S` are lost (a process
+        whose token a stranger copied died: no beat, no state)."""
+        now = time.monotonic()
+        for vid in waiting:
+            if now - self._heard.get(vid, now) > SILENCE_S:
+                role = "leader" if vid == VIRTUAL_LEADER_ID else "agent"
+                self._peer_changed(role, vid, self.peers.silence(vid), silent=True)
 
     def _take(self, got: dict[int, StateMessage], msg: StateMessage) -> None:
         vid = msg.broadcast.vehicle

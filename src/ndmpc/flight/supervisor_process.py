@@ -336,6 +336,8 @@ def distributed_metrics(
         "bad_examples": sup.stats.refusals.examples(),
         "conflicting_states": sup.stats.conflicting_states,
         "unproven_tokens": sup.peers.unproven(),
+        # the longest each vehicle's process was silent (no beat, no state) while pinned [s]
+        "silence_max_s": {str(v): s for v, s in sorted(sup.stats.silence_max_s.items())},
         "late_messages": sup.stats.late_messages,
         "peer_events": sup.events,
         "leader_lost_samples": sup.plant.leader_lost_samples,
