@@ -113,6 +113,7 @@ def test_interrupted_flight_keeps_what_ran() -> None:
     assert np.all(np.isfinite(rec.q)) and np.all(np.isfinite(rec.u))
 
 
+@pytest.mark.slow
 def test_paper_over_a_faulty_network_is_safe_and_converges() -> None:
     """configs/faults.yaml (tau 3, jitter 2, 20 % loss): no collision, no violation, every
     follower ends far closer to its place than it started, and the mode switches are counted."""

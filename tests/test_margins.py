@@ -118,6 +118,7 @@ def test_the_tube_holds_what_the_agent_measured_what_is_declared_and_its_floor()
     np.testing.assert_allclose(tube.margins(unknown_m=1.0), np.maximum(declared, MODEL_ERROR * np.arange(1, 4)))
 
 
+@pytest.mark.slow  # a whole flight
 def test_a_flight_reports_its_margins_per_agent_and_the_papers_world_has_none() -> None:
     sc = parse_scenario(_world("pillars", steps=40, plant={"velocity_lag_s": LAG, "noise": {"position_m": 0.1}}))
     rec = simulate(sc)
@@ -262,6 +263,7 @@ def test_obstacles_dropped_for_want_of_slots_are_counted_in_the_metrics() -> Non
 
 
 # ---- what is said by name ---------------------------------------------------------------------
+@pytest.mark.slow  # a whole flight
 def test_check_and_the_flight_say_when_the_tightened_formation_cannot_pass_a_gap() -> None:
     """A 5 m gap (4 m between the caps' surfaces) under a declared localisation error of 1.5 m:
     the vehicles need 2 x (0.75 + 1.5) = 4.5 m; ``ndmpc check`` says so before, the flight after
@@ -301,6 +303,7 @@ def test_the_in_place_band_widens_for_gusts_and_noise_only() -> None:
 
 
 # ---- the paper's claim under a disturbed plant, both ways ------------------------------------
+@pytest.mark.slow  # a whole flight
 def test_a_crosswind_and_a_lagging_loop_put_the_papers_vehicles_inside_a_pillar_not_the_flown_ones() -> None:
     """Issue 32's first world: pillars, a 0.3 m/s crosswind, a lagging loop, tau 2 (the issue's
     lag was [0.8, 0.8, 0.5, 1] s; the world family's, longer, is used here so that the flight

@@ -359,6 +359,7 @@ def test_the_papers_flight_keeps_the_papers_formulation() -> None:
     assert rotate_body_to_earth(0.0, np.ones(4)).tolist() == [1.0, 1.0, 1.0, 1.0]
 
 
+@pytest.mark.slow
 def test_who_is_heard_is_tracked_by_what_arrives_and_equals_a_full_scan() -> None:
     """An agent looks again only at the senders whose broadcast arrived (a sender judged out of
     hearing is left alone until it is heard again): on two groups that start out of each

@@ -163,6 +163,7 @@ def test_the_filter_learns_a_constant_drift_exactly() -> None:
 
 
 # ---- flights through the shipped world ------------------------------------------------------
+@pytest.mark.slow  # a whole flight
 @pytest.mark.parametrize("name", ["pillars", "wall_gap", "crossing_obstacle", "windy"])
 @pytest.mark.parametrize("variant", [0, 1])
 def test_the_shipped_world_is_flown_safely_and_the_formation_reforms(name: str, variant: int) -> None:
@@ -186,6 +187,7 @@ def test_the_shipped_world_is_flown_safely_and_the_formation_reforms(name: str, 
         assert m["plant"]["disturbed"] and m["plant"]["localisation_rms_m"] > 0.1
 
 
+@pytest.mark.slow  # a whole flight
 def test_agents_that_take_their_command_for_their_velocity_miss_their_places_in_the_wind() -> None:
     """What happens when the paper's assumption does not hold: the same world, the agents
     taking what they are told for the truth and their command for their velocity (SPEC 1's
@@ -205,6 +207,7 @@ def test_agents_that_take_their_command_for_their_velocity_miss_their_places_in_
 FAMILY = ["pillars-all", "wall_gap-all-tau2-loss10", "crossers-all", "corridor-lag"]
 
 
+@pytest.mark.slow  # a whole flight
 @pytest.mark.parametrize("name", FAMILY)
 @pytest.mark.parametrize("variant", [0, 1])
 def test_the_world_family_is_flown_safely_and_the_formation_reforms(name: str, variant: int) -> None:
