@@ -1,4 +1,4 @@
-"""What authenticating every message costs (issues 16, 23): per message, encode and decode.
+"""What authenticating every message costs (issues 16, 23, 34): per message, encode and decode.
 
     python -m benchmarks.auth [--out benchmarks/results/auth.json] [--repeat 20000]
 
@@ -15,11 +15,19 @@ receiver's decode of another vehicle's state (``decode_broadcast``: its broadcas
 diagnostics) is timed apart. Prints the median [us] per message, the bytes on the wire, and
 what one sample of the paper's flight pays in all (the supervisor encodes 5 ticks and decodes 5
 states; each of the 5 agents decodes its tick and the 5 states it hears, and encodes its own).
+
+Then what liveness and the queryables add (issue 34): a vehicle's beat and the supervisor's
+beat to it (each 10 a second per process), the supervisor's sealed challenge and a member's
+sealed ask (a few a second at most), each encoded and decoded; what the beats cost a second at
+N = 5 and N = 100 (the supervisor seals N beats and opens N, ten times a second; an agent seals
+one and opens one); and what refusing a state under an id that is no vehicle costs before any
+decoding (its key parsed, its id looked up), beside decoding it as a stranger's.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -28,12 +36,20 @@ import msgpack
 import numpy as np
 
 from benchmarks.common import ROOT, machine, table, write_json
+from ndmpc.bus import keys as wire_keys
 from ndmpc.bus.auth import Keys, make_shared_key
 from ndmpc.bus.messages import (
+    BadMessage,
     StateMessage,
+    decode_ask,
+    decode_beat,
     decode_broadcast,
+    decode_challenge,
     decode_state,
     decode_tick,
+    encode_ask,
+    encode_beat,
+    encode_challenge,
     encode_state,
     encode_tick,
 )
@@ -107,6 +123,47 @@ def measure(scheme: str, horizon: int, repeat: int) -> dict:
     }
 
 
+def measure_liveness(scheme: str, repeat: int) -> dict:
+    """Issue 34's messages under one scheme [us per message], and the beats' cost a second."""
+    agent, sup, neighbour = keys_of(scheme)
+    sid, nonce = "ab" * 16, bytes(range(16))
+    beat = encode_beat("bench", 1, 9, keys=agent, sid=sid)
+    pulse = encode_beat("bench", 1, 9, keys=sup, sid=sid, clock=120)
+    challenge = encode_challenge("bench", 1, nonce, keys=sup, sid=sid)
+    ask = encode_ask("bench", 2, 1, 7, nonce, keys=neighbour, sid="")
+    junk = b"\x00" * len(beat)
+    unknown = wire_keys.state("bench", 777_777, (3, 4))
+    senders = frozenset(range(6))
+
+    def refuse_unread() -> bool:
+        sender = wire_keys.parse_state_key(unknown)
+        return sender is None or sender not in senders
+
+    def refuse_decoded() -> None:
+        with contextlib.suppress(BadMessage):
+            decode_broadcast(junk, run="bench", horizon=3, keys=neighbour, sender=1)
+
+    r = {
+        "beat_encode_us": median_us(lambda: encode_beat("bench", 1, 9, keys=agent, sid=sid), repeat),
+        "beat_decode_us": median_us(lambda: decode_beat(beat, run="bench", vid=1, keys=sup), repeat),
+        "pulse_encode_us": median_us(lambda: encode_beat("bench", 1, 9, keys=sup, sid=sid, clock=120), repeat),
+        "pulse_decode_us": median_us(
+            lambda: decode_beat(pulse, run="bench", vid=1, keys=agent, supervisor=True), repeat
+        ),
+        "challenge_decode_us": median_us(lambda: decode_challenge(challenge, run="bench", vid=1, keys=agent), repeat),
+        "ask_decode_us": median_us(
+            lambda: decode_ask(ask, run="bench", asker=2, sender=1, keys=agent, steps=100), repeat
+        ),
+        "unknown_id_refused_us": median_us(refuse_unread, repeat),
+        "junk_state_refused_us": median_us(refuse_decoded, repeat),
+        "beat_bytes": len(beat),
+    }
+    per_pair = r["pulse_encode_us"] + r["beat_decode_us"]  # the supervisor, per vehicle and beat
+    r["supervisor_beats_ms_per_s"] = {n: 10 * n * per_pair / 1e3 for n in (5, 100)}
+    r["agent_beats_ms_per_s"] = 10 * (r["beat_encode_us"] + r["pulse_decode_us"]) / 1e3
+    return r
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "auth.json")
@@ -159,6 +216,45 @@ def main(argv: list[str] | None = None) -> int:
                 "open us",
                 "msgpack only us",
                 "paper sample us",
+            ],
+        )
+    )
+    live_rows = []
+    for scheme in ("roles", "ed25519"):
+        r = measure_liveness(scheme, args.repeat)
+        results["cases"][f"{scheme}/liveness"] = r
+        live_rows.append(
+            [
+                scheme,
+                r["beat_encode_us"],
+                r["beat_decode_us"],
+                r["pulse_encode_us"],
+                r["pulse_decode_us"],
+                r["challenge_decode_us"],
+                r["ask_decode_us"],
+                r["unknown_id_refused_us"],
+                r["junk_state_refused_us"],
+                r["supervisor_beats_ms_per_s"][5],
+                r["supervisor_beats_ms_per_s"][100],
+                r["agent_beats_ms_per_s"],
+            ]
+        )
+    print(
+        table(
+            live_rows,
+            [
+                "scheme",
+                "beat enc us",
+                "beat dec us",
+                "sup beat enc us",
+                "sup beat dec us",
+                "challenge dec us",
+                "ask dec us",
+                "unknown id refused us",
+                "junk refused us",
+                "sup beats ms/s N=5",
+                "N=100",
+                "agent beats ms/s",
             ],
         )
     )

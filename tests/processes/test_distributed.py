@@ -269,7 +269,9 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
     run = f"t-miss-{os.getpid()}"
     out = tmp_path / "out"
     with router() as ep, processes(tmp_path) as procs:
-        agent2 = spawn_pair_flight(procs, ep, run, cfg, out)
+        # paced: the 200 samples after the freeze last 4 s, so the agent is back before the end
+        # (unpaced, the flight without it raced to its end while it was still frozen)
+        agent2 = spawn_pair_flight(procs, ep, run, cfg, out, "--pace-ms", "20")
         wait_for_line(tmp_path / "supervisor.log", "sample 100/")
         os.killpg(agent2.pid, signal.SIGSTOP)
         time.sleep(
@@ -291,8 +293,10 @@ def test_deadline_misses_are_flown_through_and_counted(tmp_path: Path) -> None:
     assert found == {"forged": 0, "lost": int(lost.sum()), "deadline": int(misses.sum())}, found
     assert m["solver"]["deadline_misses"] == int(misses.sum())
     assert np.all(rec.fallback[misses, 1])
-    # back from the freeze, what it was sent before it was lost arrives late or is skipped
-    assert agent2_log["skipped_ticks"] + m["distributed"]["late_messages"] >= 1, agent2_log
+    # back from the freeze, what it was sent before it was lost is skipped, or its state arrives
+    # late, or before its beat has pinned it again (refused: not pinned)
+    stale = m["distributed"]["late_messages"] + m["distributed"]["bad_reasons"].get("state: not pinned", 0)
+    assert agent2_log["skipped_ticks"] + stale >= 1, (agent2_log, m["distributed"]["bad_reasons"])
     assert m["violations"] == {"box": 0, "rate": 0} and m["min_separation_m"] >= 0.75
     assert m["distributed"]["samples_flown"] == 300
 
