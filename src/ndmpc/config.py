@@ -817,6 +817,17 @@ class Scenario(_Strict):
         return tuple(n for n, ob in enumerate(self.obstacles) if ob.moving)
 
     @property
+    def obstacle_ids(self) -> list[int]:
+        """The moving obstacles' sender ids, in order: :data:`OBSTACLE_ID_BASE` + j."""
+        return [OBSTACLE_ID_BASE + j for j in range(len(self.moving_obstacles))]
+
+    @property
+    def senders(self) -> list[int]:
+        """Every id that sends a state in this flight, in order: V0, the vehicles (as
+        :attr:`ids`), the moving obstacles (:attr:`obstacle_ids`)."""
+        return [VIRTUAL_LEADER_ID, *self.ids, *self.obstacle_ids]
+
+    @property
     def detour_trail_m(self) -> float:
         """``options.detour_trail_m`` resolved [m]."""
         trail = self.options.detour_trail_m

@@ -44,7 +44,7 @@ from ndmpc.bus.auth import Keys
 from ndmpc.bus.messages import NONCE_BYTES, BadMessage, Named, Received, decode_ask, decode_broadcast, encode_ask
 from ndmpc.bus.refusals import Rate, Seen
 from ndmpc.bus.session import ask_everyone, publisher
-from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, Scenario
+from ndmpc.config import Scenario
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.neighbourhood import cell_of, cell_size_m, cells_meeting_disc
 from ndmpc.formation.topology import ancestors
@@ -99,7 +99,7 @@ class Hearing:
         radius = scenario.listen_radius_m
         cell = cell_size_m(radius) if math.isfinite(radius) else math.inf
         if vid == 0:
-            return cls((), 0.0, cell, scenario.horizon, scenario.steps, senders=senders_of(scenario))
+            return cls((), 0.0, cell, scenario.horizon, scenario.steps, senders=frozenset(scenario.senders))
         start = tuple(float(x) for x in scenario.vehicle(vid).start)
         return cls(
             tuple(ancestors(scenario, vid)),
@@ -108,7 +108,7 @@ class Hearing:
             scenario.horizon,
             scenario.steps,
             start,
-            senders_of(scenario),
+            frozenset(scenario.senders),
         )
 
     @classmethod
@@ -117,17 +117,15 @@ class Hearing:
         and its cells are the agents'."""
         radius = scenario.listen_radius_m
         cell = cell_size_m(radius) if math.isfinite(radius) else math.inf
-        return cls((), 0.0, cell, scenario.horizon, scenario.steps, senders=senders_of(scenario))
+        return cls((), 0.0, cell, scenario.horizon, scenario.steps, senders=frozenset(scenario.senders))
 
     @property
     def everyone(self) -> bool:
         return math.isinf(self.radius_m)
 
-
-def senders_of(scenario: Scenario) -> frozenset[int]:
-    """Every id that sends a state in ``scenario``: V0, its vehicles, its moving obstacles."""
-    obstacles = (OBSTACLE_ID_BASE + j for j in range(len(scenario.moving_obstacles)))
-    return frozenset([VIRTUAL_LEADER_ID, *scenario.ids, *obstacles])
+    def knows(self, sender: int | None) -> bool:
+        """Whether ``sender`` (an id from a key; None: none parsed) may send in this flight."""
+        return sender is not None and (self.senders is None or sender in self.senders)
 
 
 class DataPlane:
@@ -227,9 +225,8 @@ class DataPlane:
     def _on_state(self, sample: zenoh.Sample) -> None:
         raw = sample.payload.to_bytes()
         sender = keys.parse_state_key(str(sample.key_expr))
-        senders = self.hearing.senders
         try:
-            if sender is None or (senders is not None and sender not in senders):
+            if not self.hearing.knows(sender):
                 # before any decoding: an id that is no vehicle of this flight costs the receive only
                 raise BadMessage("unknown sender", "its key names no vehicle of this flight")
             b, digest = self._decode(raw, sender)
@@ -374,11 +371,12 @@ class DataPlane:
         bounded rate (no stranger reads the history, nor makes this process send without end)."""
         raw = b"" if query.payload is None else query.payload.to_bytes()
         by = query.parameters.get("by") or ""
+        asker = int(by) if by.isdigit() else None
         try:
-            if not (by.isdigit() and int(by) in (self.hearing.senders or {int(by)})):
+            if not self.hearing.knows(asker):
                 raise BadMessage("unknown sender", "its query names no vehicle of this flight")
             stamp, nonce = decode_ask(
-                raw, run=self.run, asker=int(by), sender=self.vid, keys=self.auth, steps=self.hearing.steps
+                raw, run=self.run, asker=asker, sender=self.vid, keys=self.auth, steps=self.hearing.steps
             )
             if not self._asks_seen.first(nonce):
                 raise BadMessage("replay", "an ask answered before")

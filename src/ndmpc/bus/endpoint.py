@@ -43,7 +43,7 @@ from ndmpc.bus.messages import (
     encode_hello,
     encode_state,
 )
-from ndmpc.bus.refusals import Rate, Refusals, Seen
+from ndmpc.bus.refusals import CountsRefusals, Rate, Refusals, Seen
 from ndmpc.bus.session import Beater, beat_publisher
 from ndmpc.defaults import RECONNECT_TIMEOUT_S
 from ndmpc.formation.information import Broadcast
@@ -70,7 +70,7 @@ CPU_PARTS = ("tick", "states", "step", "send")
 
 
 @dataclass
-class EndpointStats:
+class EndpointStats(CountsRefusals):
     samples: int = 0
     refusals: Refusals = field(default_factory=Refusals)  # messages refused, by where and why
     bytes_out: int = 0
@@ -100,25 +100,6 @@ class EndpointStats:
     def dropped(self, why: str) -> None:
         """Count an authentic state that was not kept, by why."""
         self.states_dropped[why] = self.states_dropped.get(why, 0) + 1
-
-    def bad(self, where: str, err: BadMessage | str, detail: str = "") -> None:
-        """Count a refused message that came on a ``where`` key (:data:`ndmpc.bus.refusals.WHERE`),
-        under its :class:`~ndmpc.bus.messages.BadMessage`'s ``why`` or the ``why`` given; called
-        from zenoh's threads too."""
-        if isinstance(err, BadMessage):
-            self.refusals.count(where, err.why, str(err))
-        else:
-            self.refusals.count(where, err, detail)
-
-    @property
-    def bad_messages(self) -> int:
-        """How many messages were refused."""
-        return self.refusals.total
-
-    @property
-    def bad_reasons(self) -> dict[str, int]:
-        """The refused messages by ``<where>: <why>``."""
-        return self.refusals.counts()
 
 
 Step = Callable[[int, np.ndarray, np.ndarray, list[Broadcast]], StateMessage]

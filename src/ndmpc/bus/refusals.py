@@ -16,6 +16,10 @@ from __future__ import annotations
 import collections
 import threading
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from ndmpc.bus.messages import BadMessage
 
 #: the keys a refused message can come on
 WHERE = ("state", "tick", "stop", "hello", "challenge", "history", "ask", "beat")
@@ -86,6 +90,32 @@ class Refusals:
         """How many were refused because of ``why``, wherever they came."""
         with self._lock:
             return sum(n for name, n in self._counts.items() if name.split(": ", 1)[1] == why)
+
+
+class CountsRefusals:
+    """A process's counters that hold its :class:`Refusals` (``refusals``): how it counts one
+    refused message and what it reports of them (the endpoint's and the supervisor's stats)."""
+
+    refusals: Refusals
+
+    def bad(self, where: str, err: BadMessage | str, detail: str = "") -> None:
+        """Count a refused message that came on a ``where`` key (:data:`WHERE`), under its
+        :class:`~ndmpc.bus.messages.BadMessage`'s ``why`` (its text the detail) or the ``why``
+        given; called from zenoh's threads too."""
+        if isinstance(err, str):
+            self.refusals.count(where, err, detail)
+        else:
+            self.refusals.count(where, err.why, str(err))
+
+    @property
+    def bad_messages(self) -> int:
+        """How many messages were refused."""
+        return self.refusals.total
+
+    @property
+    def bad_reasons(self) -> dict[str, int]:
+        """A copy of the refusals by ``<where>: <why>`` (zenoh's threads may count meanwhile)."""
+        return self.refusals.counts()
 
 
 class Rate:

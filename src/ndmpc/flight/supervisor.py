@@ -61,7 +61,7 @@ from ndmpc.bus.messages import (
     encode_tick,
     state_digest,
 )
-from ndmpc.bus.refusals import Refusals
+from ndmpc.bus.refusals import CountsRefusals, Refusals
 from ndmpc.bus.session import Beater, alive_tokens, ask_everyone, beat_publisher, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S
@@ -82,7 +82,7 @@ PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndm
 
 
 @dataclass
-class SupervisorStats:
+class SupervisorStats(CountsRefusals):
     """What the supervisor counts over a flight (``metrics.json``'s ``distributed`` block).
 
     Attributes
@@ -114,19 +114,6 @@ class SupervisorStats:
     startup_s: float = float("nan")
     first_tick_unix: float = float("nan")
     silence_max_s: dict[int, float] = field(default_factory=dict)
-
-    def bad(self, where: str, err: BadMessage) -> None:
-        """Count a refused message that came on a ``where`` key, under its ``why``."""
-        self.refusals.count(where, err.why, str(err))
-
-    @property
-    def bad_messages(self) -> int:
-        return self.refusals.total
-
-    @property
-    def bad_reasons(self) -> dict[str, int]:
-        """A copy of the refusals by ``<where>: <why>`` (zenoh's thread may count meanwhile)."""
-        return self.refusals.counts()
 
 
 class StartupError(RuntimeError):
@@ -599,12 +586,11 @@ class Supervisor:
             try:
                 msg = self.inbox.get(timeout=min(left, 0.01))
             except queue.Empty:
-                self._silenced(expected - self.gone - got.keys())
-                continue
-            if msg.broadcast.k != k:
+                msg = None
+            if msg is not None and msg.broadcast.k != k:
                 self.stats.late_messages += 1
-                continue
-            self._take(got, msg)
+            elif msg is not None:
+                self._take(got, msg)
             self._silenced(expected - self.gone - got.keys())
         while True:  # what is already waiting: a conflicting twin is counted now, not next sample
             try:

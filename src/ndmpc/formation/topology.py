@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, Scenario
+from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 
 
 def ancestors(scenario: Scenario, vehicle_id: int) -> list[int]:
@@ -25,8 +25,7 @@ def listens_to(scenario: Scenario, vehicle_id: int) -> list[int]:
     constraint (21), l = 1..N, l != i) and every moving obstacle (its measured state, sent by
     the supervisor as :data:`~ndmpc.config.OBSTACLE_ID_BASE` + j; SPEC 9)."""
     others = [v for v in scenario.ids if v != vehicle_id]
-    obstacles = [OBSTACLE_ID_BASE + j for j in range(len(scenario.moving_obstacles))]
-    return sorted({*ancestors(scenario, vehicle_id), *others}) + obstacles
+    return sorted({*ancestors(scenario, vehicle_id), *others}) + scenario.obstacle_ids
 
 
 def collision_set(own_xy: np.ndarray, known_xy: np.ndarray, reach_m: float) -> np.ndarray:

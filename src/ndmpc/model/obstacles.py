@@ -210,7 +210,7 @@ class ObstacleWorld:
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
         moving = [scenario.obstacles[n] for n in scenario.moving_obstacles]
-        self.ids = [OBSTACLE_ID_BASE + j for j in range(len(moving))]
+        self.ids = scenario.obstacle_ids
         steps = np.arange(scenario.steps + 2)
         self.track = (
             np.stack([path_positions(ob, steps) for ob in moving], axis=1) if moving else np.zeros((steps.size, 0, 3))

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ndmpc.config import OBSTACLE_ID_BASE, VIRTUAL_LEADER_ID, LinkFaults, Scenario
+from ndmpc.config import LinkFaults, Scenario
 from ndmpc.formation.information import Broadcast
 from ndmpc.formation.neighbourhood import within_listen_radius
 from ndmpc.formation.topology import ancestors, listens_to
@@ -92,9 +92,7 @@ class Network:
         self.links: list[tuple[int, int]] = [(s, r) for r in scenario.ids for s in listens_to(scenario, r)]
         self.listen_radius_m = scenario.listen_radius_m
         # the rows of send()'s positions: the World's (V0, then the vehicles), then the moving obstacles
-        senders = [VIRTUAL_LEADER_ID, *scenario.ids]
-        senders += [OBSTACLE_ID_BASE + j for j in range(len(scenario.moving_obstacles))]
-        row = {vid: n for n, vid in enumerate(senders)}
+        row = {vid: n for n, vid in enumerate(scenario.senders)}
         self.sender_row = np.array([row[s] for s, _ in self.links], dtype=int)
         self.receiver_row = np.array([row[r] for _, r in self.links], dtype=int)
         lineage = {r: set(ancestors(scenario, r)) for r in scenario.ids}
