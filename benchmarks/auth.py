@@ -22,6 +22,13 @@ sealed ask (a few a second at most), each encoded and decoded; what the beats co
 N = 5 and N = 100 (the supervisor seals N beats and opens N, ten times a second; an agent seals
 one and opens one); and what refusing a state under an id that is no vehicle costs before any
 decoding (its key parsed, its id looked up), beside decoding it as a stranger's.
+
+Then what the router's own bounds cost (``secure-config``'s session limits,
+:func:`ndmpc.bus.secure.session_limits`): a router with them and one without, alternated in
+the same run, each carrying a state-sized message from one client to a subscriber under a
+vehicle's state key, one at a time (the sender waits for it to arrive): the median time
+through the router per message, and what a flood of that key at full speed lets through a
+second.
 """
 
 from __future__ import annotations
@@ -164,10 +171,80 @@ def measure_liveness(scheme: str, repeat: int) -> dict:
     return r
 
 
+def measure_router(repeat: int, rounds: int = 3) -> dict:
+    """Median one-way time [us] of a 327-byte message through a router with the paper's
+    session limits and through one without, alternated ``rounds`` times; and how many of a
+    full-speed flood of one state key (2 s) each passes a second."""
+    import json
+    import threading
+
+    import zenoh
+
+    from ndmpc.bus.secure import session_limits
+    from ndmpc.bus.session import free_tcp_port
+    from ndmpc.config import load_scenario
+
+    run, key = "bench", wire_keys.state("bench", 1, (0, 0))
+    limits = session_limits(load_scenario("paper"), run)
+
+    def through(limited: bool) -> tuple[float, float]:
+        port = free_tcp_port()
+        rc = zenoh.Config()
+        rc.insert_json5("mode", '"router"')
+        rc.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        rc.insert_json5("scouting/multicast/enabled", "false")
+        for section, value in limits.items() if limited else ():
+            rc.insert_json5(section, json.dumps(value))
+
+        def client() -> zenoh.Session:
+            c = zenoh.Config()
+            c.insert_json5("mode", '"client"')
+            c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+            c.insert_json5("scouting/multicast/enabled", "false")
+            return zenoh.open(c)
+
+        with zenoh.open(rc), client() as a, client() as b:
+            arrived, count = threading.Event(), [0]
+
+            def on(sample: zenoh.Sample) -> None:
+                count[0] += 1
+                arrived.set()
+
+            sub = b.declare_subscriber(key, on)
+            time.sleep(0.3)
+            payload = bytes(327)
+            times = []
+            for _ in range(repeat):
+                arrived.clear()
+                t0 = time.perf_counter()
+                a.put(key, payload)
+                arrived.wait(1.0)
+                times.append(time.perf_counter() - t0)
+                time.sleep(0.011)  # slower than the limit's 500 a second: none dropped
+            count[0] = 0
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 2.0:
+                a.put(key, payload)
+            time.sleep(0.3)
+            passed = count[0] / 2.0
+            sub.undeclare()
+        return float(np.median(times) * 1e6), passed
+
+    out: dict = {"limited_us": [], "open_us": [], "limited_flood_per_s": [], "open_flood_per_s": []}
+    for _ in range(rounds):
+        for limited in (True, False):
+            us, passed = through(limited)
+            name = "limited" if limited else "open"
+            out[f"{name}_us"].append(us)
+            out[f"{name}_flood_per_s"].append(passed)
+    return {name: float(np.median(v)) for name, v in out.items()} | {"rounds": rounds, "repeat": repeat}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "auth.json")
     ap.add_argument("--repeat", type=int, default=20000, help="messages timed per figure")
+    ap.add_argument("--router-repeat", type=int, default=300, help="messages timed through each router per round")
     args = ap.parse_args(argv)
     results = {"machine": machine(), "repeat": args.repeat, "cases": {}}
     rows = []
@@ -256,6 +333,17 @@ def main(argv: list[str] | None = None) -> int:
                 "N=100",
                 "agent beats ms/s",
             ],
+        )
+    )
+    r = measure_router(args.router_repeat)
+    results["cases"]["router"] = r
+    print(
+        table(
+            [
+                ["with session limits", r["limited_us"], r["limited_flood_per_s"]],
+                ["without", r["open_us"], r["open_flood_per_s"]],
+            ],
+            ["router", "through it us (median)", "one key flooded: passed a second"],
         )
     )
     write_json(args.out, results)

@@ -220,6 +220,9 @@ def test_sender_must_match_key() -> None:
     assert keys.parse_state_key("ndmpc/r1/vehicle/4/state") is None
     assert keys.parse_alive_key(keys.alive(RUN, "agent", 3, SID)) == ("agent", 3, SID)
     assert keys.parse_alive_key("ndmpc/r1/alive/agent/3") is None
+    # a session id has its one form: a stranger's text in a token's key is no token of a flight
+    for junk in ("x" * 5000, SID.upper(), SID[:-1], SID + "0"):
+        assert keys.parse_alive_key(keys.alive(RUN, "agent", 3, junk)) is None, junk
 
 
 def test_run_id_is_one_key_chunk() -> None:

@@ -129,6 +129,29 @@ def test_peers_pin_only_proven_sessions() -> None:
     assert peers.unproven() == 1  # the squatter's token, never proven
 
 
+def test_squatters_tokens_are_bounded_and_cannot_crowd_out_the_genuine_session() -> None:
+    """A stranger may declare tokens for a vehicle without end: the first MAX_CLAIMS are held,
+    the rest counted; the genuine session, coming after them, is proven, found up (the caller
+    asks zenoh: :meth:`Peers.crowded_out`) and takes an unproven one's place."""
+    from ndmpc.flight.supervisor import MAX_CLAIMS
+
+    peers = Peers()
+    squatters = [f"{n:032x}" for n in range(3 * MAX_CLAIMS)]
+    assert all(peers.token(1, s, True) is None for s in squatters)
+    assert len(peers._claims[1]) == MAX_CLAIMS and peers.unproven() == 3 * MAX_CLAIMS
+    real = "f" * 32
+    assert peers.token(1, real, True) is None  # crowded out: not held
+    assert peers.proven(1, real) is None and peers.crowded_out(1, real)
+    assert peers.token(1, real, True, proven_up=True) is PeerEvent.JOINED and peers.believes(1, real)
+    assert len(peers._claims[1]) == MAX_CLAIMS and not peers.crowded_out(1, real)
+    assert peers.unproven() == 3 * MAX_CLAIMS  # every squatter's, held or counted; not the real one
+    assert all(peers.token(1, s, True) is None for s in squatters)  # seen again (the startup's polls)
+    assert peers.unproven() == 3 * MAX_CLAIMS  # the one that gave way too: each counted once
+    # a proven squatter cannot push the genuine one out: only unproven claims give way
+    assert peers.token(1, "e" * 32, True, proven_up=True) is None or peers.believes(1, real)
+    assert peers.believes(1, real)
+
+
 def test_a_tick_or_stop_of_an_earlier_flight_with_the_same_keys_is_another_sessions() -> None:
     """Keys made once (make-key) serve many flights with one run id: a tick or stop recorded in
     one, replayed into the next before its supervisor's first tick, would pin a session that

@@ -18,7 +18,7 @@ from ndmpc import __version__, env
 from ndmpc.bus.keys import check_run_id
 from ndmpc.bus.session import SessionOptions
 from ndmpc.config import Scenario, load_scenario, resolve_config
-from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S, STARTUP_TIMEOUT_S
+from ndmpc.defaults import MAX_SAMPLE_HZ, PROGRESS_EVERY, RECONNECT_TIMEOUT_S, STARTUP_TIMEOUT_S
 from ndmpc.errors import UserError
 from ndmpc.scenarios.worlds import DISTURBANCES, FORMATIONS, WORLDS
 
@@ -308,6 +308,7 @@ def cmd_secure_config(args: argparse.Namespace) -> int:
         hosts=args.host or None,
         install_dir=args.install_dir,
         listen_host=args.listen_host,
+        max_sample_hz=args.max_sample_hz,
     )
     print(
         f"ndmpc secure-config: {len(written)} files in {args.out}/ for run {args.run_id!r}\n"
@@ -770,6 +771,13 @@ def _process_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--listen-host",
         help="the address the router listens on (default: --router-host when it is an IP address, else 0.0.0.0)",
+    )
+    p.add_argument(
+        "--max-sample-hz",
+        type=float,
+        default=MAX_SAMPLE_HZ,
+        help="the fastest the flight may fly, samples a second: the router forwards at most twice that many "
+        "states of each vehicle from one session",
     )
     p.set_defaults(func=cmd_secure_config)
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import re
 import subprocess
+import sys
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -20,7 +21,7 @@ from ndmpc.flight.local import simulate
 from ndmpc.output.record import FlightRecord
 
 from ..helpers import CONFIGS, ROOT, assert_same_flight, make_scenario, require_program
-from .procs import TEST_KEY_FILE, processes, rrd_verify, wait_for_line
+from .procs import TEST_KEY_FILE, pair_config, processes, rrd_verify, wait_for_line
 
 pytestmark = [
     pytest.mark.netns,
@@ -154,31 +155,42 @@ def impair(ns: str, dev: str) -> str:
 
 
 def spawn_namespaced_flight(
-    procs, net: dict[str, tuple[str, str]], run: str, cfg: str, out: Path, ids: list[int], *supervisor_args: str
+    procs,
+    net: dict[str, tuple[str, str]],
+    run: str,
+    cfg: str,
+    out: Path,
+    ids: list[int],
+    *supervisor_args: str,
+    secure: Path | None = None,
 ):
     """Router, V0 (host ``leader``), one agent per id (host ``a<id>``) and the supervisor (host
-    ``sup``), each in its own namespace, reaching the router across its veth; returns the
-    supervisor's process."""
+    ``sup``), each in its own namespace, reaching the router across its veth; with ``secure``
+    (a folder of ``ndmpc secure-config``'s, for a router listening on every interface) over TLS
+    with each process's own credentials and key file. Returns the supervisor's process."""
 
-    def flags(host: str) -> list[str]:
+    def flags(host: str, role: str) -> list[str]:
+        own = ["--key-file", str(TEST_KEY_FILE)]
+        if secure:
+            own = ["--zenoh-config", str(secure / f"{role}.json5"), "--key-file", str(secure / f"{role}.key")]
+        proto = "tls" if secure else "tcp"
         return [
             "--mode",
             "client",
             "--connect",
-            f"tcp/{net[host][1]}:7447",
+            f"{proto}/{net[host][1]}:7447",
             "--no-multicast-scouting",
             "--run-id",
             run,
-            "--key-file",
-            str(TEST_KEY_FILE),
+            *own,
         ]
 
-    procs.spawn(
-        "router", "router", "--listen", "tcp/0.0.0.0:7447", "--no-multicast-scouting", prefix=in_ns(net, "router")
-    )
-    procs.spawn("leader", "leader", "--config", cfg, *flags("leader"), prefix=in_ns(net, "leader"))
+    routing = ["--zenoh-config", str(secure / "router.json5")] if secure else ["--listen", "tcp/0.0.0.0:7447"]
+    procs.spawn("router", "router", *routing, "--no-multicast-scouting", "--run-id", run, prefix=in_ns(net, "router"))
+    procs.spawn("leader", "leader", "--config", cfg, *flags("leader", "leader"), prefix=in_ns(net, "leader"))
     for v in ids:
-        procs.spawn(f"agent{v}", "agent", "--config", cfg, "--id", str(v), *flags(f"a{v}"), prefix=in_ns(net, f"a{v}"))
+        argv = ["agent", "--config", cfg, "--id", str(v), *flags(f"a{v}", f"agent{v}")]
+        procs.spawn(f"agent{v}", *argv, prefix=in_ns(net, f"a{v}"))
     return procs.spawn(
         "supervisor",
         "supervisor",
@@ -186,7 +198,7 @@ def spawn_namespaced_flight(
         cfg,
         "--out",
         str(out),
-        *flags("sup"),
+        *flags("sup", "supervisor"),
         *supervisor_args,
         prefix=in_ns(net, "sup"),
     )
@@ -337,3 +349,124 @@ def test_real_network_over_lossy_delaying_links_stays_safe_and_converges(tmp_pat
         f"impaired by {how}; leader ages seen {ages}; sample p50 {d['sample_ms_p50']:.0f} ms, "
         f"max {d['sample_ms_max']:.0f} ms, deadline misses {m['solver']['deadline_misses']}"
     )
+
+
+FLOODER = """
+import json, os, sys, time, zenoh
+endpoint, run, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+config = sys.argv[4] if len(sys.argv) > 4 else None
+junk = os.urandom(1024)
+keys = [f"ndmpc/{run}/supervisor/tick/{v}" for v in (0, 1, 2)]
+keys += [f"ndmpc/{run}/vehicle/{v}/state/c0_0" for v in (0, 1, 2)]
+counts = {"attempts": 0, "refused": 0, "connected": 0, "sent": 0}
+t0 = time.monotonic()
+print("flooding", flush=True)
+while time.monotonic() - t0 < seconds:
+    cfg = zenoh.Config.from_file(config) if config else zenoh.Config()
+    cfg.insert_json5("mode", '"client"')
+    cfg.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    cfg.insert_json5("connect/timeout_ms", "500")
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    counts["attempts"] += 1
+    try:
+        s = zenoh.open(cfg)
+    except zenoh.ZError:
+        counts["refused"] += 1
+        continue
+    counts["connected"] += 1
+    while time.monotonic() - t0 < seconds:  # in: every key of the flight's, at full speed
+        for k in keys:
+            s.put(k, junk)
+        counts["sent"] += len(keys)
+    s.close()
+print(json.dumps(counts), flush=True)
+"""
+
+
+def fly_flooded(tmp_path: Path, *, secure: bool, steps: int = 20, pace_ms: int = 1000) -> tuple[int, dict, list]:
+    """The pair flight in real time across namespaces, two keyless flooders on hosts of their
+    own (``f1``, ``f2``, at the lowest CPU priority: a host elsewhere spends its own CPU) that
+    connect to the router as they can and push 1 KiB junk on every tick and state key of the
+    flight at full speed, for the whole flight; with ``secure``, over ``secure-config``'s TLS,
+    passwords and access rules (one flooder with the public CA and no password, one with a
+    guessed password). Returns the supervisor's exit code, the metrics and the flooders' counts."""
+    import json
+
+    from ndmpc.bus.secure import write_secure_configs
+
+    cfg = pair_config(tmp_path, steps)
+    sc = load_scenario(cfg)
+    tag = f"nf{os.getpid() % 100000}"
+    run = f"t-nsflood-{os.getpid()}"
+    hosts = ["leader", "a1", "a2", "sup", "f1", "f2"]
+    out, sec = tmp_path / "out", tmp_path / "secure"
+    with star_network(tag, hosts) as net, processes(tmp_path) as procs:
+        routers = [net[h][1] for h in hosts]
+        if secure:
+            write_secure_configs(sc, sec, run_id=run, router_host=routers[0], hosts=routers, listen_host="0.0.0.0")
+            guessed = json.loads((sec / "agent1.json5").read_text())
+            guessed["transport"]["auth"]["usrpwd"]["password"] = "guess"
+            (tmp_path / "guessed.json5").write_text(json.dumps(guessed))
+            stranger = {"transport": {"link": {"tls": {"root_ca_certificate": str(sec / "ca.pem")}}}}
+            (tmp_path / "stranger.json5").write_text(json.dumps(stranger))
+        sup = spawn_namespaced_flight(
+            procs, net, run, cfg, out, sc.ids, "--pace-ms", str(pace_ms), secure=sec if secure else None
+        )
+        wait_for_line(tmp_path / "supervisor.log", "flying", proc=sup)
+        proto = "tls" if secure else "tcp"
+        flooders = []
+        for host, config in (("f1", "stranger.json5"), ("f2", "guessed.json5")):
+            argv = [f"{proto}/{net[host][1]}:7447", run, str(steps * pace_ms / 1e3)]
+            argv += [str(tmp_path / config)] if secure else []
+            flooders.append(
+                subprocess.Popen(
+                    [*in_ns(net, host), "nice", "-n", "19", sys.executable, "-c", FLOODER, *argv],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                )
+            )
+        rc = procs.wait("supervisor", steps * pace_ms / 1e3 + 120)
+        counts = []
+        for f in flooders:
+            stdout, stderr = f.communicate(timeout=60)
+            assert f.returncode == 0, stderr[-2000:]
+            counts.append(json.loads(stdout.strip().splitlines()[-1]))
+        for name in ("leader", "agent1", "agent2"):
+            assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+    m = json.loads((out / "metrics.json").read_text())
+    if rc == 0:  # a clean verdict is the clean flight
+        assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(sc))
+    return rc, m, counts
+
+
+@pytest.mark.slow
+def test_keyless_flooders_on_other_hosts_cannot_reach_a_secure_flight(tmp_path: Path) -> None:
+    """Two keyless flooders on hosts of their own, for the whole of a real-time flight over
+    ``secure-config``'s router: neither gets a session (every attempt refused), and the flight is
+    the clean one: exit 0, no deadline missed, no agent lost, equal to ``simulate``."""
+    rc, m, counts = fly_flooded(tmp_path, secure=True)
+    print(f"flooders {counts}; verdict {m['distributed']['verdict']}")
+    for c in counts:
+        assert c["attempts"] >= 3 and c["refused"] == c["attempts"] and c["connected"] == 0, c
+    assert rc == 0, m["distributed"]["verdict"]
+    assert m["solver"]["deadline_misses"] == 0 and m["distributed"]["bad_messages"] == 0
+    assert not m["distributed"]["peer_events"] or all(e["event"] == "joined" for e in m["distributed"]["peer_events"])
+
+
+@pytest.mark.slow
+def test_keyless_flooders_on_an_open_router_end_the_flight_with_an_exit_that_names_them(tmp_path: Path) -> None:
+    """The same flooders against a router without access control (plain TCP, as a network of
+    the flight's own would have): they connect and push some 10^5 messages a second, which
+    every process refuses before checking a tag, but receiving them costs this 2-core machine
+    the flight's deadlines. Whatever it costs, the exit code is the verdict's, and a harmed
+    flight's verdict names the flood beside the harm (what was refused meanwhile, and why)."""
+    rc, m, counts = fly_flooded(tmp_path, secure=False)
+    verdict = m["distributed"]["verdict"]
+    print(f"flooders {counts}; verdict {verdict}")
+    assert all(c["connected"] == 1 and c["sent"] >= 10_000 for c in counts), counts
+    assert rc == verdict["exit_code"] and rc in (0, 6, 7), verdict
+    assert verdict["findings"]["forged"] == 0 and verdict["refused"] > 0
+    assert set(m["distributed"]["bad_reasons"]) <= {"state: not a member", "tick: not a member"}, m["distributed"]
+    if rc != 0:
+        assert "messages refused, most as" in verdict["says"] and "not a member" in verdict["says"], verdict

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -38,6 +40,35 @@ def client(config: Path | None, endpoint: str) -> zenoh.Session:
     return zenoh.open(cfg)
 
 
+def spawn_secure_pair(procs, logs: Path, sec: Path, run: str, cfg: str, *supervisor_args: str):
+    """The router of ``secure-config``'s folder ``sec``, then the pair flight's processes, each
+    with its own credentials and key file; returns the supervisor's process."""
+    procs.spawn("router", "router", "--zenoh-config", str(sec / "router.json5"), "--run-id", run)
+    wait_for_line(logs / "router.log", READY)
+    roles = {
+        "leader": ["leader"],
+        "agent1": ["agent", "--id", "1"],
+        "agent2": ["agent", "--id", "2"],
+        "supervisor": ["supervisor", *supervisor_args],
+    }
+    spawned = {
+        name: procs.spawn(
+            name,
+            *argv,
+            "--config",
+            cfg,
+            "--zenoh-config",
+            str(sec / f"{name}.json5"),
+            "--key-file",
+            str(sec / f"{name}.key"),
+            "--run-id",
+            run,
+        )
+        for name, argv in roles.items()
+    }
+    return spawned["supervisor"]
+
+
 def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
     from ndmpc.bus.secure import write_secure_configs
 
@@ -50,29 +81,8 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
     # the router listens where it was told it is (127.0.0.1), not on every interface
     assert json.loads((sec / "router.json5").read_text())["listen"]["endpoints"] == [endpoint]
     with processes(tmp_path) as procs:
-        procs.spawn("router", "router", "--zenoh-config", str(sec / "router.json5"), "--run-id", run)
-        wait_for_line(tmp_path / "router.log", READY)
-        roles = {
-            "leader": ["leader"],
-            "agent1": ["agent", "--id", "1"],
-            "agent2": ["agent", "--id", "2"],
-            "supervisor": ["supervisor", "--out", str(out)],
-        }
-        spawned = {}
-        for name, argv in roles.items():
-            spawned[name] = procs.spawn(
-                name,
-                *argv,
-                "--config",
-                cfg,
-                "--zenoh-config",
-                str(sec / f"{name}.json5"),
-                "--key-file",
-                str(sec / f"{name}.key"),
-                "--run-id",
-                run,
-            )
-        wait_for_line(tmp_path / "supervisor.log", "sample 50/", proc=spawned["supervisor"])
+        sup = spawn_secure_pair(procs, tmp_path, sec, run, cfg, "--out", str(out))
+        wait_for_line(tmp_path / "supervisor.log", "sample 50/", proc=sup)
         # a stranger: no password, or a wrong one, cannot even connect
         for bad in (None, sec / "agent1.json5"):
             if bad is not None:
@@ -114,7 +124,7 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
             # held until the supervisor's challenger (every second, while agent 1 is pinned) has
             # proven the second session and reported the conflict
             conflict = "a second session claims agent 1"
-            wait_for_line(tmp_path / "supervisor.log", conflict, timeout=30, proc=spawned["supervisor"])
+            wait_for_line(tmp_path / "supervisor.log", conflict, timeout=30, proc=sup)
             second.undeclare()
             hello.undeclare()
         # a second process with agent 1's own key: a conflict, which ends the flight with exit 8
@@ -135,3 +145,78 @@ def test_secure_flight_refuses_strangers_and_impostors(tmp_path: Path) -> None:
     # the forged stop never reached agent 2, nor the forged tick: it flew every sample
     assert agent2["bad_messages"] == 0 and agent2["samples"] == 800, agent2
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(load_scenario(cfg)))
+
+
+MEMBER_FLOOD = """
+import json, os, sys, time, zenoh
+cfg = zenoh.Config.from_file(sys.argv[1])
+s = zenoh.open(cfg)
+key, seconds = sys.argv[2], float(sys.argv[3])
+small, big = os.urandom(1024), os.urandom(64 * 1024)
+print("flooding", flush=True)
+t0, n = time.monotonic(), 0
+while time.monotonic() - t0 < seconds:
+    s.put(key, big if n % 10 == 0 else small)
+    n += 1
+print(json.dumps({"sent": n, "big": (n + 9) // 10, "seconds": time.monotonic() - t0}), flush=True)
+s.close()
+"""
+
+
+def test_a_paced_secure_flight_keeps_its_members_and_bounds_a_members_flood(tmp_path: Path) -> None:
+    """Over the secure config in real time (paced 700 ms a sample, so that states alone cannot
+    keep a process alive between samples: its sealed beats must pass the access rules both
+    ways), while a second session with agent 2's credentials pushes its own state key as fast
+    as it can (1 KiB junk, every tenth 64 KiB). The router forwards none of the 64 KiB messages
+    (over the flight's size limit) and at most ``2 x max_sample_hz`` a second of the rest: what
+    the supervisor and agent 1 refused of it stays within that bound. No agent is lost, none
+    misses a deadline, the flight equals ``simulate`` and exits as its verdict says."""
+    from ndmpc.bus.secure import message_size_limit, write_secure_configs
+
+    steps, pace_ms, max_hz = 16, 700, 50.0
+    cfg = pair_config(tmp_path, steps)
+    run, out, sec = f"t-secp-{os.getpid()}", tmp_path / "out", tmp_path / "secure"
+    port = free_tcp_port()
+    scenario = load_scenario(cfg)
+    write_secure_configs(scenario, sec, run_id=run, router_host="127.0.0.1", port=port, max_sample_hz=max_hz)
+    assert message_size_limit(scenario) < 64 * 1024
+    with processes(tmp_path) as procs:
+        sup = spawn_secure_pair(procs, tmp_path, sec, run, cfg, "--out", str(out), "--pace-ms", str(pace_ms))
+        wait_for_line(tmp_path / "supervisor.log", "flying", proc=sup, timeout=120)
+        time.sleep(1.0)
+        flood = subprocess.run(
+            [
+                "nice",
+                "-n",
+                "10",
+                sys.executable,
+                "-c",
+                MEMBER_FLOOD,
+                str(sec / "agent2.json5"),
+                keys.state(run, 2, (0, 0)),
+                "3",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert flood.returncode == 0, flood.stderr[-2000:]
+        sent = json.loads(flood.stdout.strip().splitlines()[-1])
+        code = procs.wait("supervisor", 120)
+        for name in ("agent1", "agent2", "leader"):
+            assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+        agent1 = json.loads(procs.log("agent1").strip().splitlines()[-1])
+    m = json.loads((out / "metrics.json").read_text())
+    d = m["distributed"]
+    print(f"member flood {sent}; refused: supervisor {d['bad_reasons']}, agent 1 {agent1['bad_reasons']}")
+    print(f"agent 1 received {agent1['bytes_in']} bytes")
+    assert sent["sent"] > 20 * 2 * max_hz * sent["seconds"], sent  # a flood: far above what passes
+    passed = 2 * max_hz * (sent["seconds"] + 0.5) + 10  # the router's bound, with its start
+    assert 0 < d["bad_messages"] <= passed, (d["bad_messages"], passed)
+    assert agent1["bad_messages"] <= passed, agent1
+    # of what reached agent 1, the flight's own bytes are some kB: no 64 KiB message came through
+    assert agent1["bytes_in"] <= passed * 1100 + 100_000, agent1["bytes_in"]
+    assert code == d["verdict"]["exit_code"], (code, d["verdict"])
+    assert not [e for e in d["peer_events"] if e["event"] in ("lost", "silent")], d["peer_events"]
+    assert m["solver"]["deadline_misses"] == 0 and d["samples_flown"] == steps
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario))

@@ -55,6 +55,14 @@ def last_json(procs, name: str) -> dict:
     return json.loads(procs.log(name).strip().splitlines()[-1])
 
 
+def fly_clean_pair(procs, ep: str, run: str, cfg: str, out: Path) -> None:
+    """The pair flight's processes, each of them ending with exit 0 (a clean verdict)."""
+    spawn_pair_flight(procs, ep, run, cfg, out)
+    assert procs.wait("supervisor", 180) == 0, procs.log("supervisor")[-3000:]
+    for name in ("leader", "agent1", "agent2"):
+        assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+
+
 def squat(session: zenoh.Session, run: str, answer: bytes | None) -> list:
     """A stranger's claim of every role: a token each, and a hello queryable for each vehicle
     answering ``answer`` (None: never answering at all, a challenge left hanging)."""
@@ -105,10 +113,7 @@ def test_squatted_tokens_for_every_role_before_the_start_change_nothing(tmp_path
         with open_session(opts) as a, open_session(opts) as b, open_session(opts) as c:
             held = squat(a, run, os.urandom(64)) + squat(b, run, replayed) + squat(c, run, None)
             time.sleep(0.5)  # the tokens are up before any process of the flight
-            spawn_pair_flight(procs, ep, run, cfg, out)
-            assert procs.wait("supervisor", 180) == 0, procs.log("supervisor")[-3000:]
-            for name in ("leader", "agent1", "agent2"):
-                assert procs.wait(name, 30) == 0, procs.log(name)[-2000:]
+            fly_clean_pair(procs, ep, run, cfg, out)
             for h in held:
                 h.undeclare()
         reports = {name: last_json(procs, name) for name in ("leader", "agent1", "agent2")}
@@ -122,6 +127,30 @@ def test_squatted_tokens_for_every_role_before_the_start_change_nothing(tmp_path
     for name, r in reports.items():
         assert r["samples"] == 60 and r["unproven_tokens"] == 3 and r["stale_ticks"] == 0, (name, r)
     assert m["solver"]["deadline_misses"] == 0
+    assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
+
+
+def test_more_squatted_tokens_than_are_held_cannot_keep_the_genuine_process_out(tmp_path: Path) -> None:
+    """A stranger declares 3 x MAX_CLAIMS tokens for agent 1 and for the leader before the
+    flight: the supervisor holds MAX_CLAIMS of each and counts the rest, and the genuine
+    processes, coming after them, are proven, looked up and pinned: the flight is the clean one."""
+    from ndmpc.flight.supervisor import MAX_CLAIMS
+
+    cfg = pair_config(tmp_path, 40)
+    run, out = f"t-crowd-{os.getpid()}", tmp_path / "out"
+    with router() as ep, processes(tmp_path) as procs, open_session(session_options(ep)) as s:
+        held = [
+            s.liveliness().declare_token(keys.alive(run, role, vid, new_session_id()))
+            for role, vid in (("agent", 1), ("leader", 0))
+            for _ in range(3 * MAX_CLAIMS)
+        ]
+        time.sleep(0.5)
+        fly_clean_pair(procs, ep, run, cfg, out)
+        for h in held:
+            h.undeclare()
+    d = json.loads((out / "metrics.json").read_text())["distributed"]
+    assert d["stop_reason"] == "done" and d["samples_flown"] == 40 and d["verdict"]["clean"], d["verdict"]
+    assert d["unproven_tokens"] == 2 * 3 * MAX_CLAIMS, d["unproven_tokens"]
     assert_same_flight(FlightRecord.load(out / "trajectories.npz"), simulate(scenario_of(cfg)))
 
 

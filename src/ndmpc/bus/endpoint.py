@@ -171,7 +171,8 @@ class _Events:
         # SimpleQueue: in C, and reentrant (the signal handler puts into it on the main thread)
         self.queue: queue.SimpleQueue = queue.SimpleQueue()
         self.supervisor: str | None = None  # the pinned supervisor session
-        self.token_sids: set[str] = set()  # every session whose supervisor token was seen
+        self.token_sids: set[str] = set()  # sessions whose supervisor token was seen, the first 64
+        self.more_tokens = 0  # and how many more (a stranger may make them without end)
         self.absent_since: float | None = None
         self.newest: int | None = None  # the newest tick believed since the supervisor's token came
         self.heard_at: float | None = None  # when the pinned supervisor last spoke (a tick, a beat)
@@ -285,8 +286,11 @@ class _Events:
                 kind = ev.kind
                 if kind is EventKind.STOP and (ev.sid is None or self._from_supervisor(ev.sid, "stop")):
                     raise _Stop(ev.reason)
-                if kind is EventKind.UP:
-                    self.token_sids.add(ev.sid)
+                if kind is EventKind.UP and ev.sid not in self.token_sids:
+                    if len(self.token_sids) < 64:
+                        self.token_sids.add(ev.sid)
+                    else:
+                        self.more_tokens += 1
                 if kind is EventKind.UP and ev.sid == self.supervisor:
                     self.newest = None  # a clock that was away may have moved on
                     if self.absent_since is not None:
@@ -318,7 +322,7 @@ class _Events:
         return True
 
     def close(self) -> None:
-        self.stats.unproven_tokens = len(self.token_sids - {self.supervisor})
+        self.stats.unproven_tokens = len(self.token_sids - {self.supervisor}) + self.more_tokens
         for s in self._subs:
             s.undeclare()
         for s, h in self._old_handlers.items():

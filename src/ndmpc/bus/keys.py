@@ -40,6 +40,7 @@ import re
 
 PREFIX = "ndmpc"
 _RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_SESSION = re.compile(r"^[0-9a-f]{32}$")  # :func:`ndmpc.bus.auth.new_session_id`'s form
 
 
 def check_run_id(run_id: str) -> str:
@@ -99,9 +100,10 @@ def alive(run: str, role: str, vid: int | str = 0, session: str = "*") -> str:
 
 
 def parse_alive_key(key: str) -> tuple[str, int, str] | None:
-    """``(role, id, session)`` of a liveliness token's key, or None if it is not one."""
+    """``(role, id, session)`` of a liveliness token's key, or None if it is not one (a session
+    id is 32 hex digits: no token makes a process hold more of a stranger's text)."""
     parts = key.split("/")
-    if len(parts) == 6 and parts[2] == "alive" and parts[4].isdigit():
+    if len(parts) == 6 and parts[2] == "alive" and parts[4].isdigit() and _SESSION.match(parts[5]):
         return parts[3], int(parts[4]), parts[5]
     return None
 

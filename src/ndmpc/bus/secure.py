@@ -19,11 +19,20 @@ file                 what it is
 ===================  ==========================================================================
 
 Access control at the router, per user: agent i may only publish its state
-(``ndmpc/<run>/vehicle/<i>/state``), subscribe to its own tick and the stop message, declare
-its own liveliness token and watch the supervisor's; the leader likewise with id 0; the
+(``ndmpc/<run>/vehicle/<i>/state/*``) and its beats, subscribe to its own tick, the stop
+message, the supervisor's beats to it and the states it may hear, answer for its own history
+and hello, ask any vehicle's history, declare its own liveliness token and watch the
+supervisor's; the leader likewise with id 0; the
 supervisor may do anything under ``ndmpc/<run>/``. A process without the right password
 cannot connect; a vehicle cannot publish as another, nor send ticks or stop the flight. The
 supervisor's own checks (run id, sender id against the key) stay in force behind this.
+
+What any one session may push is bounded at the router too (:func:`session_limits`): a
+message over the flight's largest message size (:func:`message_size_limit`) is dropped, and
+of a session's states and beats the router forwards at most ``2 x max_sample_hz`` states of each vehicle
+and ``5 x`` the beat rate a second (zenoh's downsampling: per session and rule, a message that
+follows the previous one sooner is dropped). A member that floods its own keys costs the others
+at most that.
 """
 
 from __future__ import annotations
@@ -34,10 +43,16 @@ import json
 import secrets
 from pathlib import Path
 
+import numpy as np
+
 from ndmpc.bus import keys
-from ndmpc.bus.auth import Keys, write_key_file
+from ndmpc.bus.auth import Keys, new_session_id, write_key_file
+from ndmpc.bus.endpoint import BEAT_S
+from ndmpc.bus.messages import DIGEST_BYTES, StateMessage, encode_state, encode_tick
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
+from ndmpc.defaults import MAX_SAMPLE_HZ
 from ndmpc.errors import UserError
+from ndmpc.formation.information import Broadcast
 
 ALL_MESSAGES = [
     "put",
@@ -126,20 +141,22 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
     every_state, every_history = keys.state(run, "*", "*"), keys.history(run, "*")
     own_state, own_history = keys.state(run, vid, "*"), keys.history(run, vid)
     own_hello, every_hello = keys.hello(run, vid), keys.hello(run, "*")  # the supervisor's challenge
+    own_beat, every_beat = keys.beat(run, vid), keys.beat(run, "*")  # it is alive, to the supervisor
+    from_supervisor = [keys.tick(run, vid), keys.stop(run, vid), keys.supervisor_beat(run, vid)]
     return [
         {
             "id": f"{user}-in",
             "flows": ["ingress"],
             "permission": "allow",
             "messages": ["put"],
-            "key_exprs": [own_state],
+            "key_exprs": [own_state, own_beat],
         },
         {
             "id": f"{user}-subscribe",
             "flows": ["ingress"],
             "permission": "allow",
             "messages": ["declare_subscriber"],
-            "key_exprs": [keys.tick(run, vid), keys.stop(run, vid), every_state],
+            "key_exprs": [*from_supervisor, every_state],
         },
         {
             "id": f"{user}-history",
@@ -174,17 +191,17 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
             "flows": ["egress"],
             "permission": "allow",
             "messages": ["put"],
-            "key_exprs": [keys.tick(run, vid), keys.stop(run, vid), every_state],
+            "key_exprs": [*from_supervisor, every_state],
         },
-        # the others' subscriptions to its states must reach the process, or its publisher
-        # never sends (zenoh filters at the writer); a rule matches only key expressions it
-        # includes, so the rule names the wildcard
+        # the others' subscriptions to its states (and the supervisor's to its beats) must reach
+        # the process, or its publisher never sends (zenoh filters at the writer); a rule
+        # matches only key expressions it includes, so the rule names the wildcards
         {
             "id": f"{user}-out-interest",
             "flows": ["egress"],
             "permission": "allow",
             "messages": ["declare_subscriber"],
-            "key_exprs": [every_state],
+            "key_exprs": [every_state, every_beat],
         },
         {
             "id": f"{user}-out-history",
@@ -208,6 +225,57 @@ def _vehicle_rules(run: str, role: str, vid: int) -> list[dict]:
             "key_exprs": [supervisor_alive],
         },
     ]
+
+
+def message_size_limit(scenario: Scenario) -> int:
+    """The largest message a flight of ``scenario`` may carry [bytes]: twice the larger of a
+    state (its plan of ``horizon`` samples, with a drift) and a tick naming, for every sender,
+    as many samples as its links may deliver at once (the worst delay, a rejoin's catch-up),
+    plus 1 KiB, rounded up to a KiB; at least 4 KiB. A message above it is no flight's."""
+    vid = scenario.ids[-1]
+    signing = signing_key_set(["supervisor", f"agent{vid}"])
+    sid = new_session_id()
+    plan = np.full((scenario.horizon, 4), -1e6)
+    state = StateMessage(Broadcast(vid, 10**9, np.full(4, -1e6), plan, np.full(4, -1e6)))
+    state_bytes = len(encode_state("r" * 64, state, keys=signing[f"agent{vid}"], sid=sid))
+    per_sender = scenario.worst_delay + 3
+    named = [(s, 10**9, bytes(DIGEST_BYTES)) for s in scenario.senders for _ in range(per_sender)]
+    four = np.full(4, -1e6)
+    tick = encode_tick("r" * 64, vid, 10**9, four, four, named, keys=signing["supervisor"], sid=sid, to=sid)
+    largest = max(state_bytes, len(tick))
+    return max(4096, -(-(2 * largest + 1024) // 1024) * 1024)
+
+
+def session_limits(scenario: Scenario, run: str, max_sample_hz: float = MAX_SAMPLE_HZ) -> dict:
+    """The router's bounds on what one session pushes (zenoh config sections
+    ``low_pass_filter`` and ``downsampling``, applied to every session as it enters the router):
+    nothing of the run above :func:`message_size_limit`; a session's states of one vehicle at
+    most ``2 x max_sample_hz`` a second (a vehicle sends one a sample; twice, so that the jitter of
+    a flight at its fastest drops none), its beats at most 5 per beat period."""
+    if not max_sample_hz > 0:
+        raise UserError(f"max sample rate {max_sample_hz!r}: expected a positive number of samples a second")
+    return {
+        "low_pass_filter": [
+            {
+                "id": "flight-message-size",
+                "flows": ["ingress"],
+                "messages": ["put", "delete", "query", "reply"],
+                "key_exprs": [f"{keys.PREFIX}/{run}/**"],
+                "size_limit": message_size_limit(scenario),
+            }
+        ],
+        "downsampling": [
+            {
+                "id": "flight-rates",
+                "flows": ["ingress"],
+                "messages": ["put"],
+                # a rule's clock is per session and rule: one per sender, since the supervisor's
+                # session publishes every moving obstacle's states
+                "rules": [{"key_expr": keys.state(run, s, "*"), "freq": 2.0 * max_sample_hz} for s in scenario.senders]
+                + [{"key_expr": keys.beat(run, "*"), "freq": 5.0 / BEAT_S}],
+            }
+        ],
+    }
 
 
 def signing_keys(out: Path, users: list[str]) -> list[Path]:
@@ -259,6 +327,7 @@ def write_secure_configs(
     hosts: list[str] | None = None,
     install_dir: Path | None = None,
     listen_host: str | None = None,
+    max_sample_hz: float = MAX_SAMPLE_HZ,
 ) -> list[Path]:
     """Write the files of the module docstring into ``out``; returns the paths written.
 
@@ -269,6 +338,7 @@ def write_secure_configs(
         router host, ``localhost`` and ``127.0.0.1``).
     install_dir : where the folder will be on the hosts (the configs name their files by
         absolute path); default: ``out`` here.
+    max_sample_hz : the fastest the flight may fly [samples/s] (:func:`session_limits`).
     """
     keys.check_run_id(run_id)
     out.mkdir(parents=True, exist_ok=True)
@@ -316,6 +386,7 @@ def write_secure_configs(
             "subjects": subjects,
             "policies": policies,
         },
+        **session_limits(scenario, run_id, max_sample_hz),
     }
     written = [out / "ca.pem", out / "ca.key", out / "router.pem", out / "router.key", users]
     path = out / "router.json5"

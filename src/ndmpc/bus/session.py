@@ -14,7 +14,7 @@ import re
 import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import zenoh
@@ -146,22 +146,52 @@ class Beater:
         self._thread.join(timeout=2.0)
 
 
-def ask_everyone(
-    session: zenoh.Session, selector: str, timeout: float, payload: bytes | None = None
-) -> zenoh.handlers.Handler[zenoh.Reply]:
+#: the replies one query keeps (a stranger's queryables and tokens may answer without end)
+MAX_REPLIES = 4096
+
+
+class Replies:
+    """The replies to one query, gathered by a callback as they come (never in zenoh's bounded
+    channel: a consumer reading one query's replies while another query's filled a channel of
+    256 stalled zenoh's thread, and with it every query of the session), at most
+    :data:`MAX_REPLIES` (more are counted in ``dropped``). Iterating waits for the query to end
+    (its last reply, or its timeout), so that queries sent one after another run side by side."""
+
+    def __init__(self, timeout: float) -> None:
+        self._timeout = timeout
+        self._done = threading.Event()
+        self._replies: list[zenoh.Reply] = []
+        self.dropped = 0
+        self.handler = zenoh.handlers.Callback(self._on_reply, self._done.set)
+
+    def _on_reply(self, reply: zenoh.Reply) -> None:
+        if len(self._replies) < MAX_REPLIES:
+            self._replies.append(reply)
+        else:
+            self.dropped += 1
+
+    def __iter__(self) -> Iterator[zenoh.Reply]:
+        self._done.wait(self._timeout + 1.0)  # zenoh ends it by its timeout; the second is a margin
+        return iter(list(self._replies))
+
+
+def ask_everyone(session: zenoh.Session, selector: str, timeout: float, payload: bytes | None = None) -> Replies:
     """Every answer to a query (with ``payload``: a sealed challenge or ask), from every
-    queryable that matches it.
+    queryable that matches it (:class:`Replies`).
 
     zenoh's defaults (target ``BEST_MATCHING``, consolidation ``AUTO``) keep one reply per key:
     a stranger's queryable answering on the same key would mask the genuine answer at random, so
     a challenge or a history fetch asks all and reads every reply (each is authenticated)."""
-    return session.get(
+    replies = Replies(timeout)
+    session.get(
         selector,
+        replies.handler,
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
         timeout=timeout,
         payload=payload,
     )
+    return replies
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
@@ -184,7 +214,9 @@ def wait_for(predicate: Callable[[], bool], timeout: float, *, interval: float =
 def alive_tokens(session: zenoh.Session, key_prefix: str, timeout: float = 1.0) -> list[tuple[str, int, str]]:
     """``(role, id, session)`` of every liveliness token under ``key_prefix/**`` now alive."""
     out = []
-    for reply in session.liveliness().get(f"{key_prefix}/**", timeout=timeout):
+    replies = Replies(timeout)
+    session.liveliness().get(f"{key_prefix}/**", replies.handler, timeout=timeout)
+    for reply in replies:
         if reply.ok is not None:
             parsed = keys.parse_alive_key(str(reply.ok.key_expr))
             if parsed is not None:

@@ -78,6 +78,10 @@ CHALLENGE_TIMEOUT_S = 0.5
 #: (:data:`ndmpc.bus.endpoint.BEAT_S`), under the default deadline, so that a dead process is
 #: lost within the sample it died in, as when its token goes
 SILENCE_S = 0.5
+#: the tokens held per vehicle (unproven ones are a stranger's to make without end); one more
+#: is counted, not held, and a proven session beyond them is looked up (:meth:`Peers.crowded_out`)
+MAX_CLAIMS = 64
+MAX_COUNTED = 4096  #: the crowded-out tokens' sessions kept to count them once each
 PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndmpc fly parses it)
 
 
@@ -145,14 +149,30 @@ class Peers:
         self._claims: dict[int, set[str]] = {}  # sessions whose token is up, by vehicle
         self._proofs: set[tuple[int, str]] = set()
         self._seen: set[tuple[int, str]] = set()
+        self._crowded: dict[int, set[str]] = {}  # tokens not held, since MAX_CLAIMS were, by vehicle
+        self._uncounted = 0  # crowded tokens met once the sets hold MAX_COUNTED (possibly again)
         self._lock = threading.Lock()  # zenoh's callback thread, the challenger's and the clock's
 
-    def token(self, vid: int, sid: str, present: bool) -> PeerEvent | None:
+    def token(self, vid: int, sid: str, present: bool, *, proven_up: bool = False) -> PeerEvent | None:
         """Take in a token's change; returns what it means, or None (nothing that the flight
-        must act on)."""
+        must act on). Of one vehicle's tokens at most :data:`MAX_CLAIMS` are held; one more is
+        counted, not held (``proven_up``: a session proven since, whose token was found up,
+        takes the place of an unproven one: squatters cannot crowd out the genuine process)."""
         with self._lock:
             if present:
-                self._claims.setdefault(vid, set()).add(sid)
+                claims = self._claims.setdefault(vid, set())
+                if sid not in claims and len(claims) >= MAX_CLAIMS:
+                    unproven = [s for s in claims if (vid, s) not in self._proofs]
+                    crowded = self._crowded.setdefault(vid, set())
+                    if not (proven_up and unproven):
+                        if sum(map(len, self._crowded.values())) < MAX_COUNTED:
+                            crowded.add(sid)
+                        elif sid not in crowded:
+                            self._uncounted += 1
+                        return None
+                    claims.discard(unproven[0])
+                    crowded.discard(sid)  # held now
+                claims.add(sid)
                 self._seen.add((vid, sid))
                 return self._pin(vid, sid) if (vid, sid) in self._proofs else None
             self._claims.get(vid, set()).discard(sid)
@@ -166,6 +186,13 @@ class Peers:
         with self._lock:
             self._proofs.add((vid, sid))
             return self._pin(vid, sid) if sid in self._claims.get(vid, ()) else None
+
+    def crowded_out(self, vid: int, sid: str) -> bool:
+        """Whether proven session ``sid``'s token may be up but not held (vehicle ``vid`` met
+        more than :data:`MAX_CLAIMS` tokens): then ask zenoh for it, and :meth:`token` it
+        with ``proven_up``."""
+        with self._lock:
+            return vid in self._crowded and sid not in self._claims.get(vid, ())
 
     def _pin(self, vid: int, sid: str) -> PeerEvent | None:
         held = self.pinned.get(vid)
@@ -187,9 +214,11 @@ class Peers:
             }
 
     def unproven(self) -> int:
-        """How many (vehicle, session) tokens were seen that never proved their key."""
+        """How many (vehicle, session) tokens were seen that never proved their key (beyond
+        :data:`MAX_COUNTED` not held, each counted as it came: at least that many)."""
         with self._lock:
-            return len(self._seen - self._proofs)
+            crowded = {(vid, sid) for vid, sids in self._crowded.items() for sid in sids}
+            return len((self._seen | crowded) - self._proofs) + self._uncounted
 
     def believes(self, vid: int, sid: str) -> bool:
         with self._lock:
@@ -399,7 +428,13 @@ class Supervisor:
         except BadMessage as err:
             self.stats.bad("hello", err)
             return
-        self._peer_changed("leader" if vid == VIRTUAL_LEADER_ID else "agent", vid, self.peers.proven(vid, sid))
+        role = "leader" if vid == VIRTUAL_LEADER_ID else "agent"
+        what = self.peers.proven(vid, sid)
+        if what is None and self.peers.crowded_out(vid, sid):
+            up = alive_tokens(self.session, keys.alive(self.run, role, vid, sid), CHALLENGE_TIMEOUT_S)
+            if (role, vid, sid) in up:
+                what = self.peers.token(vid, sid, True, proven_up=True)
+        self._peer_changed(role, vid, what)
 
     def _token_changed(self, role: str, vid: int, sid: str, present: bool) -> None:
         if vid in self.dead:

@@ -240,7 +240,9 @@ def verdict(sup: Supervisor, rec: FlightRecord, flown: int, reason: str) -> dict
     an agent or V0, agents declared dead in ``faults.dead_agents`` excepted; ``deadline``: states
     that missed it), the worst of them, and the exit code: a stop's own (:func:`exit_code`) when
     the flight did not finish, else the worst harm's, 0 when clean. What strangers sent and
-    was refused (``not a member``, ``malformed``...) harms nothing and is in ``bad_reasons``."""
+    was refused (``not a member``, ``malformed``...) harms nothing by itself and is in
+    ``bad_reasons``; where a flight was harmed, ``says`` adds how much was refused meanwhile,
+    and its commonest reason (a flood that cost deadlines is named with them)."""
     refusals = sup.stats.refusals
     alive = [n for n, vid in enumerate(rec.ids[1:]) if int(vid) not in sup.dead]
     found = {
@@ -250,7 +252,12 @@ def verdict(sup: Supervisor, rec: FlightRecord, flown: int, reason: str) -> dict
         "lost": int(rec.lost[:flown][:, alive].sum()) + int(sup.plant.leader_lost_samples),
         "deadline": int(rec.deadline_miss[:flown].sum()),
     }
-    return judge(found, reason) | {"replays": refusals.of("replay")}
+    said = judge(found, reason)
+    counts = refusals.counts()
+    if counts and not said["clean"]:
+        commonest = max(counts, key=counts.__getitem__)
+        said["says"] += f"; meanwhile {refusals.total} messages refused, most as {commonest!r} ({counts[commonest]})"
+    return said | {"replays": refusals.of("replay"), "refused": refusals.total}
 
 
 def judge(found: dict[str, int], reason: str) -> dict:
