@@ -25,7 +25,7 @@ SRC = ROOT / "src"
 
 # lowest first: a module may import modules of its own layer (no circle) and of lower ones
 LAYERS = [
-    "ndmpc.errors ndmpc.env ndmpc.provenance ndmpc.defaults",
+    "ndmpc.errors ndmpc.env ndmpc.provenance ndmpc.defaults ndmpc.geometry",
     "ndmpc.config",
     "ndmpc.model ndmpc.scenarios",
     "ndmpc.formation",

@@ -4,6 +4,7 @@ named fields that agree with the record and the metrics, and its other forms."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -108,3 +109,36 @@ def test_suite_and_sweep_in_memory() -> None:
     assert [r["tau"] for r in sweep.rows] == [1, 2]
     with pytest.raises(UserError, match="negative"):
         ndmpc.fly_suite(["solo"], perturb=-1)
+
+
+def test_simulate_calls_on_sample_each_sample_and_stops_where_it_says() -> None:
+    """``on_sample`` sees every sample as it closes (copies of the plant's configurations and
+    inputs, which agree with the record), and a true answer ends the flight there: the result
+    is the first k + 1 samples of the full flight, to the bit."""
+    sc = make_scenario("pair", steps=30)
+    full = ndmpc.simulate(sc)
+    seen: list[ndmpc.Sample] = []
+    whole = ndmpc.simulate(sc, on_sample=seen.append)
+    np.testing.assert_array_equal(whole.q, full.q)  # watching changes nothing
+    assert [s.k for s in seen] == list(range(sc.steps)) and seen[0].ids == (0, *sc.ids)
+    for s in seen:
+        np.testing.assert_array_equal(s.q, full.q[s.k + 1])
+        np.testing.assert_array_equal(s.u, full.u[s.k])
+        assert s.t_s == pytest.approx((s.k + 1) * sc.sample_time_s)
+    stopped = ndmpc.simulate(sc, on_sample=lambda s: s.k == 11)
+    assert stopped.record.steps == 12
+    np.testing.assert_array_equal(stopped.q, full.q[:13])
+    np.testing.assert_array_equal(stopped.u, full.u[:12])
+
+
+def test_a_result_says_whether_it_passed_and_a_sweep_takes_a_scenario_object() -> None:
+    result = ndmpc.simulate("pair")
+    assert result.passed and result.verdict["safe"] and result.verdict["lost_vehicles"] == []
+    close = dataclasses.replace(result, metrics={**result.metrics, "min_separation_m": 0.1})
+    assert not close.verdict["safe"] and not close.passed  # judged by what its metrics say
+    assert not dataclasses.replace(result, exit_code=6).passed  # flown distributed, harmed
+    sweep = ndmpc.sweep(make_scenario("solo", steps=30), {"network.tau": [1, 2]}, jobs=1)
+    assert [r["tau"] for r in sweep.rows] == [1, 2] and [r["scenario"] for r in sweep.rows] == [
+        "solo-tau1",
+        "solo-tau2",
+    ]

@@ -24,7 +24,7 @@ from ndmpc.bus.messages import (
     state_digest,
 )
 from ndmpc.errors import UserError
-from ndmpc.flight.supervisor import PeerEvent, Peers
+from ndmpc.flight.peers import PeerEvent, Peers
 from ndmpc.formation.information import Broadcast
 
 RUN, SID = "r1", "ab" * 16
@@ -133,7 +133,7 @@ def test_squatters_tokens_are_bounded_and_cannot_crowd_out_the_genuine_session()
     """A stranger may declare tokens for a vehicle without end: the first MAX_CLAIMS are held,
     the rest counted; the genuine session, coming after them, is proven, found up (the caller
     asks zenoh: :meth:`Peers.crowded_out`) and takes an unproven one's place."""
-    from ndmpc.flight.supervisor import MAX_CLAIMS
+    from ndmpc.flight.peers import MAX_CLAIMS
 
     peers = Peers()
     squatters = [f"{n:032x}" for n in range(3 * MAX_CLAIMS)]

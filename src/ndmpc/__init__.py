@@ -16,10 +16,21 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
-__all__ = ["FlightResult", "Scenario", "SuiteResult", "__version__", "fly", "fly_suite", "load", "simulate", "sweep"]
+__all__ = [
+    "FlightResult",
+    "Sample",
+    "Scenario",
+    "SuiteResult",
+    "__version__",
+    "fly",
+    "fly_suite",
+    "load",
+    "simulate",
+    "sweep",
+]
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ndmpc.api import FlightResult, SuiteResult, fly, fly_suite, load, simulate, sweep
+    from ndmpc.api import FlightResult, Sample, SuiteResult, fly, fly_suite, load, simulate, sweep
     from ndmpc.config import Scenario
 
 

@@ -34,7 +34,7 @@ from ndmpc.errors import UserError
 from ndmpc.output.record import FlightRecord
 
 # the suite's entry point is fly_suite: ``ndmpc.suite`` is the subpackage that holds the suite
-__all__ = ["FlightResult", "SuiteResult", "fly", "fly_suite", "load", "simulate", "sweep"]
+__all__ = ["FlightResult", "Sample", "SuiteResult", "fly", "fly_suite", "load", "simulate", "sweep"]
 
 ScenarioLike = Scenario | str | Path | Mapping[str, Any]
 
@@ -131,6 +131,21 @@ class FlightResult:
         return float(self.metrics["min_separation_m"])
 
     @property
+    def verdict(self) -> dict[str, Any]:
+        """The suite's criteria applied to this flight (:func:`ndmpc.suite.criteria.judge`):
+        ``safe``, ``no_vehicle_lost``, ``within_limits``, ``rarely_desperate``, ``lost_vehicles``
+        and ``passed``."""
+        from ndmpc.suite.criteria import judge
+
+        return judge(self.metrics, self.scenario)
+
+    @property
+    def passed(self) -> bool:
+        """Whether the flight passes the suite's criteria (:attr:`verdict`) and, flown
+        distributed, finished clean (exit code 0)."""
+        return bool(self.verdict["passed"]) and self.exit_code == 0
+
+    @property
     def diagnostics(self) -> dict[str, np.ndarray]:
         """Per agent and sample (K, N): solve time, success, fallbacks, robust solve kinds,
         fault modes (:data:`ndmpc.output.record.AGENT_ARRAYS`)."""
@@ -197,19 +212,55 @@ class FlightResult:
         )
 
 
+@dataclass(frozen=True)
+class Sample:
+    """What :func:`simulate`'s ``on_sample`` is shown once sample ``k`` is closed (copies: the
+    callback may keep them).
+
+    Attributes
+    ----------
+    k : the sample just closed.
+    t_s : the time it ends at, ``(k + 1) * sample_time_s`` [s].
+    ids : the vehicles' ids, V0 (0) first: the rows of ``q`` and ``u``.
+    q : (N + 1, 4) configurations at k + 1 [m, m, m, rad; earth frame].
+    u : (N + 1, 4) the inputs applied over sample k [normalised; body frames].
+    """
+
+    k: int
+    t_s: float
+    ids: tuple[int, ...]
+    q: np.ndarray
+    u: np.ndarray
+
+
 def simulate(
-    scenario: ScenarioLike, *, out: str | Path | None = None, progress: bool = False, force: bool = False
+    scenario: ScenarioLike,
+    *,
+    out: str | Path | None = None,
+    progress: bool = False,
+    force: bool = False,
+    on_sample: Callable[[Sample], bool | None] | None = None,
 ) -> FlightResult:
     """Fly ``scenario`` with every agent in this process, lock-step (the reference the
     distributed flight equals to 1e-9); with ``out``, also write its artefacts there
-    (refused where a flight is already, unless ``force``: nothing recorded is overwritten)."""
+    (refused where a flight is already, unless ``force``: nothing recorded is overwritten).
+    ``on_sample`` is called after every sample with its :class:`Sample`; a true answer ends the
+    flight there (the result holds samples 0..k, as a shorter flight's would)."""
     from ndmpc.flight.local import run_simulation
     from ndmpc.output.metrics import compute_metrics
 
     sc = load(scenario)
     if out is not None:
         _claim(out, force=force)
-    record, wall, network = run_simulation(sc, show_progress=progress)
+    hook = None
+    if on_sample is not None:
+        ids = (0, *sc.ids)
+
+        def hook(k: int, plant) -> bool:
+            view = Sample(k, (k + 1) * sc.sample_time_s, ids, plant.q.copy(), plant.u_applied.copy())
+            return bool(on_sample(view))
+
+    record, wall, network = run_simulation(sc, show_progress=progress, on_sample=hook)
     result = FlightResult(sc, record, {**compute_metrics(record, sc, wall_s=wall), "network": network})
     if out is not None:
         result.save(out)
@@ -226,11 +277,15 @@ def fly(
     run_id: str | None = None,
     progress: bool = False,
     force: bool = False,
+    rerun_connect: str | None = None,
+    spawn_viewer: bool = False,
 ) -> FlightResult:
     """Fly ``scenario`` distributed, as ``ndmpc fly`` does (a Zenoh router, V0, one process per
     agent and a supervisor, all on this machine), and return when it ends. ``out`` keeps the
     artefacts (default: a temporary folder, removed after they are read); ``pace_ms`` makes each
-    sample last at least that long; ``record`` writes ``flight.rrd``."""
+    sample last at least that long; ``record`` writes ``flight.rrd``; ``rerun_connect`` (a
+    viewer's URL, ``rerun+http://127.0.0.1:9876/proxy``) also streams the scene to a running
+    viewer, ``spawn_viewer`` starts one (``ndmpc fly``'s ``--rerun-connect`` and ``--spawn``)."""
     from ndmpc.flight.launcher import FlyOptions
     from ndmpc.flight.launcher import fly as launch
 
@@ -246,6 +301,8 @@ def fly(
             folder,
             FlyOptions(
                 run_id=run_id,
+                rerun_connect=rerun_connect,
+                spawn_viewer=spawn_viewer,
                 pace_ms=pace_ms,
                 record=record,
                 bar=progress,
@@ -352,12 +409,18 @@ def fly_suite(
     )
 
 
-def sweep(scenario: str | Path, params: Mapping[str, Iterable[Any]], **options: Any) -> SuiteResult:
+def sweep(scenario: ScenarioLike, params: Mapping[str, Iterable[Any]], **options: Any) -> SuiteResult:
     """:func:`fly_suite` over every combination of ``params`` (dotted keys into the scenario:
-    ``{"network.tau": [1, 2, 3], "network.loss": [0, 0.1]}``; ``N``: the generated grid of N)."""
-    from ndmpc.suite.sources import sweep_jobs
+    ``{"network.tau": [1, 2, 3], "network.loss": [0, 0.1]}``; ``N``: the generated grid of N)
+    applied to ``scenario`` (a file or bundled name, whose stem names the variants, or a
+    :class:`~ndmpc.config.Scenario` or mapping, named by its ``name``)."""
+    from ndmpc.suite.sources import sweep_jobs, sweep_variants
 
-    return run_suite(sweep_jobs(scenario, {k: list(v) for k, v in params.items()}), **options)
+    values = {k: list(v) for k, v in params.items()}
+    if isinstance(scenario, str | Path):
+        return run_suite(sweep_jobs(scenario, values), **options)
+    sc = load(scenario)
+    return run_suite(sweep_variants(sc.name, sc.model_dump(by_alias=True), values), **options)
 
 
 def run_suite(

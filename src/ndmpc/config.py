@@ -31,6 +31,7 @@ from pydantic import (
 )
 
 from ndmpc.errors import UserError
+from ndmpc.geometry import distance_to_segment
 
 # Every number of a scenario is finite, and no integer is a boolean (strict, below); a
 # coordinate (a start, an offset) is within a thousand kilometres, an id within a million, a
@@ -935,15 +936,6 @@ def obstacle_segment(ob: Obstacle) -> tuple[float, float, float, float, float]:
     return float(x0), float(y0), float(x1), float(y1), 0.5 * float(ob.thickness_m)
 
 
-def segment_distance(x: float, y: float, seg: tuple[float, float, float, float, float]) -> float:
-    """Distance from ``(x, y)`` to the segment of :func:`obstacle_segment`'s ``seg`` [m]."""
-    ax, ay, bx, by, _ = seg
-    ex, ey = bx - ax, by - ay
-    length2 = ex * ex + ey * ey
-    t = 0.0 if length2 == 0 else min(1.0, max(0.0, ((x - ax) * ex + (y - ay) * ey) / length2))
-    return math.hypot(x - ax - t * ex, y - ay - t * ey)
-
-
 def obstacle_extent(ob: Obstacle) -> tuple[float, float]:
     """``(bottom, top)`` of an obstacle [m] at its first point (a sphere's: its center's z +- r)."""
     if ob.kind == "sphere":
@@ -963,7 +955,7 @@ def obstacle_gap(ob: Obstacle, point: list[float], *, step: int = 0) -> float:
         return math.dist((x, y, z), c) - float(ob.radius_m)
     if ob.kind == "wall":
         seg = obstacle_segment(ob)
-        horizontal = segment_distance(x, y, seg) - seg[4]
+        horizontal = distance_to_segment((x, y), seg[:2], seg[2:4]) - seg[4]
     else:
         c = ob.center if ob.center is not None else path_position(ob, step)
         horizontal = math.hypot(x - c[0], y - c[1]) - float(ob.radius_m)

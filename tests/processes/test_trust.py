@@ -134,7 +134,7 @@ def test_more_squatted_tokens_than_are_held_cannot_keep_the_genuine_process_out(
     """A stranger declares 3 x MAX_CLAIMS tokens for agent 1 and for the leader before the
     flight: the supervisor holds MAX_CLAIMS of each and counts the rest, and the genuine
     processes, coming after them, are proven, looked up and pinned: the flight is the clean one."""
-    from ndmpc.flight.supervisor import MAX_CLAIMS
+    from ndmpc.flight.peers import MAX_CLAIMS
 
     cfg = pair_config(tmp_path, 40)
     run, out = f"t-crowd-{os.getpid()}", tmp_path / "out"

@@ -32,6 +32,7 @@ def simulate(
     should_stop: Callable[[], bool] | None = None,
     network: dict | None = None,
     agents: dict[int, Agent] | None = None,
+    on_sample: Callable[[int, Plant], bool | None] | None = None,
 ) -> FlightRecord:
     """Fly the scenario in one process and return its record.
 
@@ -43,6 +44,9 @@ def simulate(
     network : when given, filled with the network's report (what it lost, cut, duplicated).
     agents : the agents to fly (default :func:`~ndmpc.control.agent.make_agents`; benchmarks
         pass their own to watch the solvers).
+    on_sample : called with k and the plant once sample k is closed (its ``q`` holds the
+        configurations at k + 1); a true answer ends the flight there, the record keeping
+        samples 0..k.
     """
     if scenario.network.mode == "real":
         raise UserError(
@@ -74,14 +78,22 @@ def simulate(
         plant.close(k, states, diagnostics, gone=dead)
         if progress is not None:
             progress(k)
+        if on_sample is not None and on_sample(k, plant):
+            ran = k + 1
+            break
     if network is not None:
         network.update(plant.network.report())
     return plant.record if ran == K else plant.record.truncated(ran)
 
 
-def run_simulation(scenario: Scenario, *, show_progress: bool = False) -> tuple[FlightRecord, float, dict]:
-    """:func:`simulate` with an optional tqdm bar; returns the record, wall time [s] and the
-    network's report (:meth:`~ndmpc.plant.network.Network.report`)."""
+def run_simulation(
+    scenario: Scenario,
+    *,
+    show_progress: bool = False,
+    on_sample: Callable[[int, Plant], bool | None] | None = None,
+) -> tuple[FlightRecord, float, dict]:
+    """:func:`simulate` with an optional tqdm bar (and ``on_sample``, as there); returns the
+    record, wall time [s] and the network's report (:meth:`~ndmpc.plant.network.Network.report`)."""
     bar = None
     if show_progress:
         from tqdm import tqdm
@@ -90,7 +102,9 @@ def run_simulation(scenario: Scenario, *, show_progress: bool = False) -> tuple[
     t0 = time.perf_counter()
     network: dict = {}
     try:
-        rec = simulate(scenario, progress=(lambda k: bar.update(1)) if bar else None, network=network)
+        rec = simulate(
+            scenario, progress=(lambda k: bar.update(1)) if bar else None, network=network, on_sample=on_sample
+        )
     finally:
         if bar is not None:
             bar.close()

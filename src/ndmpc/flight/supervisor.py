@@ -33,11 +33,9 @@ after the reconnect timeout with its reason (exit code 5).
 from __future__ import annotations
 
 import queue
-import secrets
 import threading
 import time
 from dataclasses import dataclass, field
-from enum import Enum
 
 import numpy as np
 import zenoh
@@ -47,41 +45,29 @@ from ndmpc.bus.auth import Keys, new_session_id
 from ndmpc.bus.dataplane import DataPlane, Hearing
 from ndmpc.bus.endpoint import BEAT_S, EndpointStats
 from ndmpc.bus.messages import (
-    NONCE_BYTES,
     BadMessage,
     Received,
     StateMessage,
     decode_beat,
-    decode_hello,
     decode_state,
     encode_beat,
-    encode_challenge,
     encode_state,
     encode_stop,
     encode_tick,
     state_digest,
 )
 from ndmpc.bus.refusals import CountsRefusals, Refusals
-from ndmpc.bus.session import Beater, alive_tokens, ask_everyone, beat_publisher, publisher, wait_for
+from ndmpc.bus.session import Beater, alive_tokens, beat_publisher, publisher, wait_for
 from ndmpc.config import VIRTUAL_LEADER_ID, Scenario
 from ndmpc.defaults import PROGRESS_EVERY, RECONNECT_TIMEOUT_S
+from ndmpc.flight.peers import Challenger, Change, Membership, PeerEvent, Peers, role_of
 from ndmpc.plant.sample import Plant
 
-# a claimed session is challenged this often while its vehicle has no proven session, and this
-# often while it has one (a second proven session is a conflict to report); an answer is
-# waited for this long
-CHALLENGE_RETRY_S = 0.1
-CHALLENGE_RECHECK_S = 1.0
-CHALLENGE_TIMEOUT_S = 0.5
 #: a pinned session that has neither beaten nor sent a state for this long is lost [s] (its token
 #: may be up still: a stranger's copy keeps it after the process died); five beat periods
 #: (:data:`ndmpc.bus.endpoint.BEAT_S`), under the default deadline, so that a dead process is
 #: lost within the sample it died in, as when its token goes
 SILENCE_S = 0.5
-#: the tokens held per vehicle (unproven ones are a stranger's to make without end); one more
-#: is counted, not held, and a proven session beyond them is looked up (:meth:`Peers.crowded_out`)
-MAX_CLAIMS = 64
-MAX_COUNTED = 4096  #: the crowded-out tokens' sessions kept to count them once each
 PROGRESS = "ndmpc supervisor: sample "  # a progress line: PROGRESS + "k/K" (ndmpc fly parses it)
 
 
@@ -124,123 +110,6 @@ class StartupError(RuntimeError):
     """A peer never appeared; the message names it."""
 
 
-class PeerEvent(Enum):
-    """What a liveliness token's change means for the flight (:meth:`Peers.token`)."""
-
-    JOINED = "joined"  # the vehicle's first session (or, after a loss, its next one) pinned
-    LOST = "lost"  # the pinned session's token went
-    CONFLICT = "conflict"  # a second session claims a vehicle whose pinned one is up
-
-
-class Peers:
-    """Which session holds each vehicle (the one whose messages are believed).
-
-    A liveliness token only claims a vehicle for a session; the claim is believed once that
-    session has proven it holds the vehicle's key (:meth:`proven`: it answered the supervisor's
-    challenge). The first proven session with its token up is pinned; while it is up, a second
-    proven one is a conflict (reported once per session, its messages refused); when the pinned
-    token goes, the vehicle is lost, and the next proven session pins (a restarted agent
-    rejoins). Tokens never proven are counted (:meth:`unproven`), never pinned.
-    """
-
-    def __init__(self) -> None:
-        self.pinned: dict[int, str] = {}
-        self.conflicts: dict[int, set[str]] = {}
-        self._claims: dict[int, set[str]] = {}  # sessions whose token is up, by vehicle
-        self._proofs: set[tuple[int, str]] = set()
-        self._seen: set[tuple[int, str]] = set()
-        self._crowded: dict[int, set[str]] = {}  # tokens not held, since MAX_CLAIMS were, by vehicle
-        self._uncounted = 0  # crowded tokens met once the sets hold MAX_COUNTED (possibly again)
-        self._lock = threading.Lock()  # zenoh's callback thread, the challenger's and the clock's
-
-    def token(self, vid: int, sid: str, present: bool, *, proven_up: bool = False) -> PeerEvent | None:
-        """Take in a token's change; returns what it means, or None (nothing that the flight
-        must act on). Of one vehicle's tokens at most :data:`MAX_CLAIMS` are held; one more is
-        counted, not held (``proven_up``: a session proven since, whose token was found up,
-        takes the place of an unproven one: squatters cannot crowd out the genuine process)."""
-        with self._lock:
-            if present:
-                claims = self._claims.setdefault(vid, set())
-                if sid not in claims and len(claims) >= MAX_CLAIMS:
-                    unproven = [s for s in claims if (vid, s) not in self._proofs]
-                    crowded = self._crowded.setdefault(vid, set())
-                    if not (proven_up and unproven):
-                        if sum(map(len, self._crowded.values())) < MAX_COUNTED:
-                            crowded.add(sid)
-                        elif sid not in crowded:
-                            self._uncounted += 1
-                        return None
-                    claims.discard(unproven[0])
-                    crowded.discard(sid)  # held now
-                claims.add(sid)
-                self._seen.add((vid, sid))
-                return self._pin(vid, sid) if (vid, sid) in self._proofs else None
-            self._claims.get(vid, set()).discard(sid)
-            if self.pinned.get(vid) == sid:
-                del self.pinned[vid]
-                return PeerEvent.LOST
-            return None
-
-    def proven(self, vid: int, sid: str) -> PeerEvent | None:
-        """Session ``sid`` answered a challenge as vehicle ``vid``'s; pins it if its token is up."""
-        with self._lock:
-            self._proofs.add((vid, sid))
-            return self._pin(vid, sid) if sid in self._claims.get(vid, ()) else None
-
-    def crowded_out(self, vid: int, sid: str) -> bool:
-        """Whether proven session ``sid``'s token may be up but not held (vehicle ``vid`` met
-        more than :data:`MAX_CLAIMS` tokens): then ask zenoh for it, and :meth:`token` it
-        with ``proven_up``."""
-        with self._lock:
-            return vid in self._crowded and sid not in self._claims.get(vid, ())
-
-    def _pin(self, vid: int, sid: str) -> PeerEvent | None:
-        held = self.pinned.get(vid)
-        if held is None:
-            self.pinned[vid] = sid
-            return PeerEvent.JOINED
-        if held != sid and sid not in self.conflicts.setdefault(vid, set()):
-            self.conflicts[vid].add(sid)
-            return PeerEvent.CONFLICT
-        return None
-
-    def to_challenge(self) -> dict[int, bool]:
-        """The vehicles with a claimed session not proven yet, and whether each has a pinned one."""
-        with self._lock:
-            return {
-                vid: vid in self.pinned
-                for vid, sids in self._claims.items()
-                if any((vid, sid) not in self._proofs for sid in sids)
-            }
-
-    def unproven(self) -> int:
-        """How many (vehicle, session) tokens were seen that never proved their key (beyond
-        :data:`MAX_COUNTED` not held, each counted as it came: at least that many)."""
-        with self._lock:
-            crowded = {(vid, sid) for vid, sids in self._crowded.items() for sid in sids}
-            return len((self._seen | crowded) - self._proofs) + self._uncounted
-
-    def believes(self, vid: int, sid: str) -> bool:
-        with self._lock:
-            return self.pinned.get(vid) == sid
-
-    def silence(self, vid: int) -> PeerEvent | None:
-        """Vehicle ``vid``'s pinned session has been silent too long (its token may be a
-        stranger's copy): unpinned, LOST; it pins again when it speaks (:meth:`spoke`)."""
-        with self._lock:
-            if self.pinned.pop(vid, None) is None:
-                return None
-            return PeerEvent.LOST
-
-    def spoke(self, vid: int, sid: str) -> PeerEvent | None:
-        """Session ``sid`` spoke authentically for vehicle ``vid``: pins it again (JOINED) if it
-        is proven, its token up, and no other session holds the vehicle."""
-        with self._lock:
-            if vid in self.pinned or (vid, sid) not in self._proofs or sid not in self._claims.get(vid, ()):
-                return None
-            return self._pin(vid, sid)
-
-
 class Supervisor:
     """One flight's supervisor over an open zenoh session, authenticating with ``auth``."""
 
@@ -276,7 +145,7 @@ class Supervisor:
         self.dead = set(scenario.faults.dead_agents)  # agents that never run (faults.dead_agents)
         self.gone: set[int] = set(self.dead)  # vehicles whose process is gone (read by the clock thread)
         self.peers = Peers()
-        self.membership: queue.SimpleQueue[tuple[str, int]] = queue.SimpleQueue()  # ("lost" | "back", id)
+        self.membership: queue.SimpleQueue[Change] = queue.SimpleQueue()  # applied by the clock
         self.events: list[dict] = []  # lost, rejoined, conflicts, pauses, with the sample they took effect
         self.inbox: queue.SimpleQueue[StateMessage] = queue.SimpleQueue()  # in C: one hand-off per state
         self.stop_requested = stop or threading.Event()  # set by a signal or a peer that left
@@ -290,6 +159,18 @@ class Supervisor:
         self._rejoining: set[int] = set()
         self._heard: dict[int, float] = {}  # when each pinned vehicle last spoke (a beat, a state) [monotonic s]
         self._beat_n: dict[tuple[int, str], int] = {}  # each session's newest beat (an older one: a replay)
+        self._flying = False  # set once every peer is up: from then on a peer that leaves is lost
+        # the session's handles, made by open() (close() undeclares those it made)
+        self._sub: zenoh.Subscriber | None = None
+        self._obstacle_planes: list[DataPlane] = []
+        self._ticks: dict[int, zenoh.Publisher] = {}
+        self._stops: dict[int, zenoh.Publisher] = {}
+        self._challenger: Challenger | None = None
+        self._beat_sub: zenoh.Subscriber | None = None
+        self._beats: dict[int, zenoh.Publisher] = {}
+        self._beater: Beater | None = None
+        self._token: zenoh.LivelinessToken | None = None
+        self._token_sub: zenoh.Subscriber | None = None
 
     # -- bus --------------------------------------------------------------------------------
     def _on_state(self, sample: zenoh.Sample) -> None:
@@ -330,7 +211,7 @@ class Supervisor:
             self.stats.silence_max_s[vid] = max(gap, self.stats.silence_max_s.get(vid, 0.0))
             self._heard[vid] = now
         elif vid not in self.dead:
-            self._peer_changed("leader" if vid == VIRTUAL_LEADER_ID else "agent", vid, self.peers.spoke(vid, sid))
+            self._peer_changed(role_of(vid), vid, self.peers.spoke(vid, sid))
 
     def open(self, startup_timeout_s: float) -> None:
         t0 = time.monotonic()
@@ -347,16 +228,23 @@ class Supervisor:
         ]
         self._ticks = {vid: publisher(s, keys.tick(self.run, vid)) for vid in self.world.ids if vid not in self.dead}
         self._stops = {vid: publisher(s, keys.stop(self.run, vid)) for vid in self._ticks}
-        self._closing = threading.Event()
-        self._challenger = threading.Thread(target=self._challenge, name="challenger", daemon=True)
-        self._challenger.start()
+        self._challenger = Challenger(
+            s,
+            self.run,
+            auth=self.auth,
+            sid=self.sid,
+            peers=self.peers,
+            skip=self.dead,
+            stats=self.stats,
+            on_change=self._peer_changed,
+        )
         self._beat_sub = s.declare_subscriber(keys.beat(self.run, "*"), self._on_beat)
         self._beats = {vid: beat_publisher(s, keys.supervisor_beat(self.run, vid)) for vid in self._ticks}
         self._beater = Beater(self._beat, BEAT_S, "supervisor-beat")
         self._token = s.liveliness().declare_token(keys.alive(self.run, "supervisor", 0, self.sid))
         # every token from now on: joins, losses, rejoins and second sessions (history: the
         # tokens already up are reported too)
-        self._peers = s.liveliness().declare_subscriber(
+        self._token_sub = s.liveliness().declare_subscriber(
             f"{keys.PREFIX}/{self.run}/alive/**", self._on_peer, history=True
         )
         expected = {vid for vid in self.world.ids if vid not in self.dead}
@@ -397,45 +285,6 @@ class Supervisor:
         if role in ("agent", "leader") and vid in self.world.row:
             self._token_changed(role, vid, sid, sample.kind != zenoh.SampleKind.DELETE)
 
-    def _challenge(self) -> None:
-        """Challenge every claimed session not proven yet (a thread): a fresh nonce to its
-        vehicle's hello queryable, every answer checked (a squatter's queryable may answer
-        too, or never: the queries run side by side, each bounded)."""
-        last: dict[int, float] = {}
-        while not self._closing.is_set():
-            now, asked = time.monotonic(), []
-            for vid, has_pin in self.peers.to_challenge().items():
-                every = CHALLENGE_RECHECK_S if has_pin else CHALLENGE_RETRY_S
-                if vid not in self.dead and now - last.get(vid, -1e9) >= every:
-                    last[vid] = now
-                    nonce = secrets.token_bytes(NONCE_BYTES)
-                    sealed = encode_challenge(self.run, vid, nonce, keys=self.auth, sid=self.sid)
-                    try:
-                        replies = ask_everyone(self.session, keys.hello(self.run, vid), CHALLENGE_TIMEOUT_S, sealed)
-                        asked.append((vid, nonce, replies))
-                    except zenoh.ZError:
-                        continue
-            for vid, nonce, replies in asked:
-                for reply in replies:
-                    if reply.ok is not None:
-                        self._answered(vid, nonce, reply.ok.payload.to_bytes())
-            self._closing.wait(0.02)
-
-    def _answered(self, vid: int, nonce: bytes, payload: bytes) -> None:
-        """An answer to the challenge ``nonce`` sent to vehicle ``vid``'s hello queryable."""
-        try:
-            sid = decode_hello(payload, run=self.run, vid=vid, nonce=nonce, keys=self.auth)
-        except BadMessage as err:
-            self.stats.bad("hello", err)
-            return
-        role = "leader" if vid == VIRTUAL_LEADER_ID else "agent"
-        what = self.peers.proven(vid, sid)
-        if what is None and self.peers.crowded_out(vid, sid):
-            up = alive_tokens(self.session, keys.alive(self.run, role, vid, sid), CHALLENGE_TIMEOUT_S)
-            if (role, vid, sid) in up:
-                what = self.peers.token(vid, sid, True, proven_up=True)
-        self._peer_changed(role, vid, what)
-
     def _token_changed(self, role: str, vid: int, sid: str, present: bool) -> None:
         if vid in self.dead:
             return  # its agent is not part of this flight, whoever runs it
@@ -453,7 +302,7 @@ class Supervisor:
                 f"a second session claims {who}: refused",
                 detail="a second session claims this vehicle; its messages are refused",
             )
-        if not getattr(self, "_flying", False) or what not in (PeerEvent.JOINED, PeerEvent.LOST):
+        if not self._flying or what not in (PeerEvent.JOINED, PeerEvent.LOST):
             return
         if what is PeerEvent.LOST:
             if self.sc.faults.on_agent_loss == "end":
@@ -462,9 +311,9 @@ class Supervisor:
                     self.stop_requested.set()
                 return
             self.gone.add(vid)  # at once: the clock stops waiting for it within this sample
-            self.membership.put(("silent" if silent else "lost", vid))
+            self.membership.put(Change(Membership.SILENT if silent else Membership.LOST, vid))
         else:
-            self.membership.put(("back", vid))
+            self.membership.put(Change(Membership.BACK, vid))
 
     def _event(self, event: str, who: str, k: int, say: str, detail: str | None = None) -> None:
         """Keep a peer event of sample k (``metrics.json``'s ``peer_events``) and say it on stdout."""
@@ -477,20 +326,19 @@ class Supervisor:
             for vid, pub in self._stops.items():
                 pub.put(encode_stop(self.run, vid, reason, keys=self.auth, sid=self.sid, to=pinned.get(vid, "")))
         finally:
-            if hasattr(self, "_challenger"):
-                self._closing.set()
-                self._challenger.join(timeout=2 * CHALLENGE_TIMEOUT_S + 1)
-            if hasattr(self, "_beater"):
+            if self._challenger is not None:
+                self._challenger.close()
+            if self._beater is not None:
                 self._beater.close()
-            peers = [self._peers] if hasattr(self, "_peers") else []
-            beats = [self._beat_sub, *self._beats.values()] if hasattr(self, "_beats") else []
-            for h in (*peers, *beats, self._token, self._sub, *self._stops.values(), *self._ticks.values()):
-                h.undeclare()
-            for plane in getattr(self, "_obstacle_planes", ()):
+            handles = (self._token_sub, self._beat_sub, self._token, self._sub)
+            for h in (*handles, *self._beats.values(), *self._stops.values(), *self._ticks.values()):
+                if h is not None:
+                    h.undeclare()
+            for plane in self._obstacle_planes:
                 plane.close()
 
     # -- the clock --------------------------------------------------------------------------
-    def _membership(self, k: int, rejoining: set[int]) -> None:
+    def _apply_membership(self, k: int, rejoining: set[int]) -> None:
         """Apply the peers that left or came back since the last sample."""
         while True:
             try:
@@ -498,9 +346,9 @@ class Supervisor:
             except queue.Empty:
                 return
             who = "leader" if vid == VIRTUAL_LEADER_ID else f"agent {vid}"
-            if what == "lost":
+            if what is Membership.LOST:
                 self._event("lost", who, k, f"{who} lost at sample {k}; its vehicle hovers")
-            elif what == "silent":
+            elif what is Membership.SILENT:
                 detail = f"silent for {SILENCE_S:g} s (no beat, no state) while its token is up"
                 self._event("lost", who, k, f"{who} lost at sample {k} ({detail}); its vehicle hovers", detail=detail)
             elif vid in self.gone:
@@ -526,7 +374,7 @@ class Supervisor:
         self._event("paused", cause, k, f"{cause} at sample {k}; the clock waits up to {self.reconnect_s:.0f} s")
         deadline = time.monotonic() + self.reconnect_s
         while time.monotonic() < deadline and not self.stop_requested.is_set():
-            self._membership(k, self._rejoining)
+            self._apply_membership(k, self._rejoining)
             if not lost & self.gone:
                 self._event("resumed", cause, k, f"every peer is back; resuming at sample {k}")
                 return True
@@ -546,7 +394,7 @@ class Supervisor:
             if self.stop_requested.is_set():
                 return k
             self.k = k
-            self._membership(k, self._rejoining)
+            self._apply_membership(k, self._rejoining)
             if self._everyone_gone() and len(self.gone) > len(self.dead):
                 t_pause = time.monotonic()
                 if not self._pause_until_back(k):

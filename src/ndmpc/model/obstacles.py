@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ndmpc.config import OBSTACLE_ID_BASE, Obstacle, Scenario, obstacle_extent, obstacle_segment
+from ndmpc.geometry import point_segment_distance
 
 
 @dataclass(frozen=True)
@@ -71,14 +72,6 @@ class StaticObstacles:
 
     def __len__(self) -> int:
         return int(self.r.size)
-
-
-def point_segment_distance(w: np.ndarray, ext: np.ndarray) -> np.ndarray:
-    """Distance from points to segments [m]: ``w`` (..., 2) each point less its segment's first
-    end, ``ext`` (..., 2) the segment (0: a point)."""
-    length2 = np.einsum("...c,...c->...", ext, ext)
-    t = np.clip(np.einsum("...c,...c->...", w, ext) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-    return np.linalg.norm(w - t[..., None] * ext, axis=-1)
 
 
 def segment_segment_distance(p0: np.ndarray, p1: np.ndarray, a: np.ndarray, ext: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ndmpc.geometry import distance_to_segment
 from ndmpc.scenarios.formations import _base, _perturbed, _vehicles_at, checked, grid_scenario, network_scenario
 
 V_TARGETS = {1: (0.0, 0.0), 2: (-10.0, 10.0), 3: (-10.0, -10.0), 4: (-20.0, 20.0), 5: (-20.0, -20.0)}
@@ -72,17 +73,10 @@ def pillar_field(
         r = float(rng.uniform(*radius_m))
         if any(np.hypot(x - ox, y - oy) - r - orad < spacing_m for ox, oy, orad in out):
             continue
-        if any(_segment_distance((x, y), a, b) - r < width for a, b, width in clear):
+        if any(distance_to_segment((x, y), a, b) - r < width for a, b, width in clear):
             continue
         out.append((float(x), float(y), r))
     return [{"kind": "cylinder", "center": [round(x, 3), round(y, 3)], "radius_m": round(r, 3)} for x, y, r in out]
-
-
-def _segment_distance(p: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
-    """Distance from the point ``p`` to the segment ``a b`` [m]."""
-    pa, ba = np.subtract(p, a), np.subtract(b, a)
-    t = float(np.clip(pa @ ba / max(float(ba @ ba), 1e-300), 0.0, 1.0))
-    return float(np.linalg.norm(pa - t * ba))
 
 
 def leader_path(data: dict[str, Any]) -> np.ndarray:

@@ -63,14 +63,18 @@ def sweep_jobs(config: str | Path, params: dict[str, list[Any]]) -> list[Job]:
     """Every combination of ``params`` applied to ``config``'s scenario, one job each, named
     ``<stem>-<key><value>-...``; each variant is validated (a refused one names its values)."""
     path = resolve_config(config)
-    base = load_scenario(path).model_dump(by_alias=True)
+    return sweep_variants(path.stem, load_scenario(path).model_dump(by_alias=True), params)
+
+
+def sweep_variants(stem: str, base: dict[str, Any], params: dict[str, list[Any]]) -> list[Job]:
+    """:func:`sweep_jobs` of a scenario given as its mapping ``base``, the jobs named after ``stem``."""
     keys = list(params)
     named = []
     for values in itertools.product(*(params[k] for k in keys)):
         data = copy.deepcopy(base)
         for key, value in zip(keys, values, strict=True):
             data = _set(data, key, value)
-        name = "-".join([path.stem, *(f"{k.rsplit('.', 1)[-1]}{v}" for k, v in zip(keys, values, strict=True))])
+        name = "-".join([stem, *(f"{k.rsplit('.', 1)[-1]}{v}" for k, v in zip(keys, values, strict=True))])
         try:
             parse_scenario(data, source=name)
         except ConfigError as err:
