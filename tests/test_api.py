@@ -142,3 +142,23 @@ def test_a_result_says_whether_it_passed_and_a_sweep_takes_a_scenario_object() -
         "solo-tau1",
         "solo-tau2",
     ]
+
+
+def test_compare_tabulates_and_plots_runs_side_by_side() -> None:
+    sc = make_scenario("pair", steps=40)
+    a, b = ndmpc.simulate(sc), ndmpc.simulate(ndmpc.load(sc, weights={"mu": 2.0}))
+    both = ndmpc.compare({"as is": a, "mu 2": b})
+    table = both.table()
+    assert list(table.run) == ["as is", "mu 2"] and list(table.samples) == [40, 40]
+    assert table.min_separation_m[0] == pytest.approx(a.min_separation_m)
+    worst = max(e["end_position_m"] for e in b.final_error.values())
+    assert table.worst_end_error_m[1] == pytest.approx(worst) and table.passed.tolist() == [a.passed, b.passed]
+    frame = both.samples()
+    assert len(frame) == 2 * 41 * 3 and set(frame.run) == {"as is", "mu 2"}
+    np.testing.assert_array_equal(frame[(frame.run == "mu 2") & (frame.vehicle == 1)].x.to_numpy(), b.q[:, 1, 0])
+    assert isinstance(both.plot(), matplotlib.figure.Figure)
+    assert list(ndmpc.compare([a, a]).table().run) == ["pair", "pair#2"]  # named after their scenarios
+    with pytest.raises(UserError, match="not a FlightResult"):
+        ndmpc.compare({"x": a.record})
+    with pytest.raises(UserError, match="no flights"):
+        ndmpc.compare([])

@@ -1,8 +1,9 @@
 """Every shipped scenario through every command: each bundled name (``configs/`` and the
-suite's files) is checked as shipped, then flown cut to three samples through ``simulate``,
-``suite`` (all of them in one) and ``sweep`` (one variant each), so that an edge of the
-scenario space (one vehicle, no obstacle, no plant, a dead agent, a hundred vehicles) cannot
-crash a command again (``ndmpc suite configs/solo.yaml`` once died printing its table)."""
+suite's files) is checked as shipped, then flown cut to three samples through ``simulate``
+(summarised and judged), all of them in one ``suite``, and each file of ``configs/`` through the
+``simulate`` and ``sweep`` commands themselves (one variant), so that an edge of the scenario
+space (one vehicle, no obstacle, no plant, a dead agent, a hundred vehicles) cannot crash a
+command again (``ndmpc suite configs/solo.yaml`` once died printing its table)."""
 
 from __future__ import annotations
 
@@ -15,46 +16,64 @@ import yaml
 import ndmpc
 from ndmpc.cli import main
 from ndmpc.config import bundled_scenarios
+from ndmpc.output.metrics import summary
 
 pytestmark = pytest.mark.slow
 
 STEPS = 3
+NAMES = bundled_scenarios()
 
 
 @pytest.fixture(scope="module")
 def short(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Every bundled scenario cut to :data:`STEPS` samples, one file each, by bundled name."""
+    """Every bundled scenario cut to :data:`STEPS` samples, one file each, by bundled name; its
+    solver not compiled to C (``solver.jit: false``: a fresh machine would otherwise compile a
+    solver for each of the scenarios' problem shapes first, over ten minutes, for three samples)."""
     folder = tmp_path_factory.mktemp("short")
     out = {}
-    for name in bundled_scenarios():
-        data = ndmpc.load(name, steps=STEPS).model_dump(by_alias=True)
+    for name in NAMES:
+        data = ndmpc.load(name, steps=STEPS, solver={"jit": False}).model_dump(by_alias=True)
         path = folder / f"{name.replace('/', '__')}.yaml"
         path.write_text(yaml.safe_dump(data, sort_keys=False))
         out[name] = path
     return out
 
 
-def test_every_bundled_scenario_is_checked_and_simulated(short: dict[str, Path], tmp_path: Path, capsys) -> None:
-    assert {"paper", "pair", "solo", "faults", "tree7", "suite/grid100", "suite/world/forest-all"} <= set(short)
-    for name, path in short.items():
-        assert main(["check", name]) == 0, name
-        assert main(["simulate", str(path), "--out", str(tmp_path / path.stem), "--quiet"]) == 0, name
-        metrics = json.loads((tmp_path / path.stem / "metrics.json").read_text())
-        assert metrics["steps"] == STEPS, name
+def test_the_bundled_scenarios_span_the_edges() -> None:
+    assert {"paper", "pair", "solo", "faults", "tree7", "suite/grid100", "suite/world/forest-all"} <= set(NAMES)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_a_bundled_scenario_is_checked_and_simulated(name: str, short: dict[str, Path], tmp_path: Path) -> None:
+    """``check`` as shipped; the short flight simulated, summarised as ``simulate`` prints it,
+    and judged as the suite judges it."""
+    assert main(["check", name]) == 0
+    result = ndmpc.simulate(short[name])
+    assert result.record.steps == STEPS
+    assert f"{STEPS} samples" in summary(result.metrics, tmp_path)
+    assert isinstance(result.verdict["passed"], bool)
+
+
+@pytest.mark.parametrize("name", [n for n in NAMES if "/" not in n])  # configs/*.yaml
+def test_a_shipped_config_goes_through_the_simulate_and_sweep_commands(
+    name: str, short: dict[str, Path], tmp_path: Path, capsys
+) -> None:
+    """The commands themselves, artefacts and figures included, for each file of ``configs/``
+    (exit 0 or 1 for the sweep: three samples need not pass the suite's criteria; what must not
+    happen is a crash)."""
+    path = short[name]
+    assert main(["simulate", str(path), "--out", str(tmp_path / "sim"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "sim" / "metrics.json").read_text())["steps"] == STEPS
+    code = main(["sweep", str(path), "--param", "seed=5", "--out", str(tmp_path / "sweep"), "--jobs", "1"])
+    assert code in (0, 1) and (tmp_path / "sweep" / "suite.csv").stat().st_size > 0
     assert "Traceback" not in capsys.readouterr().err
 
 
-def test_every_bundled_scenario_flies_in_a_suite_and_a_sweep(short: dict[str, Path], tmp_path: Path, capsys) -> None:
-    """The suite's exit code says whether its scenarios passed (three samples do not converge:
-    most fail); what matters is that every one was flown, judged and printed."""
+def test_every_bundled_scenario_flies_in_one_suite(short: dict[str, Path], tmp_path: Path, capsys) -> None:
     folder = next(iter(short.values())).parent
     code = main(["suite", str(folder), "--out", str(tmp_path / "suite"), "--jobs", "2"])
     assert code in (0, 1), code
-    rows = json.loads((tmp_path / "suite" / "suite.json").read_text())
-    flown = rows["rows"] if isinstance(rows, dict) else rows
-    assert len(flown) == len(short)
-    for name, path in short.items():
-        out = tmp_path / "sweep" / path.stem
-        assert main(["sweep", str(path), "--param", "seed=5", "--out", str(out), "--jobs", "1"]) in (0, 1), name
-        assert (out / "suite.csv").stat().st_size > 0, name
+    report = json.loads((tmp_path / "suite" / "suite.json").read_text())
+    rows = report["rows"] if isinstance(report, dict) else report
+    assert len(rows) == len(short)
     assert "Traceback" not in capsys.readouterr().err

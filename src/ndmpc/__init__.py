@@ -17,11 +17,13 @@ from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
 __all__ = [
+    "Comparison",
     "FlightResult",
     "Sample",
     "Scenario",
     "SuiteResult",
     "__version__",
+    "compare",
     "fly",
     "fly_suite",
     "load",
@@ -30,7 +32,7 @@ __all__ = [
 ]
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ndmpc.api import FlightResult, Sample, SuiteResult, fly, fly_suite, load, simulate, sweep
+    from ndmpc.api import Comparison, FlightResult, Sample, SuiteResult, compare, fly, fly_suite, load, simulate, sweep
     from ndmpc.config import Scenario
 
 

@@ -34,7 +34,18 @@ from ndmpc.errors import UserError
 from ndmpc.output.record import FlightRecord
 
 # the suite's entry point is fly_suite: ``ndmpc.suite`` is the subpackage that holds the suite
-__all__ = ["FlightResult", "Sample", "SuiteResult", "fly", "fly_suite", "load", "simulate", "sweep"]
+__all__ = [
+    "Comparison",
+    "FlightResult",
+    "Sample",
+    "SuiteResult",
+    "compare",
+    "fly",
+    "fly_suite",
+    "load",
+    "simulate",
+    "sweep",
+]
 
 ScenarioLike = Scenario | str | Path | Mapping[str, Any]
 
@@ -152,10 +163,11 @@ class FlightResult:
         return dict(self.record.agent)
 
     # -- other forms ------------------------------------------------------------------------
-    def to_pandas(self):
+    def to_pandas(self, run: str | None = None):
         """One row per sample and vehicle (V0 included): ``sample``, ``time_s``, ``vehicle``,
-        ``x``, ``y``, ``z``, ``psi`` and, for followers, ``error_x`` ... ``error_psi`` (NaN for V0).
-        Needs pandas (``pip install pandas``)."""
+        ``x``, ``y``, ``z``, ``psi`` and, for followers, ``error_x`` ... ``error_psi`` (NaN for V0);
+        with ``run``, a first column ``run`` of that name (frames of several runs concatenate:
+        :func:`compare`). Needs pandas (``pip install pandas``)."""
         try:
             import pandas as pd
         except ImportError:
@@ -172,6 +184,8 @@ class FlightResult:
             frame[name] = self.q[:, :, i].ravel()
         for i, name in enumerate(("error_x", "error_y", "error_z", "error_psi")):
             frame[name] = err[:, :, i].ravel()
+        if run is not None:
+            frame = {"run": np.full(steps * n, run, dtype=object), **frame}
         return pd.DataFrame(frame)
 
     def plot(self, kind: str = "trajectories"):
@@ -231,6 +245,91 @@ class Sample:
     ids: tuple[int, ...]
     q: np.ndarray
     u: np.ndarray
+
+
+@dataclass
+class Comparison:
+    """Flights side by side (:func:`compare`).
+
+    Attributes
+    ----------
+    results : the flights by run name, in the order given.
+    """
+
+    results: dict[str, FlightResult]
+
+    def table(self):
+        """One row per run (pandas): ``run``, ``scenario``, ``samples``, ``vehicles``,
+        ``worst_end_error_m`` (the largest follower's ``end_position_m``), ``min_separation_m``,
+        ``min_obstacle_clearance_m`` (NaN without obstacles), ``solver_failures``,
+        ``deadline_misses``, ``exit_code``, ``passed``."""
+        try:
+            import pandas as pd
+        except ImportError:
+            raise UserError("Comparison.table needs pandas: pip install pandas") from None
+        rows = []
+        for run, r in self.results.items():
+            m = r.metrics
+            rows.append(
+                {
+                    "run": run,
+                    "scenario": r.scenario.name,
+                    "samples": r.record.steps,
+                    "vehicles": len(r.ids) - 1,
+                    "worst_end_error_m": max((e["end_position_m"] for e in r.final_error.values()), default=0.0),
+                    "min_separation_m": m["min_separation_m"],
+                    "min_obstacle_clearance_m": m.get("min_obstacle_clearance_m", float("nan")),
+                    "solver_failures": m["solver"]["failures"],
+                    "deadline_misses": m["solver"]["deadline_misses"],
+                    "exit_code": r.exit_code,
+                    "passed": r.passed,
+                }
+            )
+        return pd.DataFrame(rows)
+
+    def samples(self):
+        """Every run's :meth:`FlightResult.to_pandas`, with its ``run`` column, one frame."""
+        import pandas as pd
+
+        return pd.concat([r.to_pandas(run=run) for run, r in self.results.items()], ignore_index=True)
+
+    def plot(self):
+        """A matplotlib figure: per run, the worst follower's position error over time [m]."""
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 3.5))
+        for run, r in self.results.items():
+            worst = np.linalg.norm(r.errors[..., :3], axis=-1).max(axis=1) if r.errors.size else np.zeros(len(r.t))
+            ax.plot(r.t, worst, label=run)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("worst follower's error [m]")
+        ax.set_yscale("symlog", linthresh=0.1)
+        ax.legend()
+        fig.tight_layout()
+        return fig
+
+
+def compare(results: Mapping[str, FlightResult] | Iterable[FlightResult]) -> Comparison:
+    """Flights side by side: a mapping of run names to results, or results named after their
+    scenarios (a repeated name gets ``#2``, ``#3``...). ``.table()`` tabulates them,
+    ``.samples()`` concatenates their samples with a ``run`` column, ``.plot()`` draws their
+    errors over time on one axis."""
+    if isinstance(results, Mapping):
+        named = dict(results)
+    else:
+        named = {}
+        for r in results:
+            name, n = r.scenario.name, 1
+            while name in named:
+                n += 1
+                name = f"{r.scenario.name}#{n}"
+            named[name] = r
+    for run, r in named.items():
+        if not isinstance(r, FlightResult):
+            raise UserError(f"compare: {run!r} is a {type(r).__name__}, not a FlightResult (simulate, fly)")
+    if not named:
+        raise UserError("compare: no flights given")
+    return Comparison(named)
 
 
 def simulate(
